@@ -1,0 +1,57 @@
+"""jaxnav: landmark-free vision-aided inertial navigation in JAX.
+
+Public API (frames, units and conventions: README "Conventions" and MATH.md §1-4).
+Precision is the caller's choice: enable float64 with
+``jax.config.update("jax_enable_x64", True)`` before using the filter; jaxnav never flips
+it on import.
+"""
+
+from jaxnav.camera import PinholeCamera, camera_pose, project
+from jaxnav.ins import (
+    G0,
+    error_state_F,
+    gravity_vector,
+    inject,
+    integrate_ins,
+    mechanize_step,
+    nav_error,
+    noise_G,
+    normal_gravity,
+    propagate_covariance,
+    run_ins,
+    van_loan,
+)
+from jaxnav.types import (
+    ERROR_STATE_NAMES,
+    GroundTruth,
+    ImuNoise,
+    InsOutput,
+    NavState,
+    Sequence,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ERROR_STATE_NAMES",
+    "G0",
+    "GroundTruth",
+    "ImuNoise",
+    "InsOutput",
+    "NavState",
+    "PinholeCamera",
+    "Sequence",
+    "camera_pose",
+    "error_state_F",
+    "gravity_vector",
+    "inject",
+    "integrate_ins",
+    "mechanize_step",
+    "nav_error",
+    "noise_G",
+    "normal_gravity",
+    "project",
+    "propagate_covariance",
+    "run_ins",
+    "van_loan",
+]

@@ -1,0 +1,180 @@
+"""Command-line interface: ``jaxnav simulate`` (more subcommands arrive with the filter).
+
+The CLI turns on float64 (the library itself never does).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+
+def _configure_jax() -> None:
+    """float64 on; and, unless the user set it, single-threaded Eigen in XLA:CPU, whose
+    multi-threaded pool can deadlock on large vmapped scans (seen here with 200 vmapped INS
+    runs on 2 cores).  Must run before JAX creates its CPU client."""
+    import os
+
+    if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _prepare_out(out: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"jaxnav: --out {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise SystemExit(
+            f"jaxnav: output folder {out} is not empty; choose another --out or pass --force "
+            "to overwrite the files jaxnav writes there"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def _print_table(rows: list[tuple[str, ...]]) -> None:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    for k, r in enumerate(rows):
+        print("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))
+        if k == 0:
+            print("  ".join("-" * w for w in widths))
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """Simulate a preset and navigate it (INS only), write report, CSV and figures."""
+    _configure_jax()
+    from jaxnav import plots
+    from jaxnav.experiments import monte_carlo_ins
+    from jaxnav.sim import build_world, get_preset, world_arrays
+
+    try:
+        cfg = get_preset(args.preset)
+    except ValueError as e:
+        raise SystemExit(f"jaxnav: {e}") from None
+    if args.duration is not None:
+        if args.duration <= 0:
+            raise SystemExit("jaxnav: --duration must be positive")
+        cfg = cfg.replace(duration=args.duration)
+    if args.runs < 1:
+        raise SystemExit("jaxnav: --runs must be at least 1")
+    if args.method not in ("ins",):
+        raise SystemExit(f"jaxnav: --method {args.method!r}: only 'ins' is built so far")
+    out = Path(args.out) if args.out else Path("runs") / f"simulate-{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
+    _prepare_out(out, args.force)
+
+    t0 = time.perf_counter()
+    print(f"[jaxnav] building world '{cfg.name}' ({cfg.duration:g} s, IMU {cfg.imu_rate_hz:g} Hz, "
+          f"camera {cfg.camera_rate_hz:g} Hz) ...", flush=True)  # fmt: skip
+    try:
+        world = build_world(cfg)
+    except ValueError as e:
+        raise SystemExit(f"jaxnav: {e}") from None
+    arrays = world_arrays(world)
+    sch = world.schedule
+    print(f"[jaxnav] {len(world.landmarks)} landmarks, {len(world.frame_imu)} frames, "
+          f"{len(sch.kf_t)} keyframes, {int(sch.seq_valid.sum())} sequential and "
+          f"{int(sch.loop_valid.sum())} loop triplets ({time.perf_counter() - t0:.1f} s)", flush=True)  # fmt: skip
+
+    t1 = time.perf_counter()
+
+    def progress(done: int, total: int) -> None:
+        print(f"[jaxnav] runs {done}/{total}  ({time.perf_counter() - t1:.1f} s)", flush=True)
+
+    seeds = np.arange(args.seed, args.seed + args.runs)
+    mc = monte_carlo_ins(world, arrays, seeds, batch_size=args.batch_size, progress=progress)
+    summary = mc.summary()
+    if not mc.all_finite:
+        print("[jaxnav] warning: a run produced non-finite values", file=sys.stderr)
+
+    report = {
+        "preset": cfg.name,
+        "runs": mc.runs,
+        "seed": args.seed,
+        "duration_s": cfg.duration,
+        "imu_rate_hz": cfg.imu_rate_hz,
+        "camera_rate_hz": cfg.camera_rate_hz,
+        "keyframes": int(len(sch.kf_t)),
+        "sequential_triplets": int(sch.seq_valid.sum()),
+        "loop_triplets": int(sch.loop_valid.sum()),
+        "landmarks": int(len(world.landmarks)),
+        "methods": {"ins": {**summary, "all_finite": mc.all_finite}},
+        "config": {k: v for k, v in cfg.__dict__.items()},
+        "files": [
+            "report.json",
+            "trajectory_ins.csv",
+            "top_view.png",
+            "position_error_ins.png",
+            "rms_vs_sigma_ins.png",
+        ],  # fmt: skip
+        "wall_time_s": round(time.perf_counter() - t0, 3),
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+
+    nav = mc.first.nav
+    sig = np.sqrt(np.maximum(np.asarray(mc.first.P), 0.0))
+    with open(out / "trajectory_ins.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "true_x_m", "true_y_m", "true_z_m", "est_x_m", "est_y_m", "est_z_m",
+                    "sigma_x_m", "sigma_y_m", "sigma_z_m"])  # fmt: skip
+        step = max(1, int(round(cfg.imu_rate_hz / cfg.camera_rate_hz)))
+        for j in range(0, world.num_steps, step):
+            w.writerow([f"{world.t[j]:.4f}", *(f"{x:.6f}" for x in world.p[j]),
+                        *(f"{x:.6f}" for x in nav.p[j]), *(f"{x:.6f}" for x in sig[j, 0:3])])  # fmt: skip
+    plots.plot_top_view(out / "top_view.png", world.p, {"INS only (run 0)": np.asarray(nav.p)},
+                        world.landmarks, title=f"{cfg.name}: top view")  # fmt: skip
+    plots.plot_position_error(out / "position_error_ins.png", world.t, mc.first_err[:, 0:3],
+                              sig[:, 0:3], title=f"{cfg.name}: INS-only position error (run 0)")  # fmt: skip
+    plots.plot_rms_vs_sigma(out / "rms_vs_sigma_ins.png", world.t,
+                            np.sqrt(mc.err_sq_mean[:, 0:3].sum(1)),
+                            np.sqrt((mc.sigma_mean[:, 0:3] ** 2).sum(1)),
+                            title=f"{cfg.name}: INS only, {mc.runs} runs")  # fmt: skip
+
+    print()
+    _print_table([
+        ("method", "runs", "final pos err [m]", "pos RMSE [m]"),
+        ("ins", str(mc.runs), f"{summary['final_position_error_m']:.3f}", f"{summary['position_rmse_m']:.3f}"),
+    ])  # fmt: skip
+    print(f"\n[jaxnav] wrote {out}/report.json, trajectory_ins.csv and 3 figures "
+          f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    return 0
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, tuple | list):
+        return list(o)
+    return str(o)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxnav", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("simulate", help="simulate a preset scenario and navigate it")
+    s.add_argument("--preset", default="paper-loop", help="paper-loop (default) or indelman")
+    s.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
+    s.add_argument("--runs", type=int, default=10, help="Monte Carlo runs (default 10)")
+    s.add_argument("--duration", type=float, default=None, help="override the preset's duration, s")
+    s.add_argument("--method", default="ins", help="navigation method (so far: ins)")
+    s.add_argument("--batch-size", type=int, default=8, help="runs per compiled batch (default 8)")
+    s.add_argument("--out", default=None, help="output folder (default runs/simulate-<preset>-<time>)")
+    s.add_argument("--force", action="store_true", help="write into a non-empty output folder")
+    s.set_defaults(func=cmd_simulate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

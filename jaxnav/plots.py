@@ -1,0 +1,101 @@
+"""Matplotlib figures written as PNG files (headless: the Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def plot_top_view(
+    path: str | Path,
+    true_p: np.ndarray,
+    est_p: dict[str, np.ndarray],
+    landmarks: np.ndarray | None = None,
+    title: str = "Top view",
+) -> Path:
+    """Top view (x east, y north, m): left the world (truth, landmarks, estimates clipped to
+    it), right the full extent of the estimates (INS-only drift leaves the world quickly)."""
+    path = Path(path)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
+    for k, ax in enumerate(axes):
+        if k == 0 and landmarks is not None and len(landmarks):
+            ax.scatter(landmarks[:, 0], landmarks[:, 1], s=1, c="0.75", label="landmarks",
+                       rasterized=True)  # fmt: skip
+        ax.plot(true_p[:, 0], true_p[:, 1], "k-", lw=1.5, label="truth")
+        ax.plot(true_p[0, 0], true_p[0, 1], "ko", ms=6, label="start")
+        for name, p in est_p.items():
+            ax.plot(p[:, 0], p[:, 1], lw=1.0, label=name)
+        ax.set_xlabel("east x [m]")
+        ax.set_ylabel("north y [m]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    lo = true_p[:, :2].min(axis=0)
+    hi = true_p[:, :2].max(axis=0)
+    if landmarks is not None and len(landmarks):
+        lo = np.minimum(lo, landmarks[:, :2].min(axis=0))
+        hi = np.maximum(hi, landmarks[:, :2].max(axis=0))
+    pad = 0.05 * (hi - lo).max()
+    axes[0].set_xlim(lo[0] - pad, hi[0] + pad)
+    axes[0].set_ylim(lo[1] - pad, hi[1] + pad)
+    axes[0].set_aspect("equal")
+    axes[0].set_title(f"{title}: world")
+    axes[1].set_aspect("equal", adjustable="datalim")
+    axes[1].set_title(f"{title}: full extent of the estimates")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_position_error(
+    path: str | Path,
+    t: np.ndarray,
+    err: np.ndarray,
+    sigma: np.ndarray,
+    title: str = "Position error",
+    label: str = "error",
+) -> Path:
+    """Per-axis position error ``(N, 3)`` m against time with the ±3σ envelope ``(N, 3)``."""
+    path = Path(path)
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    for i, (ax, name) in enumerate(zip(axes, ("x (east)", "y (north)", "z (up)"), strict=True)):
+        ax.plot(t, err[:, i], lw=1.0, label=label)
+        ax.plot(t, 3 * sigma[:, i], "r--", lw=0.8, label="±3σ")
+        ax.plot(t, -3 * sigma[:, i], "r--", lw=0.8)
+        ax.set_ylabel(f"{name} [m]")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(title)
+    axes[0].legend(loc="upper left", fontsize=8)
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_rms_vs_sigma(
+    path: str | Path,
+    t: np.ndarray,
+    rms: np.ndarray,
+    sigma: np.ndarray,
+    title: str = "Monte Carlo RMS error and filter σ",
+) -> Path:
+    """Norm-wise position RMS over runs ``(N,)`` against the mean filter σ ``(N,)``."""
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(t, rms, lw=1.2, label="Monte Carlo RMS |δp|")
+    ax.plot(t, sigma, "r--", lw=1.0, label="filter sqrt(tr P_pp)")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("[m]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,55 @@
+"""Test configuration: float64 on, shared fixtures, and the real-data rule.
+
+A test that needs ``../shared/data`` (or ``$JAXNAV_DATA``) skips when the folder is absent,
+except under ``CI=true``, where it fails: CI always has the data.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+# XLA's multi-threaded Eigen pool on CPU can wedge on large vmapped scans (seen here with
+# 200 vmapped INS runs on 2 cores; also reported upstream).  Must be set before JAX starts.
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+from jaxnav.datasets import DataError, data_root  # noqa: E402
+from jaxnav.sim import build_world, get_preset, world_arrays  # noqa: E402
+
+
+def require_data(sub: str = "") -> Path:
+    """The data folder (or a sub-path of it); skip, or fail in CI, when it is missing."""
+    try:
+        root = data_root()
+    except DataError as e:
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(f"real data required in CI: {e}")
+        pytest.skip(str(e))
+    path = root / sub
+    if not path.exists():
+        msg = f"real data not found: {path}"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return path
+
+
+@pytest.fixture(scope="session")
+def short_world():
+    """paper-loop geometry, 12 s (no loop closure), shared by many tests."""
+    cfg = get_preset("paper-loop").replace(duration=12.0)
+    w = build_world(cfg)
+    return w, world_arrays(w)
+
+
+@pytest.fixture(scope="session")
+def full_world():
+    """The whole 215 s paper-loop world (built once, about 3 s)."""
+    w = build_world(get_preset("paper-loop"))
+    return w, world_arrays(w)

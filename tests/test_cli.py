@@ -1,0 +1,53 @@
+"""End to end: ``jaxnav simulate`` writes a valid report, the CSV and the figures."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "jaxnav.cli", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
+
+
+def test_simulate_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    r = _run(["simulate", "--duration", "8", "--runs", "3", "--batch-size", "2", "--seed", "5",
+              "--out", str(out)], tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "runs 3/3" in r.stdout and "final pos err" in r.stdout
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["preset"] == "paper-loop" and rep["runs"] == 3 and rep["seed"] == 5
+    ins = rep["methods"]["ins"]
+    assert ins["all_finite"] is True
+    assert 0 < ins["final_position_error_m"] < 100 and 0 < ins["position_rmse_m"] < 100
+    for f in ("top_view.png", "position_error_ins.png", "rms_vs_sigma_ins.png"):
+        data = (out / f).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    rows = np.genfromtxt(out / "trajectory_ins.csv", delimiter=",", names=True)
+    assert len(rows) == 8 * 20 + 1 and np.all(rows["sigma_x_m"] > 0)
+    err = np.hypot(rows["est_x_m"] - rows["true_x_m"], rows["est_y_m"] - rows["true_y_m"])
+    assert err[0] < 1.0  # starts within the initial σ of 0.1 m (a few σ at most)
+
+    # a second run into the same folder refuses, unless --force
+    r2 = _run(["simulate", "--duration", "8", "--runs", "1", "--out", str(out)], tmp_path)
+    assert r2.returncode != 0 and "not empty" in r2.stderr
+    r3 = _run(["simulate", "--duration", "8", "--runs", "1", "--out", str(out), "--force"], tmp_path)
+    assert r3.returncode == 0, r3.stderr
+    assert json.loads((out / "report.json").read_text())["runs"] == 1
+
+
+def test_simulate_bad_arguments(tmp_path):
+    r = _run(["simulate", "--preset", "nope", "--out", str(tmp_path / "x")], tmp_path)
+    assert r.returncode != 0 and "unknown preset" in r.stderr
+    r = _run(["simulate", "--runs", "0", "--out", str(tmp_path / "y")], tmp_path)
+    assert r.returncode != 0 and "--runs must be at least 1" in r.stderr
