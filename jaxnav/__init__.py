@@ -7,6 +7,14 @@ it on import.
 """
 
 from jaxnav.camera import PinholeCamera, camera_pose, project
+from jaxnav.constraints import (
+    epipolar_residual,
+    measurement_jacobians,
+    threeview_residual,
+    trifocal_residual,
+    trifocal_tensor,
+    trilinearities,
+)
 from jaxnav.ins import (
     G0,
     error_state_F,
@@ -42,10 +50,12 @@ __all__ = [
     "PinholeCamera",
     "Sequence",
     "camera_pose",
+    "epipolar_residual",
     "error_state_F",
     "gravity_vector",
     "inject",
     "integrate_ins",
+    "measurement_jacobians",
     "mechanize_step",
     "nav_error",
     "noise_G",
@@ -53,5 +63,9 @@ __all__ = [
     "project",
     "propagate_covariance",
     "run_ins",
+    "threeview_residual",
+    "trifocal_residual",
+    "trifocal_tensor",
+    "trilinearities",
     "van_loan",
 ]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from jaxnav import ins
-from jaxnav.metrics import nees, nees_band
+from jaxnav.metrics import nees_band
 from jaxnav.rotations import so3_exp
 from jaxnav.sim import (
     get_preset,
@@ -287,15 +287,19 @@ def test_propagated_covariance_matches_monte_carlo(short_world):
         out = []
         for c, j in ((c5, half), (c10, n10)):
             truth = NavState(arrays.p[j], arrays.v[j], arrays.C[j], run.ba[j], run.bg[j])
-            e = ins.nav_error(truth, c.nav)
-            out.append(jnp.stack([nees(e, c.P), nees(e[:3], c.P[:3, :3])]))
-        return jnp.stack(out)  # (2 times, 2 kinds)
+            out.append((ins.nav_error(truth, c.nav), c.P))
+        return out
 
     keys = jax.vmap(jax.random.key)(jnp.arange(200))
-    res = np.asarray(jax.jit(jax.vmap(one))(keys)).mean(axis=0)
+    res = jax.jit(jax.vmap(one))(keys)
     lo, hi = nees_band(15, 200)
     lo3, hi3 = nees_band(3, 200)
-    for full, pos in res:
-        assert lo < full < hi
-        assert lo3 < pos < hi3
+    # NEES in NumPy: jaxlib's batched LAPACK kernels (ParallelBatchMap) were seen to deadlock
+    # on this 2-core machine for a batch of 200 Cholesky factorizations
+    for e, P in res:
+        e, P = np.asarray(e), np.asarray(P)
+        full = np.einsum("ri,ri->r", e, np.linalg.solve(P, e[..., None])[..., 0])
+        pos = np.einsum("ri,ri->r", e[:, :3], np.linalg.solve(P[:, :3, :3], e[:, :3, None])[..., 0])
+        assert lo < full.mean() < hi
+        assert lo3 < pos.mean() < hi3
     assert math.isclose(lo, 14.25, abs_tol=0.01) and math.isclose(hi, 15.77, abs_tol=0.01)

@@ -1,0 +1,135 @@
+"""Trifocal residual + H + D for N features: jitted/vmapped JAX vs vectorized NumPy (analytic).
+
+For each N: compile time, median time per call (``--repeats`` calls), time per feature, for
+``rows=4`` (the paper's rows, ``jax.jacfwd``) and ``rows=3`` (SVD projection per feature),
+and the same four-row residual and analytic Jacobians of MATH.md §11 in vectorized NumPy,
+plus NumPy's batched SVD projection for rows=3.
+
+Run:  OPENBLAS_NUM_THREADS=1 python benchmarks/bench_constraints.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from jaxnav import measurement_jacobians, trifocal_residual  # noqa: E402
+from jaxnav.constraints import residual_and_jacobians  # noqa: E402
+from tests.geometry import config  # noqa: E402
+
+
+def numpy_trifocal(p, C, y, R_cb, lever, rows):
+    """Vectorized NumPy: residual (N, 4) and analytic H1..H3 (N, 4, 15), D (N, 4, 6)."""
+    R = C @ R_cb
+    c = p + np.einsum("kij,j->ki", C, lever)
+    Cl = C @ lever
+    n = y.shape[0]
+    xh = np.concatenate([y, np.ones((n, 3, 1))], axis=-1)
+    d = xh[:, 0] @ R[0].T  # (N, 3)
+    l2 = np.zeros((n, 2, 3))
+    l2[:, 0, 0] = 1
+    l2[:, 1, 1] = 1
+    l2[:, :, 2] = -xh[:, 1, :2]
+    l3 = np.zeros((n, 2, 3))
+    l3[:, 0, 0] = 1
+    l3[:, 1, 1] = 1
+    l3[:, :, 2] = -xh[:, 2, :2]
+    m = l2 @ R[1].T  # (N, 2, 3)
+    nn = l3 @ R[2].T
+    b12, b13 = c[0] - c[1], c[0] - c[2]
+    md = np.einsum("nai,ni->na", m, d)
+    mb = m @ b12
+    nd = np.einsum("nbi,ni->nb", nn, d)
+    nb = nn @ b13
+    h = (md[:, :, None] * nb[:, None, :] - mb[:, :, None] * nd[:, None, :]).reshape(n, 4)
+    M = np.repeat(m, 2, axis=1)  # rows (a,b) = (0,0),(0,1),(1,0),(1,1)
+    N_ = np.tile(nn, (1, 2, 1))
+    mdr, mbr = np.repeat(md, 2, 1), np.repeat(mb, 2, 1)
+    ndr, nbr = np.tile(nd, (1, 2)), np.tile(nb, (1, 2))
+    g_d = nbr[..., None] * M - mbr[..., None] * N_
+    g_m = nbr[..., None] * d[:, None] - ndr[..., None] * b12
+    g_n = mdr[..., None] * b13 - mbr[..., None] * d[:, None]
+    g_c = [mdr[..., None] * N_ - ndr[..., None] * M, ndr[..., None] * M, -mdr[..., None] * N_]
+    dirs = [np.broadcast_to(d[:, None], M.shape), M, N_]
+    gdir = [g_d, g_m, g_n]
+    Hs = []
+    for k in range(3):
+        H = np.zeros((n, 4, 15))
+        H[..., 0:3] = g_c[k]
+        H[..., 6:9] = np.cross(dirs[k], gdir[k]) + np.cross(Cl[k], g_c[k])
+        Hs.append(H)
+    D = np.zeros((n, 4, 6))
+    D[..., 0] = g_d @ R[0][:, 0]
+    D[..., 1] = g_d @ R[0][:, 1]
+    a_idx = np.array([0, 0, 1, 1])
+    b_idx = np.array([0, 1, 0, 1])
+    gm3 = -(g_m @ R[1][:, 2])
+    gn3 = -(g_n @ R[2][:, 2])
+    D[:, np.arange(4), 2 + a_idx] = gm3
+    D[:, np.arange(4), 4 + b_idx] = gn3
+    if rows == 3:
+        u, _, _ = np.linalg.svd(D, full_matrices=False)
+        Q = u[..., :3]
+        QT = np.swapaxes(Q, 1, 2)
+        return QT @ h[..., None], [QT @ H for H in Hs], QT @ D
+    return h, Hs, D
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--sizes", default="10,50,100,200,500,1000")
+    ap.add_argument("--repeats", type=int, default=20)
+    args = ap.parse_args()
+    print(f"trifocal residual + H + D, float64, jax {jax.__version__}, {jax.devices()[0].platform}\n")
+    print(f"{'N':>5s} {'rows':>4s} {'compile s':>9s} {'JAX ms':>9s} {'us/feat':>8s} {'NumPy ms':>9s} {'ratio':>7s}")
+    print("-" * 60)
+    for N in (int(s) for s in args.sizes.split(",")):
+        p, C, Rcb, lev, _, y = config(0, n=N)
+        y = y + np.random.default_rng(1).normal(size=y.shape) * 1e-3
+        for rows in (4, 3):
+
+            @jax.jit
+            def f(p, C, y, rows=rows, Rcb=Rcb, lev=lev):
+                return residual_and_jacobians(trifocal_residual, p, C, y, R_cb=Rcb, lever_arm=lev, rows=rows)
+
+            args_j = (jnp.asarray(p), jnp.asarray(C), jnp.asarray(y))
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*args_j))
+            comp = time.perf_counter() - t0
+            ts = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(f(*args_j))
+                ts.append(time.perf_counter() - t0)
+            tj = statistics.median(ts)
+            tn_list = []
+            for _ in range(max(3, args.repeats // 4)):
+                t0 = time.perf_counter()
+                numpy_trifocal(p, C, y, Rcb, lev, rows)
+                tn_list.append(time.perf_counter() - t0)
+            tn = statistics.median(tn_list)
+            print(f"{N:5d} {rows:4d} {comp:9.2f} {1e3 * tj:9.3f} {1e6 * tj / N:8.2f} {1e3 * tn:9.3f} {tn / tj:6.1f}x")
+    # correctness of the NumPy reference against jaxnav (rows=4)
+    p, C, Rcb, lev, _, y = config(0, n=50)
+    h, Hs, D = numpy_trifocal(p, C, y + 1e-3, Rcb, lev, 4)
+    H1, H2, H3, Dj = measurement_jacobians(trifocal_residual, p, C, y + 1e-3, R_cb=Rcb, lever_arm=lev, rows=4)
+    err = max(float(np.abs(np.asarray(a) - b).max()) for a, b in zip((H1, H2, H3, Dj), (*Hs, D), strict=True))
+    print(f"\nNumPy analytic vs jaxnav jacfwd, rows=4, N=50: max |Δ| = {err:.1e}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,85 @@
+"""State and image Jacobians of any per-feature residual by ``jax.jacfwd`` (MATH.md §9.1, §11.5).
+
+The state perturbation is that of MATH.md §2.2 / §11.2: ``p_k = p̂_k + δp_k`` and
+``C_k = Exp(φ_k) Ĉ_k`` at each of the three image times, so the rows of ``H_k`` are the
+derivatives w.r.t. the 15-element error state at ``t_k`` (zero in the velocity and bias
+columns).  ``D`` is the derivative w.r.t. the six image coordinates ``(x1, y1, x2, y2, x3, y3)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+from jaxnav.rotations import so3_exp
+from jaxnav.types import IDX_P, IDX_PHI
+
+
+def residual_and_jacobians(
+    residual: Callable[..., Array],
+    positions: ArrayLike,
+    rotations: ArrayLike,
+    points: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+    **kw: Any,
+) -> tuple[Array, Array, Array, Array, Array]:
+    """``(r, H1, H2, H3, D)`` in one forward-mode pass (the residual is the JVP's primal).
+
+    Shapes: ``r (N, rows)``, ``H_k (N, rows, 15)``, ``D (N, rows, 6)``; masked features are
+    zero in every output.  See :func:`measurement_jacobians` for the arguments.
+    """
+    p = jnp.asarray(positions)
+    C = jnp.asarray(rotations)
+    pts = jnp.asarray(points)
+
+    def one(y: Array) -> tuple[Array, Array, Array, Array, Array]:
+        def f(delta: Array, yy: Array) -> tuple[Array, Array]:
+            r = residual(p + delta[:, :3], so3_exp(delta[:, 3:]) @ C, yy[None], **kw)[0]
+            return r, r
+
+        (Jd, Jy), r = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(jnp.zeros((3, 6), dtype=p.dtype), y)
+        rows = Jd.shape[0]
+        H = jnp.zeros((rows, 3, 15), dtype=p.dtype)
+        H = H.at[..., IDX_P].set(Jd[..., :3]).at[..., IDX_PHI].set(Jd[..., 3:])
+        return r, H[:, 0], H[:, 1], H[:, 2], Jy.reshape(rows, 6)
+
+    r, H1, H2, H3, D = jax.vmap(one)(pts)
+    if mask is not None:
+        m = jnp.asarray(mask)
+        r = jnp.where(m[:, None], r, 0.0)
+        H1, H2, H3, D = (jnp.where(m[:, None, None], x, 0.0) for x in (H1, H2, H3, D))
+    return r, H1, H2, H3, D
+
+
+def measurement_jacobians(
+    residual: Callable[..., Array],
+    positions: ArrayLike,
+    rotations: ArrayLike,
+    points: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+    **kw: Any,
+) -> tuple[Array, Array, Array, Array]:
+    """``(H1, H2, H3, D)`` of ``residual`` for each of N features, by forward-mode autodiff.
+
+    Args:
+        residual: a function ``residual(positions, rotations, points (N, 3, 2), **kw) -> (N, rows)``
+            whose rows for a feature depend only on that feature (``trifocal_residual``,
+            ``threeview_residual``, ``epipolar_residual``).
+        positions: ``(3, 3)`` IMU positions in n at t1, t2, t3.
+        rotations: ``(3, 3, 3)`` ``C_b^n`` at those times.
+        points: ``(N, 3, 2)`` image coordinates.
+        mask: optional ``(N,)`` validity; Jacobians of invalid features are zero (the inputs
+            of masked slots are still evaluated, so keep them finite, e.g. zeros).
+        **kw: passed to ``residual`` (``R_cb``, ``lever_arm``, ``rows``, ``K``, ...).
+
+    Returns:
+        ``H1, H2, H3`` of shape ``(N, rows, 15)`` and ``D`` of shape ``(N, rows, 6)``.
+    """
+    return residual_and_jacobians(residual, positions, rotations, points, mask=mask, **kw)[1:]
