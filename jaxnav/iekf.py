@@ -1,0 +1,176 @@
+"""Implicit-EKF measurement update with a cost linear in the number of features (MATH.md §9).
+
+The pseudo-measurement of N features (MATH.md §9.1) is ``z = −h(x̂, ỹ) ≈ H δX − D v`` with
+``v ~ N(0, R_y)`` per feature, so the effective noise ``D R_y Dᵀ`` is block-diagonal with one
+``r × r`` block ``R_i = D_i R_y D_iᵀ`` per feature.  The update here never forms the dense
+``(rN) × (rN)`` innovation covariance (the performance prototype measured that 125× slower at
+N = 1000).  Instead each feature is whitened with the Cholesky factor of its own block,
+``H̃_i = L_i⁻¹ H_i``, ``z̃_i = L_i⁻¹ z_i``, and only ``n × n`` sums are formed::
+
+    A = Σ_i H̃_iᵀ H̃_i,     b = Σ_i H̃_iᵀ z̃_i                       O(N r n²)
+    P⁺ = (I + P A)⁻¹ P = (P⁻¹ + A)⁻¹,    δX = P⁺ b                    O(n³)
+
+which needs no ``P⁻¹`` (``P`` may be singular right after a stochastic clone).  The covariance
+is then written in Joseph form with the gain ``K = P⁺ H̃ᵀ`` of the whitened problem,
+``P⁺ = (I − P⁺A) P (I − P⁺A)ᵀ + P⁺ A P⁺``, and symmetrized.  The NIS of the whole update
+comes from Woodbury, ``zᵀ S⁻¹ z = z̃ᵀ z̃ − bᵀ P⁺ b``; the NIS of each feature from its own
+``S_i = H_i P H_iᵀ + R_i`` (used for χ² gating, MATH.md §9.4).
+
+All small per-feature factorizations are written out in closed form (``r ≤ 4``), so that no
+batched LAPACK kernel runs under ``vmap`` (jaxlib's batched LAPACK was seen to deadlock on
+this 2-core machine).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+
+class UpdateResult(NamedTuple):
+    """Outcome of one structured update.
+
+    Attributes:
+        dx: ``(n,)`` correction of the joint error state (inject it, then reset to zero).
+        P: ``(n, n)`` posterior covariance (Joseph form, symmetric).
+        nis: scalar NIS of the whole update over the accepted features.
+        nis_per_feature: ``(N,)`` NIS of each feature with its own ``S_i`` (0 where masked).
+        used: ``(N,)`` bool, feature entered the update (valid and inside the gate).
+        dof: number of scalar rows used (``rows × used.sum()``).
+    """
+
+    dx: Array
+    P: Array
+    nis: Array
+    nis_per_feature: Array
+    used: Array
+    dof: Array
+
+
+def small_cholesky(S: Array) -> Array:
+    """Lower Cholesky factor of a symmetric positive definite ``(..., r, r)`` with ``r ≤ 4``,
+    written out element by element (no LAPACK call; batches cleanly under ``vmap``)."""
+    r = S.shape[-1]
+    L = [[jnp.zeros_like(S[..., 0, 0]) for _ in range(r)] for _ in range(r)]
+    for j in range(r):
+        s = S[..., j, j] - sum(L[j][k] ** 2 for k in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(s, jnp.finfo(S.dtype).tiny))
+        for i in range(j + 1, r):
+            L[i][j] = (S[..., i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    return jnp.stack([jnp.stack(row, axis=-1) for row in L], axis=-2)
+
+
+def lower_solve(L: Array, B: Array) -> Array:
+    """Forward substitution ``L X = B`` for ``L (..., r, r)`` lower triangular, ``B (..., r, m)``."""
+    r = L.shape[-1]
+    rows: list[Array] = []
+    for i in range(r):
+        acc = B[..., i, :]
+        for k in range(i):
+            acc = acc - L[..., i, k, None] * rows[k]
+        rows.append(acc / L[..., i, i, None])
+    return jnp.stack(rows, axis=-2)
+
+
+def chi2_gate(rows: int, probability: float = 0.999) -> float:
+    """χ² threshold for per-feature gating with ``rows`` degrees of freedom."""
+    from jaxnav.metrics import chi2_quantile
+
+    return chi2_quantile(probability, rows)
+
+
+def structured_update(
+    P: ArrayLike,
+    H: ArrayLike,
+    z: ArrayLike,
+    R: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+    gate: float | None = None,
+) -> UpdateResult:
+    """Kalman update with block-diagonal measurement noise, linear in the number of blocks.
+
+    Args:
+        P: ``(n, n)`` prior covariance of the (joint) error state.
+        H: ``(N, r, n)`` measurement Jacobian of each feature block.
+        z: ``(N, r)`` pseudo-measurements (``−h``).
+        R: ``(N, r, r)`` effective noise of each block (``D_i R_y D_iᵀ``), positive definite
+            for valid features.
+        mask: ``(N,)`` valid features (default all).
+        gate: per-feature NIS threshold (e.g. :func:`chi2_gate`); ``None`` disables gating.
+
+    Returns:
+        :class:`UpdateResult`.  It equals the dense Kalman update on the stacked rows of the
+        used features (the tests check this to 1e-9).
+    """
+    P = jnp.asarray(P)
+    H = jnp.asarray(H)
+    z = jnp.asarray(z)
+    R = jnp.asarray(R)
+    N, r, n = H.shape
+    valid = jnp.ones(N, dtype=bool) if mask is None else jnp.asarray(mask, dtype=bool)
+    eye_r = jnp.eye(r, dtype=P.dtype)
+    # invalid blocks get a harmless identity noise so that nothing below sees a zero pivot
+    R_safe = jnp.where(valid[:, None, None], R, eye_r)
+    H = jnp.where(valid[:, None, None], H, 0.0)
+    z = jnp.where(valid[:, None], z, 0.0)
+
+    # per-feature innovation covariance and NIS (for gating): S_i = H_i P H_iᵀ + R_i
+    S_i = jnp.einsum("fri,ij,fsj->frs", H, P, H) + R_safe
+    S_i = 0.5 * (S_i + jnp.swapaxes(S_i, -1, -2))
+    Ls = small_cholesky(S_i)
+    w = lower_solve(Ls, z[..., None])[..., 0]
+    nis_i = jnp.sum(w * w, axis=-1)
+    used = valid if gate is None else valid & (nis_i <= gate)
+    nis_i = jnp.where(valid, nis_i, 0.0)
+
+    # whiten with each block's own noise factor and accumulate the n × n information
+    Lr = small_cholesky(0.5 * (R_safe + jnp.swapaxes(R_safe, -1, -2)))
+    Ht = lower_solve(Lr, H)  # (N, r, n)
+    zt = lower_solve(Lr, z[..., None])[..., 0]  # (N, r)
+    u = used.astype(P.dtype)
+    A = jnp.einsum("f,fri,frj->ij", u, Ht, Ht)
+    b = jnp.einsum("f,fri,fr->i", u, Ht, zt)
+
+    eye_n = jnp.eye(n, dtype=P.dtype)
+    P_post = jnp.linalg.solve(eye_n + P @ A, P)  # (P⁻¹ + A)⁻¹ without P⁻¹
+    P_post = 0.5 * (P_post + P_post.T)
+    dx = P_post @ b
+    IKH = eye_n - P_post @ A
+    P_joseph = IKH @ P @ IKH.T + P_post @ A @ P_post
+    P_joseph = 0.5 * (P_joseph + P_joseph.T)
+    nis = jnp.sum(u[:, None] * zt * zt) - b @ P_post @ b
+    dof = r * jnp.sum(used)
+    return UpdateResult(dx, P_joseph, nis, nis_i, used, dof)
+
+
+def dense_update(P: ArrayLike, H: ArrayLike, z: ArrayLike, R: ArrayLike) -> tuple[Array, Array, Array]:
+    """Reference: the textbook Kalman update on the stacked rows, with the dense
+    ``(rN) × (rN)`` innovation matrix and Joseph form.  ``(dx, P⁺, NIS)``; for tests only."""
+    P = jnp.asarray(P)
+    H = jnp.asarray(H)
+    N, r, n = H.shape
+    Hs = H.reshape(N * r, n)
+    zs = jnp.asarray(z).reshape(N * r)
+    Rs = jax.scipy.linalg.block_diag(*jnp.asarray(R))
+    S = Hs @ P @ Hs.T + Rs
+    K = jnp.linalg.solve(S, Hs @ P).T
+    IKH = jnp.eye(n, dtype=P.dtype) - K @ Hs
+    Pp = IKH @ P @ IKH.T + K @ Rs @ K.T
+    return K @ zs, 0.5 * (Pp + Pp.T), zs @ jnp.linalg.solve(S, zs)
+
+
+def effective_noise(D: ArrayLike, pixel_sigma_normalized: ArrayLike) -> Array:
+    """``R_i = D_i R_y D_iᵀ`` for isotropic image noise (MATH.md §6.3): ``(N, r, 6) -> (N, r, r)``.
+
+    ``pixel_sigma_normalized`` is ``σ_px / f`` (scalar) or a ``(6,)`` vector of per-coordinate
+    standard deviations in normalized units.
+    """
+    D = jnp.asarray(D)
+    s = jnp.broadcast_to(jnp.asarray(pixel_sigma_normalized, dtype=D.dtype), (6,))
+    Ds = D * s
+    return jnp.einsum("fri,fsi->frs", Ds, Ds)

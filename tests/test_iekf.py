@@ -1,0 +1,151 @@
+"""The structured (whitened information) IEKF update against the dense textbook Kalman update
+(MATH.md §9, §13 item 13)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnav.iekf import (
+    chi2_gate,
+    dense_update,
+    effective_noise,
+    lower_solve,
+    small_cholesky,
+    structured_update,
+)
+from jaxnav.metrics import nees_band
+
+UPDATE = jax.jit(structured_update, static_argnames=())
+
+
+def _problem(seed: int, N: int = 40, r: int = 3, n: int = 27):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n))
+    P = A @ A.T / n + 0.1 * np.eye(n)
+    H = rng.normal(size=(N, r, n))
+    B = rng.normal(size=(N, r, r))
+    R = np.einsum("fij,fkj->fik", B, B) + 0.5 * np.eye(r)
+    z = rng.normal(size=(N, r))
+    return P, H, z, R
+
+
+def test_small_cholesky_and_solve_match_numpy():
+    _, _, _, R = _problem(0, N=10, r=4)
+    L = np.asarray(small_cholesky(jnp.asarray(R)))
+    np.testing.assert_allclose(L, np.linalg.cholesky(R), rtol=1e-12, atol=1e-14)
+    B = np.random.default_rng(1).normal(size=(10, 4, 5))
+    np.testing.assert_allclose(
+        np.asarray(lower_solve(jnp.asarray(L), jnp.asarray(B))), np.linalg.solve(L, B), rtol=1e-10
+    )
+
+
+@pytest.mark.parametrize("r", [1, 3, 4])
+def test_structured_equals_dense_reference(r):
+    P, H, z, R = _problem(2, r=r)
+    res = UPDATE(P, H, z, R)
+    dx, Pd, nis = dense_update(P, H, z, R)
+    np.testing.assert_allclose(np.asarray(res.dx), np.asarray(dx), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.P), np.asarray(Pd), rtol=1e-9, atol=1e-12)
+    assert float(res.nis) == pytest.approx(float(nis), rel=1e-9)
+    Pp = np.asarray(res.P)
+    assert np.array_equal(Pp, Pp.T)
+    assert np.linalg.eigvalsh(Pp).min() > 0
+    assert np.trace(Pp) <= np.trace(P)
+    assert int(res.dof) == 40 * r
+
+
+def test_linear_gaussian_problem_equals_kalman_filter():
+    """y = G x + v; implicit h(x, y) = y − G x, so H = −G, D = I, z = −h(x̂, ỹ) (MATH §9.1)."""
+    rng = np.random.default_rng(3)
+    n, N, r = 15, 30, 3
+    P = np.diag(rng.uniform(0.1, 2.0, n))
+    G = rng.normal(size=(N, r, n))
+    Ry = np.diag([0.2, 0.3, 0.4])
+    x_hat = rng.normal(size=n)
+    y = np.einsum("fri,i->fr", G, rng.normal(size=n)) + rng.normal(size=(N, r)) * 0.3
+    z = -(y - np.einsum("fri,i->fr", G, x_hat))
+    res = UPDATE(P, -G, z, np.broadcast_to(Ry, (N, r, r)))
+    Gs, ys = G.reshape(N * r, n), y.reshape(N * r)
+    Rs = np.kron(np.eye(N), Ry)
+    S = Gs @ P @ Gs.T + Rs
+    K = P @ Gs.T @ np.linalg.inv(S)
+    x_kf = x_hat + K @ (ys - Gs @ x_hat)
+    P_kf = (np.eye(n) - K @ Gs) @ P
+    np.testing.assert_allclose(x_hat + np.asarray(res.dx), x_kf, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.P), P_kf, rtol=1e-9, atol=1e-12)
+
+
+def test_row_scaling_leaves_update_unchanged():
+    P, H, z, R = _problem(4)
+    s = np.random.default_rng(5).uniform(0.01, 100.0, size=(40, 3))  # MATH §6.4 item 4
+    Hs, zs = H * s[..., None], z * s
+    Rs = R * s[:, :, None] * s[:, None, :]
+    a, b = UPDATE(P, H, z, R), UPDATE(P, Hs, zs, Rs)
+    np.testing.assert_allclose(np.asarray(a.dx), np.asarray(b.dx), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(a.P), np.asarray(b.P), rtol=1e-9, atol=1e-12)
+    assert float(a.nis) == pytest.approx(float(b.nis), rel=1e-9)
+
+
+def test_mask_and_gate():
+    P, H, z, R = _problem(6)
+    mask = np.ones(40, dtype=bool)
+    mask[[3, 17]] = False
+    H_bad, z_bad = H.copy(), z.copy()
+    H_bad[3] = np.nan  # masked slots may hold anything finite or not: they are never used
+    z_bad[17] = 1e9
+    res = UPDATE(P, H_bad, z_bad, R, mask=mask)
+    sub = dense_update(P, H[mask], z[mask], R[mask])
+    np.testing.assert_allclose(np.asarray(res.dx), np.asarray(sub[0]), rtol=1e-9, atol=1e-12)
+    assert int(res.used.sum()) == 38 and float(res.nis_per_feature[17]) == 0.0
+    # an outlier inside the mask is removed by the χ² gate
+    z_out = z.copy()
+    z_out[8] += 1e3
+    gated = UPDATE(P, H, z_out, R, gate=chi2_gate(3))
+    assert not bool(gated.used[8]) and float(gated.nis_per_feature[8]) > chi2_gate(3)
+    keep = np.asarray(gated.used)
+    ref = dense_update(P, H[keep], z_out[keep], R[keep])
+    np.testing.assert_allclose(np.asarray(gated.dx), np.asarray(ref[0]), rtol=1e-9, atol=1e-12)
+
+
+def test_singular_prior_after_cloning_is_fine():
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(15, 15))
+    P15 = A @ A.T / 15 + 0.1 * np.eye(15)
+    S = np.zeros((6, 15))
+    S[[0, 1, 2, 3, 4, 5], [0, 1, 2, 6, 7, 8]] = 1.0
+    J = np.vstack([np.eye(15), S])
+    P = J @ P15 @ J.T  # 21×21, rank 15: the clone is an exact copy (MATH §9.3)
+    H = rng.normal(size=(20, 3, 21))
+    R = np.broadcast_to(np.eye(3) * 0.5, (20, 3, 3))
+    z = rng.normal(size=(20, 3))
+    res = UPDATE(P, H, z, R)
+    ref = dense_update(P, H, z, R)
+    assert np.all(np.isfinite(np.asarray(res.P)))
+    np.testing.assert_allclose(np.asarray(res.dx), np.asarray(ref[0]), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(res.P), np.asarray(ref[1]), rtol=1e-8, atol=1e-10)
+
+
+def test_nis_is_chi_square_on_a_consistent_linear_problem():
+    """z = H δx + noise with δx ~ N(0, P), noise ~ N(0, R): the run-averaged NIS over 200 trials
+    lies in the 95 % band of χ²₍ᵣₙ₎ (MATH §13 item 14 on a linear model)."""
+    P, H, _, R = _problem(8, N=10)
+    Lp = np.linalg.cholesky(P)
+    Lr = np.linalg.cholesky(R)
+    rng = np.random.default_rng(9)
+    dx = rng.normal(size=(200, P.shape[0])) @ Lp.T
+    v = np.einsum("fij,tfj->tfi", Lr, rng.normal(size=(200, 10, 3)))
+    z = np.einsum("fri,ti->tfr", H, dx) + v
+    # one call per trial, not vmap: a batched n×n LAPACK solve under vmap is what was seen
+    # to deadlock in jaxlib on this 2-core machine
+    nis = np.array([float(UPDATE(P, H, z[t], R).nis) for t in range(200)])
+    lo, hi = nees_band(30, 200)
+    assert lo < nis.mean() < hi
+
+
+def test_effective_noise_is_D_R_Dt():
+    D = np.random.default_rng(10).normal(size=(5, 3, 6))
+    sig = 1.0 / 400.0
+    np.testing.assert_allclose(np.asarray(effective_noise(D, sig)), D @ D.transpose(0, 2, 1) * sig**2, rtol=1e-12)
