@@ -24,6 +24,16 @@ def _assemble(g_c: Array, h_phi: Array) -> tuple[Array, Array, Array]:
     return H[:, 0], H[:, 1], H[:, 2]
 
 
+def _frames(
+    positions: ArrayLike, rotations: ArrayLike, R_cb: ArrayLike | None, lever_arm: ArrayLike | None
+) -> tuple[Array, Array, Array]:
+    """Camera rotations ``R_k``, centres ``c_k`` and the rotated lever arms ``C_k ℓ^b`` ``(3, 3)``."""
+    R, c = camera_frames(positions, rotations, R_cb, lever_arm)
+    C = jnp.asarray(rotations)
+    lever = jnp.zeros(3, dtype=C.dtype) if lever_arm is None else jnp.asarray(lever_arm, dtype=C.dtype)
+    return R, c, C @ lever
+
+
 def trifocal_jacobians_analytic(
     positions: ArrayLike,
     rotations: ArrayLike,
@@ -33,10 +43,7 @@ def trifocal_jacobians_analytic(
     lever_arm: ArrayLike | None = None,
 ) -> tuple[Array, Array, Array, Array]:
     """MATH.md §11.1-11.4 for the four rows ``h_ab`` of each feature."""
-    R, c = camera_frames(positions, rotations, R_cb, lever_arm)
-    C = jnp.asarray(rotations)
-    lever = jnp.zeros(3, dtype=C.dtype) if lever_arm is None else jnp.asarray(lever_arm, dtype=C.dtype)
-    Cl = C @ lever  # (3, 3): C_k ℓ^b
+    R, c, Cl = _frames(positions, rotations, R_cb, lever_arm)
 
     def one(y: Array) -> tuple[Array, ...]:
         xh = homogeneous(y)
@@ -83,10 +90,7 @@ def threeview_jacobians_analytic(
     lever_arm: ArrayLike | None = None,
 ) -> tuple[Array, Array, Array, Array]:
     """MATH.md §7.2 gradients, chained through ``∂q_k/∂φ_k = −[q_k]_×`` and the lever arm."""
-    R, c = camera_frames(positions, rotations, R_cb, lever_arm)
-    C = jnp.asarray(rotations)
-    lever = jnp.zeros(3, dtype=C.dtype) if lever_arm is None else jnp.asarray(lever_arm, dtype=C.dtype)
-    Cl = C @ lever
+    R, c, Cl = _frames(positions, rotations, R_cb, lever_arm)
     T12, T23 = c[1] - c[0], c[2] - c[1]
     T13 = T12 + T23
 
@@ -129,10 +133,7 @@ def epipolar_jacobians_analytic(
 ) -> tuple[Array, Array, Array, Array]:
     """MATH.md §8: ``r = (q_j × q_k)ᵀ b``, ``b = c_k − c_j``; ``∂r/∂q_j = (q_k × b)ᵀ``,
     ``∂r/∂q_k = (b × q_j)ᵀ``, ``∂r/∂b = (q_j × q_k)ᵀ``."""
-    R, c = camera_frames(positions, rotations, R_cb, lever_arm)
-    C = jnp.asarray(rotations)
-    lever = jnp.zeros(3, dtype=C.dtype) if lever_arm is None else jnp.asarray(lever_arm, dtype=C.dtype)
-    Cl = C @ lever
+    R, c, Cl = _frames(positions, rotations, R_cb, lever_arm)
     j, k = views[0] - 1, views[1] - 1
     base = c[k] - c[j]
 
