@@ -8,11 +8,13 @@ N = 1000).  Instead each feature is whitened with the Cholesky factor of its own
 ``H̃_i = L_i⁻¹ H_i``, ``z̃_i = L_i⁻¹ z_i``, and only ``n × n`` sums are formed::
 
     A = Σ_i H̃_iᵀ H̃_i,     b = Σ_i H̃_iᵀ z̃_i                       O(N r n²)
-    P⁺ = (I + P A)⁻¹ P = (P⁻¹ + A)⁻¹,    δX = P⁺ b                    O(n³)
+    P⁺ = (P⁻¹ + A)⁻¹ = L (I + Lᵀ A L)⁻¹ Lᵀ,    δX = P⁺ b              O(n³)
 
-which needs no ``P⁻¹`` (``P`` may be singular right after a stochastic clone).  The covariance
-is then written in Joseph form with the gain ``K = P⁺ H̃ᵀ`` of the whitened problem,
-``P⁺ = (I − P⁺A) P (I − P⁺A)ᵀ + P⁺ A P⁺``, and symmetrized.  The NIS of the whole update
+with ``P = L Lᵀ`` an eigen square root, so no ``P⁻¹`` is needed (``P`` may be singular right
+after a stochastic clone).  This square-root form is as stable as the Joseph form and is
+positive semi-definite by construction: ``P⁺ = Wᵀ W`` with ``W = chol(I + LᵀAL)⁻¹ Lᵀ``, even
+when a row's noise is tiny and ``A`` has entries of 1e17 (a Joseph form built from
+``(I + P A)⁻¹`` lost definiteness there in the filter).  The NIS of the whole update
 comes from Woodbury, ``zᵀ S⁻¹ z = z̃ᵀ z̃ − bᵀ P⁺ b``; the NIS of each feature from its own
 ``S_i = H_i P H_iᵀ + R_i`` (used for χ² gating, MATH.md §9.4).
 
@@ -36,7 +38,7 @@ class UpdateResult(NamedTuple):
 
     Attributes:
         dx: ``(n,)`` correction of the joint error state (inject it, then reset to zero).
-        P: ``(n, n)`` posterior covariance (Joseph form, symmetric).
+        P: ``(n, n)`` posterior covariance (square-root form, symmetric PSD).
         nis: scalar NIS of the whole update over the accepted features.
         nis_per_feature: ``(N,)`` NIS of each feature with its own ``S_i`` (0 where masked).
         used: ``(N,)`` bool, feature entered the update (valid and inside the gate).
@@ -136,16 +138,19 @@ def structured_update(
     A = jnp.einsum("f,fri,frj->ij", u, Ht, Ht)
     b = jnp.einsum("f,fri,fr->i", u, Ht, zt)
 
-    eye_n = jnp.eye(n, dtype=P.dtype)
-    P_post = jnp.linalg.solve(eye_n + P @ A, P)  # (P⁻¹ + A)⁻¹ without P⁻¹
-    P_post = 0.5 * (P_post + P_post.T)
+    # square-root form: P = L Lᵀ (eigen square root, valid for a singular P after cloning),
+    # M = I + Lᵀ A L ≥ I, P⁺ = L M⁻¹ Lᵀ = Wᵀ W with W = chol(M)⁻¹ Lᵀ: symmetric positive
+    # semi-definite by construction however large A is (measurement rows with tiny noise)
+    lam, V = jnp.linalg.eigh(0.5 * (P + P.T))
+    L = V * jnp.sqrt(jnp.maximum(lam, 0.0))[None, :]
+    M = jnp.eye(n, dtype=P.dtype) + L.T @ A @ L
+    Lm = jnp.linalg.cholesky(0.5 * (M + M.T))
+    W = jax.scipy.linalg.solve_triangular(Lm, L.T, lower=True)
+    P_post = W.T @ W
     dx = P_post @ b
-    IKH = eye_n - P_post @ A
-    P_joseph = IKH @ P @ IKH.T + P_post @ A @ P_post
-    P_joseph = 0.5 * (P_joseph + P_joseph.T)
     nis = jnp.sum(u[:, None] * zt * zt) - b @ P_post @ b
     dof = r * jnp.sum(used)
-    return UpdateResult(dx, P_joseph, nis, nis_i, used, dof)
+    return UpdateResult(dx, P_post, nis, nis_i, used, dof)
 
 
 def dense_update(P: ArrayLike, H: ArrayLike, z: ArrayLike, R: ArrayLike) -> tuple[Array, Array, Array]:

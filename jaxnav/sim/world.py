@@ -295,7 +295,7 @@ def build_world(cfg: SimConfig) -> World:
     steps_per_frame = int(round(ratio))
     dt = 1.0 / cfg.imu_rate_hz
     n = int(round(cfg.duration * cfg.imu_rate_hz)) + 1
-    if n < 3 * cfg.keyframe_every * steps_per_frame:
+    if n < 2 * cfg.keyframe_every * steps_per_frame + 1:
         raise ValueError(f"duration {cfg.duration} s is too short for a keyframe triplet")
     t = np.arange(n) * dt
     p, v, C, _, _ = trajectory_kinematics(cfg, t)
