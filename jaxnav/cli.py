@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import sys
 import time
@@ -106,7 +107,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "loop_triplets": int(sch.loop_valid.sum()),
         "landmarks": int(len(world.landmarks)),
         "methods": {"ins": {**summary, "all_finite": mc.all_finite}},
-        "config": {k: v for k, v in cfg.__dict__.items()},
+        "config": dataclasses.asdict(cfg),
         "files": [
             "report.json",
             "trajectory_ins.csv",

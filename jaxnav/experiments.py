@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxnav.ins import G0, nav_error, resolve_method, scan_ins
+from jaxnav.ins import nav_error, resolve_method, scan_ins
 from jaxnav.sim import SimConfig, SimRun, World, WorldArrays, initial_covariance, simulate_run
 from jaxnav.types import InsOutput, NavState
 
@@ -125,4 +125,4 @@ def monte_carlo_ins(
     )  # fmt: skip
 
 
-__all__ = ["G0", "InsMonteCarlo", "monte_carlo_ins"]
+__all__ = ["InsMonteCarlo", "monte_carlo_ins"]

@@ -40,6 +40,7 @@ from jax import Array
 from jaxnav.constraints import epipolar_residual, residual_and_jacobians, threeview_residual, trifocal_residual
 from jaxnav.iekf import chi2_gate, effective_noise, structured_update
 from jaxnav.ins import InsCarry, inject, ins_step, resolve_method, step_transition
+from jaxnav.rotations import so3_exp
 from jaxnav.types import ImuNoise, NavState
 
 POSE = np.array([0, 1, 2, 6, 7, 8])  # δp and φ columns of the 15-state
@@ -235,8 +236,6 @@ def _triplet_update(
         # apply the clones' corrections to the stored poses and keep the joint covariance
         d2, d1 = res.dx[15:21], res.dx[21:27]
         buf_p = c.buf_p.at[i2].add(d2[:3]).at[i1].add(d1[:3])
-        from jaxnav.rotations import so3_exp
-
         buf_C = c.buf_C.at[i2].set(so3_exp(d2[3:]) @ c.buf_C[i2]).at[i1].set(so3_exp(d1[3:]) @ c.buf_C[i1])
         new = new._replace(P_lc=res.P[:15, 15:], P_cc=res.P[15:, 15:], buf_p=buf_p, buf_C=buf_C)
     return new, res.nis, res.dof.astype(res.nis.dtype), jnp.sum(res.used).astype(res.nis.dtype)
