@@ -1,9 +1,9 @@
 """jaxnav: landmark-free vision-aided inertial navigation in JAX.
 
 Public API (frames, units and conventions: README "Conventions" and MATH.md §1-4).
-Precision is the caller's choice: enable float64 with
-``jax.config.update("jax_enable_x64", True)`` before using the filter; jaxnav never flips
-it on import.
+Precision is the caller's choice: turn on JAX's 64-bit mode (``jax.config.update`` with the
+x64 flag, as the README quickstart does) before using the filter; importing jaxnav never
+changes it.
 """
 
 from jaxnav.camera import PinholeCamera, camera_pose, project
