@@ -39,7 +39,7 @@ from jax import Array
 
 from jaxnav.constraints import epipolar_residual, residual_and_jacobians, threeview_residual, trifocal_residual
 from jaxnav.iekf import chi2_gate, effective_noise, structured_update
-from jaxnav.ins import InsCarry, inject, ins_step, resolve_method, step_transition
+from jaxnav.ins import InsCarry, inject, ins_step_with_transition, resolve_method
 from jaxnav.rotations import so3_exp
 from jaxnav.types import ImuNoise, NavState
 
@@ -157,7 +157,6 @@ class _Carry(NamedTuple):
     Phi: Array  # (15, 15) transition since the previous keyframe (paper mode)
     buf_p: Array  # (K, 3) keyframe positions (clone corrections applied in clone mode)
     buf_C: Array  # (K, 3, 3)
-    buf_P: Array  # (K, 6, 6) pose covariance of each keyframe
     buf_P21: Array  # (K, 6, 6) pose cross-covariance of keyframe k with k-1
     buf_Pf: Array  # (K, 15, 15) full covariance of each keyframe (paper mode's P21 = Φ21 P11)
 
@@ -219,7 +218,8 @@ def _triplet_update(
     R = jnp.where(mask[:, None, None], R, jnp.eye(rows, dtype=R.dtype))
     H = jnp.concatenate([H3, H2[..., POSE], H1[..., POSE]], axis=-1)  # (M, rows, 27)
     # joint prior of [δx3 (15), pose(t2) (6), pose(t1) (6)]
-    P22, P11 = c.buf_P[i2], c.buf_P[i1]
+    P22 = c.buf_Pf[i2][POSE][:, POSE]
+    P11 = c.buf_Pf[i1][POSE][:, POSE]
     P21 = c.buf_P21[i2]
     if cfg.mode == "clone" and not loop:
         P3c = c.P_lc  # live × [clone k-1 = t2, clone k-2 = t1]
@@ -274,7 +274,7 @@ def run_filter(
     c0 = _Carry(
         nav=nav0, P_ll=P0, P_lc=jnp.zeros((15, 12), dtype), P_cc=jnp.zeros((12, 12), dtype),
         Phi=jnp.eye(15, dtype=dtype), buf_p=jnp.zeros((K, 3), dtype), buf_C=jnp.zeros((K, 3, 3), dtype),
-        buf_P=jnp.zeros((K, 6, 6), dtype), buf_P21=jnp.zeros((K, 6, 6), dtype),
+        buf_P21=jnp.zeros((K, 6, 6), dtype),
         buf_Pf=jnp.zeros((K, 15, 15), dtype),
     )  # fmt: skip
     imu = (gyro.reshape(K - 1, L, 3), accel.reshape(K - 1, L, 3), dts.reshape(K - 1, L))
@@ -282,8 +282,7 @@ def run_filter(
     def propagate(c: _Carry, xs: tuple[Array, Array, Array]) -> _Carry:
         def step(cc: _Carry, x: tuple[Array, Array, Array]) -> tuple[_Carry, None]:
             w, f, dt = x
-            nxt = ins_step(InsCarry(cc.nav, cc.P_ll), w, f, dt, noise, g_n, method)
-            Phi, _ = step_transition(cc.nav, nxt.nav, f, dt, noise, method)
+            nxt, Phi = ins_step_with_transition(InsCarry(cc.nav, cc.P_ll), w, f, dt, noise, g_n, method)
             return cc._replace(nav=nxt.nav, P_ll=nxt.P, P_lc=Phi @ cc.P_lc, Phi=Phi @ cc.Phi), None
 
         out, _ = jax.lax.scan(step, c._replace(Phi=jnp.eye(15, dtype=dtype)), xs)
@@ -321,7 +320,7 @@ def run_filter(
             P21 = (c.Phi @ c.buf_Pf[jnp.maximum(k - 1, 0)])[POSE][:, POSE]
         c = c._replace(
             buf_p=c.buf_p.at[k].set(c.nav.p), buf_C=c.buf_C.at[k].set(c.nav.C),
-            buf_P=c.buf_P.at[k].set(Ppose), buf_P21=c.buf_P21.at[k].set(jnp.where(k > 0, P21, z6)),
+            buf_P21=c.buf_P21.at[k].set(jnp.where(k > 0, P21, z6)),
             buf_Pf=c.buf_Pf.at[k].set(c.P_ll),
         )  # fmt: skip
         if cfg.mode == "clone":

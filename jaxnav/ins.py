@@ -341,6 +341,22 @@ class InsCarry(NamedTuple):
     P: Array
 
 
+def ins_step_with_transition(
+    carry: InsCarry,
+    gyro: ArrayLike,
+    accel: ArrayLike,
+    dt: ArrayLike,
+    noise: ImuNoise,
+    gravity_n: ArrayLike,
+    method: DiscretizationMethod = "closed_form",
+) -> tuple[InsCarry, Array]:
+    """:func:`ins_step` that also returns the step's ``Φ_j`` (for cross-covariances, MATH.md §9.3)."""
+    nav_next = mechanize_step(carry.nav, gyro, accel, dt, gravity_n, noise.tau_a, noise.tau_g)
+    Phi, Qd = step_transition(carry.nav, nav_next, accel, dt, noise, method)
+    P = Phi @ carry.P @ Phi.T + Qd
+    return InsCarry(nav_next, 0.5 * (P + P.T)), Phi
+
+
 def ins_step(
     carry: InsCarry,
     gyro: ArrayLike,
@@ -354,10 +370,7 @@ def ins_step(
 
     This is the body the filter's scan reuses between updates.  ``P`` is symmetrized.
     """
-    nav_next = mechanize_step(carry.nav, gyro, accel, dt, gravity_n, noise.tau_a, noise.tau_g)
-    Phi, Qd = step_transition(carry.nav, nav_next, accel, dt, noise, method)
-    P = Phi @ carry.P @ Phi.T + Qd
-    return InsCarry(nav_next, 0.5 * (P + P.T))
+    return ins_step_with_transition(carry, gyro, accel, dt, noise, gravity_n, method)[0]
 
 
 def resolve_method(noise: ImuNoise, method: str = "auto") -> DiscretizationMethod:

@@ -25,6 +25,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from jaxnav.constraints.common import camera_frames, homogeneous
+from jaxnav.rotations import skew
 
 # ---------------------------------------------------------------------------------------
 # The tensor (MATH.md §5.1, §6.1)
@@ -125,8 +126,6 @@ def trilinearities(T: ArrayLike, x1: ArrayLike, x2: ArrayLike, x3: ArrayLike) ->
 
 def point_point_point(T: ArrayLike, x1: ArrayLike, x2: ArrayLike, x3: ArrayLike) -> Array:
     """The nine trilinearities ``[x']_× (Σ_i x^i T_i) [x'']_×``, ``(..., 3, 3)`` (MATH.md §5.2)."""
-    from jaxnav.rotations import skew
-
     return skew(x2) @ contract_point(T, x1) @ skew(x3)
 
 
@@ -196,7 +195,11 @@ def project_rows(h: Array, D: Array, rows: int) -> tuple[Array, Array]:
     # eigenvalues: drop the first, the degenerate direction); cheaper than an SVD of D
     Dc = jax.lax.stop_gradient(D)
     _, vecs = jnp.linalg.eigh(Dc @ Dc.T)
-    Q = jax.lax.stop_gradient(vecs[:, 1:][:, ::-1])
+    Q = vecs[:, 1:][:, ::-1]
+    # eigenvectors are defined up to sign: fix it (largest-magnitude entry positive) so that the
+    # projected rows do not flip sign between calls that differ only by rounding
+    pivot = jnp.take_along_axis(Q, jnp.argmax(jnp.abs(Q), axis=0)[None, :], axis=0)
+    Q = jax.lax.stop_gradient(Q * jnp.where(pivot < 0, -1.0, 1.0))
     return Q.T @ h, Q
 
 
