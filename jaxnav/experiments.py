@@ -1,4 +1,4 @@
-"""Monte Carlo experiments on simulated worlds (INS-only for now; the filter plugs in here).
+"""Monte Carlo experiments on simulated worlds: INS only (vmapped) and the vision-aided filter.
 
 ``monte_carlo_ins`` runs ``len(seeds)`` independent runs of one world in compiled, vmapped
 batches, keeps summary statistics of every run and the full record of the first run (for
@@ -7,6 +7,7 @@ figures and the trajectory CSV).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -16,8 +17,27 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxnav.filter import (
+    Camera,
+    FilterConfig,
+    FilterInputs,
+    FilterNoise,
+    FilterOutput,
+    make_schedule,
+    run_filter,
+    with_independent_noise,
+)
 from jaxnav.ins import nav_error, resolve_method, scan_ins
-from jaxnav.sim import SimConfig, SimRun, World, WorldArrays, initial_covariance, simulate_run
+from jaxnav.sim import (
+    SimConfig,
+    SimRun,
+    World,
+    WorldArrays,
+    build_world,
+    initial_covariance,
+    simulate_run,
+    world_arrays,
+)
 from jaxnav.types import InsOutput, NavState
 
 
@@ -126,3 +146,240 @@ def monte_carlo_ins(
 
 
 __all__ = ["InsMonteCarlo", "monte_carlo_ins"]
+
+
+# ---- the vision-aided filter ------------------------------------------------------------------
+
+FILTER_METHODS = ("ins", "epipolar", "threeview", "trifocal")
+
+
+def filter_camera(world: World) -> Camera:
+    """The world's camera as the filter's :class:`~jaxnav.filter.Camera` pytree."""
+    cam = world.camera
+    f = lambda x: jnp.asarray(float(x))  # noqa: E731
+    return Camera(f(cam.fx), f(cam.fy), f(cam.cx), f(cam.cy), jnp.asarray(world.R_cb), jnp.asarray(world.lever_arm))
+
+
+def filter_noise(cfg: SimConfig) -> FilterNoise:
+    """The simulation's true noise as the filter's :class:`~jaxnav.filter.FilterNoise`."""
+    return FilterNoise(cfg.imu_noise, jnp.asarray(cfg.pixel_sigma))
+
+
+def filter_inputs(
+    world: World, arrays: WorldArrays, run: SimRun, updates: str, *, fresh_noise_key: Array | None = None
+) -> FilterInputs:
+    """:class:`~jaxnav.filter.FilterInputs` of one simulated run (pure JAX in ``run``).
+
+    ``fresh_noise_key``: when given, the triplets are built from the clean pixels and every
+    update gets its own pixel noise (:func:`~jaxnav.filter.with_independent_noise`), so that
+    the truth follows the filter's model exactly (MATH.md §13 item 15); otherwise each image
+    has one noisy pixel per feature, shared by the triplets that use that image.
+    """
+    cfg = world.cfg
+    if fresh_noise_key is None:
+        sched = make_schedule(world.schedule, run.kf_uv, updates)
+    else:
+        sched = with_independent_noise(make_schedule(world.schedule, arrays.kf_uv, updates), fresh_noise_key,
+                                       cfg.pixel_sigma)  # fmt: skip
+    P0 = jnp.asarray(initial_covariance(cfg))
+    return FilterInputs(run.nav0, P0, jnp.diff(arrays.t), run.gyro[:-1], run.accel[:-1],
+                        jnp.array([0.0, 0.0, -cfg.gravity]), filter_camera(world), sched)  # fmt: skip
+
+
+def keyframe_truth(world: World, arrays: WorldArrays, run: SimRun) -> NavState:
+    """True states (biases included) at the keyframes, leading axis ``K``."""
+    kf = jnp.asarray(world.schedule.kf_imu)
+    return NavState(arrays.p[kf], arrays.v[kf], arrays.C[kf], run.ba[kf], run.bg[kf])
+
+
+def filter_config(method: str, updates: str, **kw: object) -> FilterConfig:
+    """:class:`FilterConfig` for a method and update mode (``ins`` ignores the mode)."""
+    return FilterConfig(method=method, updates="sequential" if method == "ins" else updates, **kw)  # type: ignore[arg-type]
+
+
+@dataclass
+class FilterStats:
+    """Accumulated Monte Carlo statistics of one method in one update mode.
+
+    Sums run over runs; ``K`` keyframes.  ``err_sq`` ``(K, 15)`` squared errors; ``var``
+    ``(K, 15)`` filter variances; ``nees``/``nees_pos`` ``(K,)``; ``final_pos`` and
+    ``pos_rms`` one entry per run; ``nis``/``dof`` summed over every update of every run,
+    ``updates`` the number of updates; ``loop`` one ``(t, |δp| before, |δp| after)`` row per
+    loop update (error vectors per axis in ``loop_axes``).
+    """
+
+    runs: int = 0
+    err_sq: np.ndarray | None = None
+    var: np.ndarray | None = None
+    nees: np.ndarray | None = None
+    nees_pos: np.ndarray | None = None
+    final_pos: list = dataclasses.field(default_factory=list)
+    pos_rms: list = dataclasses.field(default_factory=list)
+    nis: float = 0.0
+    dof: float = 0.0
+    updates: int = 0
+    nis_count: int = 0
+    loop: list = dataclasses.field(default_factory=list)
+    finite: bool = True
+
+    def add(self, err: np.ndarray, P: np.ndarray, out: FilterOutput, kf_t: np.ndarray) -> None:
+        """Add one run: ``err (K, 15)`` (truth ⊖ estimate after updates), ``P (K, 15, 15)``."""
+        Pd = np.diagonal(P, axis1=1, axis2=2)
+        nees = np.einsum("ki,ki->k", err, np.linalg.solve(P, err[..., None])[..., 0])
+        Pp = P[:, 0:3, 0:3]
+        nees_pos = np.einsum("ki,ki->k", err[:, :3], np.linalg.solve(Pp, err[:, :3, None])[..., 0])
+        for name, x in (("err_sq", err**2), ("var", Pd), ("nees", nees), ("nees_pos", nees_pos)):
+            cur = getattr(self, name)
+            setattr(self, name, x if cur is None else cur + x)
+        pos = np.linalg.norm(err[:, :3], axis=1)
+        self.final_pos.append(float(pos[-1]))
+        self.pos_rms.append(float(np.sqrt(np.mean(pos**2))))
+        dof = np.asarray(out.dof)
+        ran = dof > 0
+        self.nis += float(np.asarray(out.nis)[ran].sum())
+        self.dof += float(dof[ran].sum())
+        self.updates += int(ran.sum())
+        self.nis_count += int(ran.sum())
+        self.finite &= bool(np.all(np.asarray(out.finite)))
+        self.runs += 1
+
+    def merge(self, other: FilterStats) -> None:
+        """Fold another accumulator (from a worker) into this one."""
+        for name in ("err_sq", "var", "nees", "nees_pos"):
+            a, b = getattr(self, name), getattr(other, name)
+            setattr(self, name, b if a is None else (a if b is None else a + b))
+        self.final_pos += other.final_pos
+        self.pos_rms += other.pos_rms
+        self.loop += other.loop
+        self.nis += other.nis
+        self.dof += other.dof
+        self.updates += other.updates
+        self.nis_count += other.nis_count
+        self.finite &= other.finite
+        self.runs += other.runs
+
+    def summary(self) -> dict[str, object]:
+        """The per-method entry of ``report.json`` (MATH.md §12; issue 4 item 4)."""
+        r = max(self.runs, 1)
+        loop = np.asarray(self.loop) if self.loop else np.zeros((0, 7))
+        by_time: dict[float, list] = {}
+        for row in loop:
+            by_time.setdefault(round(float(row[0]), 3), []).append(row)
+        loops = []
+        for t, rows in sorted(by_time.items()):
+            a = np.asarray(rows)
+            loops.append({
+                "t_s": t,
+                "position_error_before_rms_m": np.sqrt(np.mean(a[:, 1:4] ** 2, axis=0)).round(5).tolist(),
+                "position_error_after_rms_m": np.sqrt(np.mean(a[:, 4:7] ** 2, axis=0)).round(5).tolist(),
+            })  # fmt: skip
+        return {
+            "runs": self.runs,
+            "final_position_error_m": float(np.mean(self.final_pos)) if self.final_pos else float("nan"),
+            "position_rmse_m": float(np.sqrt(np.mean(np.square(self.pos_rms)))) if self.pos_rms else float("nan"),
+            "nees_mean": float(np.mean(self.nees[1:]) / r) if self.nees is not None else float("nan"),
+            "nees_position_mean": float(np.mean(self.nees_pos[1:]) / r) if self.nees_pos is not None else float("nan"),
+            "nis_mean": self.nis / self.nis_count if self.nis_count else None,
+            "nis_per_dof_mean": self.nis / self.dof if self.dof else None,
+            "updates": self.updates / r,
+            "loop_updates": loops,
+            "all_finite": self.finite,
+        }
+
+
+def _loop_rows(err_prior: np.ndarray, err_post: np.ndarray, out: FilterOutput, kf_t: np.ndarray) -> list:
+    ran = np.asarray(out.dof)[:, 1] > 0
+    return [[float(kf_t[k]), *err_prior[k, :3], *err_post[k, :3]] for k in np.flatnonzero(ran)]
+
+
+def run_filter_seeds(
+    cfg: SimConfig,
+    seeds: list[int] | np.ndarray,
+    methods: tuple[str, ...],
+    modes: tuple[str, ...],
+    *,
+    independent_noise: bool = False,
+) -> dict[tuple[str, str], FilterStats]:
+    """Run every ``(mode, method)`` on every seed of one world in this process.
+
+    One compile per configuration (reused across seeds: the shapes do not change).  Returns
+    one :class:`FilterStats` per ``(mode, method)``.
+    """
+    world = build_world(cfg)
+    arrays = world_arrays(world)
+    sim = jax.jit(simulate_run, static_argnames="cfg")
+    noise = filter_noise(cfg)
+    kf_t = np.asarray(world.schedule.kf_t)
+    stats = {(m, meth): FilterStats() for m in modes for meth in methods}
+    for seed in seeds:
+        run = sim(arrays, jax.random.key(int(seed)), cfg=cfg)
+        truth = keyframe_truth(world, arrays, run)
+        key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
+        for mode in modes:
+            inputs = filter_inputs(world, arrays, run, mode, fresh_noise_key=key)
+            for meth in methods:
+                out = run_filter(inputs, filter_config(meth, mode), noise)
+                err = np.asarray(nav_error(truth, out.nav))
+                st = stats[(mode, meth)]
+                st.add(err, np.asarray(out.P), out, kf_t)
+                if mode != "sequential" and meth != "ins":
+                    st.loop += _loop_rows(np.asarray(nav_error(truth, out.nav_prior)), err, out, kf_t)
+    return stats
+
+
+def _worker(args: tuple) -> dict:
+    import os
+
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    jax.config.update("jax_enable_x64", True)
+    cfg, seeds, methods, modes, indep = args
+    return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep)
+
+
+def monte_carlo_filter(
+    cfg: SimConfig,
+    seeds: list[int] | np.ndarray,
+    methods: tuple[str, ...] = FILTER_METHODS,
+    modes: tuple[str, ...] = ("sequential",),
+    *,
+    workers: int = 2,
+    chunk: int = 5,
+    independent_noise: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[tuple[str, str], FilterStats]:
+    """Monte Carlo of the filter over ``seeds`` in ``workers`` processes (both cores here).
+
+    Each worker process compiles every configuration once and filters its chunks of seeds
+    one run at a time (no ``vmap``: a single run keeps the unbatched path, and batched LAPACK
+    under ``vmap`` was seen to deadlock on this machine).  ``workers=1`` runs in this process.
+    """
+    seeds = np.asarray(seeds, dtype=np.int64)
+    if len(seeds) < 1:
+        raise ValueError("need at least one run")
+    for m in methods:
+        if m not in FILTER_METHODS:
+            raise ValueError(f"unknown method {m!r}; choose from {FILTER_METHODS}")
+    chunks = [seeds[i : i + chunk] for i in range(0, len(seeds), chunk)]
+    total: dict[tuple[str, str], FilterStats] = {(m, meth): FilterStats() for m in modes for meth in methods}
+    done = 0
+    if workers <= 1:
+        results = (run_filter_seeds(cfg, c, methods, modes, independent_noise=independent_noise) for c in chunks)
+        for c, res in zip(chunks, results, strict=True):
+            for key, st in res.items():
+                total[key].merge(st)
+            done += len(c)
+            if progress is not None:
+                progress(done, len(seeds))
+        return total
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise)): len(c) for c in chunks}
+        for fut in cf.as_completed(futs):
+            for key, st in fut.result().items():
+                total[key].merge(st)
+            done += futs[fut]
+            if progress is not None:
+                progress(done, len(seeds))
+    return total

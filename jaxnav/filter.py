@@ -28,6 +28,7 @@ per-feature χ² gate); injection and reset by MATH.md §2.3.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from typing import NamedTuple
@@ -38,8 +39,9 @@ import numpy as np
 from jax import Array
 
 from jaxnav.constraints import epipolar_residual, residual_and_jacobians, threeview_residual, trifocal_residual
+from jaxnav.constraints.common import scale_normalized
 from jaxnav.iekf import chi2_gate, effective_noise, structured_update
-from jaxnav.ins import InsCarry, inject, ins_step_with_transition, resolve_method
+from jaxnav.ins import DiscretizationMethod, InsCarry, inject, ins_step_with_transition
 from jaxnav.rotations import so3_exp
 from jaxnav.types import ImuNoise, NavState
 
@@ -58,7 +60,15 @@ class FilterConfig:
         updates: ``"sequential"``, ``"loop"`` (sequential in the first pass, loop triplets
             after) or ``"both"``.
         gate_probability: χ² gate per feature (``None``: no gating).
-        steps_per_keyframe: IMU steps between keyframes (from the schedule).
+        iterations: Gauss-Newton iterations of each update (1: the plain implicit EKF).
+        second_order_noise: add the second-order image-noise term to ``D R Dᵀ``
+            (:func:`_second_order_noise`); ``None``: only for ``rows=4``, whose fourth row
+            has nearly no first-order noise.
+        discretization: ``Φ``/``Q_d`` per IMU step (:func:`jaxnav.ins.step_transition`):
+            ``"closed_form"`` (exact for random-walk biases, the default) or ``"series"``
+            (Gauss-Markov biases).  Static, because the noise pytree is traced.
+        normalize_scale: divide each residual by the size of its camera-centre baselines,
+            which makes it exactly invariant to the overall scale (see :func:`_residual_fn`).
     """
 
     method: str = "trifocal"
@@ -66,7 +76,10 @@ class FilterConfig:
     mode: str = "clone"
     updates: str = "sequential"
     gate_probability: float | None = 0.999
-    steps_per_keyframe: int = 100
+    iterations: int = 2
+    normalize_scale: bool = True
+    second_order_noise: bool | None = None
+    discretization: str = "closed_form"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -75,12 +88,19 @@ class FilterConfig:
             raise ValueError(f"rows must be 3 or 4, got {self.rows}")
         if self.mode not in ("clone", "paper"):
             raise ValueError(f"mode must be 'clone' or 'paper', got {self.mode!r}")
+        if self.discretization not in ("closed_form", "series", "van_loan"):
+            raise ValueError(
+                f"discretization must be 'closed_form', 'series' or 'van_loan', got {self.discretization!r}"
+            )
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
         if self.updates not in ("sequential", "loop", "both"):
             raise ValueError(f"updates must be 'sequential', 'loop' or 'both', got {self.updates!r}")
 
 
 class Camera(NamedTuple):
-    """Camera pytree for the filter: intrinsics (px), ``C_c^b``, lever arm (m), pixel σ (px)."""
+    """Camera pytree for the filter: intrinsics ``fx, fy, cx, cy`` (px), ``R_cb`` = ``C_c^b``
+    ``(3, 3)`` and the lever arm ``(3,)`` (optical centre in b, m)."""
 
     fx: Array
     fy: Array
@@ -88,27 +108,60 @@ class Camera(NamedTuple):
     cy: Array
     R_cb: Array
     lever_arm: Array
+
+
+class FilterNoise(NamedTuple):
+    """The noise parameters of :func:`run_filter`, a pytree (differentiable): the IMU's
+    continuous-time densities (:class:`~jaxnav.types.ImuNoise`, MATH.md §4.3 units) and the
+    image noise ``pixel_sigma`` (px, 1σ per coordinate)."""
+
+    imu: ImuNoise
     pixel_sigma: Array
+
+
+class FilterInputs(NamedTuple):
+    """One sequence for :func:`run_filter` (``K`` keyframes, ``L`` IMU steps between them).
+
+    Attributes:
+        nav0: initial estimate at keyframe 0.
+        P0: ``(15, 15)`` initial error covariance (MATH.md §2.2 order).
+        dts: ``((K−1) L,)`` IMU step lengths, s; a step with ``dt = 0`` changes nothing, so
+            unequal gaps between keyframes are padded with zero steps.
+        gyro, accel: ``((K−1) L, 3)`` the IMU samples integrated over those steps (rad/s, m/s²).
+        g_n: ``(3,)`` gravity in n, m/s².
+        camera: :class:`Camera`.
+        schedule: :class:`FilterSchedule`.
+    """
+
+    nav0: NavState
+    P0: Array
+    dts: Array
+    gyro: Array
+    accel: Array
+    g_n: Array
+    camera: Camera
+    schedule: FilterSchedule
 
 
 class FilterSchedule(NamedTuple):
     """Static-shape inputs of :func:`run_filter` (``K`` keyframes, ``M`` feature slots).
 
     ``do_seq``/``do_loop`` ``(K,)`` say which triplet updates run at each keyframe;
-    ``*_idx (K, 2)`` are the keyframes ``(i1, i2)``; ``*_slots (K, M, 3)`` the slot of each
-    matched feature in the three keyframes, ``*_mask (K, M)`` the valid ones;
-    ``kf_uv (K, M, 2)`` the keyframe pixels.
+    ``*_idx (K, 2)`` are the keyframes ``(i1, i2)`` of the triplet ending at keyframe ``k``;
+    ``*_uv (K, M, 3, 2)`` the pixels of each matched feature in the three images (order
+    ``t1, t2, t3``), ``*_mask (K, M)`` the valid ones.  Holding the triplets' pixels (not
+    slots into per-keyframe arrays) lets a front end hand over chained matches directly and
+    lets a simulation give every update its own image noise (:func:`with_independent_noise`).
     """
 
     do_seq: Array
     seq_idx: Array
-    seq_slots: Array
+    seq_uv: Array
     seq_mask: Array
     do_loop: Array
     loop_idx: Array
-    loop_slots: Array
+    loop_uv: Array
     loop_mask: Array
-    kf_uv: Array
 
 
 class FilterOutput(NamedTuple):
@@ -130,8 +183,16 @@ class FilterOutput(NamedTuple):
     finite: Array
 
 
-def make_schedule(schedule, kf_uv, updates: str) -> FilterSchedule:  # noqa: ANN001
-    """:class:`FilterSchedule` from a simulator :class:`~jaxnav.sim.Schedule` and keyframe pixels."""
+def _gather_triplets(kf_uv: Array, idx: Array, slots: Array) -> Array:
+    """``(K, M, 3, 2)`` pixels of triplets ``(idx[k, 0], idx[k, 1], k)`` from ``kf_uv (K, M, 2)``."""
+    K = kf_uv.shape[0]
+    frames = jnp.concatenate([idx, jnp.arange(K)[:, None]], axis=1)  # (K, 3)
+    return kf_uv[frames[:, None, :], slots]
+
+
+def make_schedule(schedule, kf_uv: Array, updates: str) -> FilterSchedule:  # noqa: ANN001
+    """:class:`FilterSchedule` from a simulator :class:`~jaxnav.sim.Schedule` and the
+    keyframe pixels ``kf_uv (K, M, 2)`` (pure JAX in ``kf_uv``: jit/vmap it freely)."""
     first = np.asarray(schedule.kf_pass) == 0
     seq = np.asarray(schedule.seq_valid)
     loop = np.asarray(schedule.loop_valid)
@@ -140,13 +201,34 @@ def make_schedule(schedule, kf_uv, updates: str) -> FilterSchedule:  # noqa: ANN
     elif updates == "loop":
         do_loop = loop & ~first
         do_seq = seq & first
-    else:
+    elif updates == "both":
         do_seq, do_loop = seq, loop
+    else:
+        raise ValueError(f"updates must be 'sequential', 'loop' or 'both', got {updates!r}")
+    kf_uv = jnp.asarray(kf_uv)
+    seq_idx, loop_idx = jnp.asarray(schedule.seq_idx), jnp.asarray(schedule.loop_idx)
     return FilterSchedule(
-        jnp.asarray(do_seq), jnp.asarray(schedule.seq_idx), jnp.asarray(schedule.seq_slots),
-        jnp.asarray(schedule.seq_mask), jnp.asarray(do_loop), jnp.asarray(schedule.loop_idx),
-        jnp.asarray(schedule.loop_slots), jnp.asarray(schedule.loop_mask), jnp.asarray(kf_uv),
+        jnp.asarray(do_seq), seq_idx, _gather_triplets(kf_uv, seq_idx, jnp.asarray(schedule.seq_slots)),
+        jnp.asarray(schedule.seq_mask), jnp.asarray(do_loop), loop_idx,
+        _gather_triplets(kf_uv, loop_idx, jnp.asarray(schedule.loop_slots)), jnp.asarray(schedule.loop_mask),
     )  # fmt: skip
+
+
+def with_independent_noise(sched: FilterSchedule, key: Array, pixel_sigma: float | Array) -> FilterSchedule:
+    """Add fresh ``N(0, σ²)`` pixel noise to every triplet of ``sched`` (built from clean pixels).
+
+    The filter treats the image noise of each update as independent of every other update's
+    (MATH.md §9.1).  With one noisy pixel per image, consecutive sequential triplets
+    ``(k−2, k−1, k)`` and ``(k−1, k, k+1)`` share two images and so share noise, which the
+    filter does not model; this gives a simulation whose truth follows the filter's own model
+    (MATH.md §13 item 15).
+    """
+    k1, k2 = jax.random.split(key)
+    noisy = []
+    for k, uv, mask in ((k1, sched.seq_uv, sched.seq_mask), (k2, sched.loop_uv, sched.loop_mask)):
+        n = pixel_sigma * jax.random.normal(k, uv.shape, uv.dtype)
+        noisy.append(jnp.where(mask[..., None, None], uv + n, uv))
+    return sched._replace(seq_uv=noisy[0], loop_uv=noisy[1])
 
 
 class _Carry(NamedTuple):
@@ -162,11 +244,16 @@ class _Carry(NamedTuple):
 
 
 def _residual_fn(cfg: FilterConfig):  # noqa: ANN202
+    """The residual of ``cfg.method`` over views (t1, t2, t3), scale-normalized on request."""
+    f: Callable[..., Array]
+    views: tuple[int, ...]
     if cfg.method == "trifocal":
-        return partial(trifocal_residual, rows=cfg.rows)
-    if cfg.method == "threeview":
-        return threeview_residual
-    return partial(epipolar_residual, views=(1, 3))
+        f, views = partial(trifocal_residual, rows=cfg.rows), (0, 1, 2)
+    elif cfg.method == "threeview":
+        f, views = threeview_residual, (0, 1, 2)
+    else:
+        f, views = partial(epipolar_residual, views=(1, 3)), (0, 2)
+    return scale_normalized(f, views) if cfg.normalize_scale else f
 
 
 def _second_order_noise(
@@ -194,29 +281,46 @@ def _second_order_noise(
 def _triplet_update(
     cfg: FilterConfig,
     cam: Camera,
+    pixel_sigma: Array,
     c: _Carry,
-    k: Array,
     idx: Array,
-    slots: Array,
+    uv: Array,
     mask: Array,
-    kf_uv: Array,
     loop: bool,
 ) -> tuple[_Carry, Array, Array, Array]:
-    """One triplet update at keyframe ``k`` with past keyframes ``idx = (i1, i2)``."""
+    """One triplet update of the current state with past keyframes ``idx = (i1, i2)``;
+    ``uv (M, 3, 2)`` the triplet's pixels, ``mask (M,)`` the valid features.
+
+    Joint error state ``[δx(t3) (15), pose(t2) (6), pose(t1) (6)]``.  With
+    ``cfg.iterations > 1`` this is the iterated (Gauss-Newton) form of the implicit update:
+    iterate ``j`` re-linearizes ``h`` at ``x̂ ⊕ δ_j`` and solves with the pseudo-measurement
+    ``z_j = −h(x̂ ⊕ δ_j) + H_j δ_j`` against the same prior; the gate and the reported NIS
+    are those of the first linearization (at the prior), the covariance that of the last.
+    """
     i1, i2 = idx[0], idx[1]
-    uv = jnp.stack([kf_uv[i1][slots[:, 0]], kf_uv[i2][slots[:, 1]], kf_uv[k][slots[:, 2]]], axis=1)
     y = jnp.stack([(uv[..., 0] - cam.cx) / cam.fx, (uv[..., 1] - cam.cy) / cam.fy], axis=-1)
     y = jnp.where(mask[:, None, None], y, 0.0)
-    positions = jnp.stack([c.buf_p[i1], c.buf_p[i2], c.nav.p])
-    rotations = jnp.stack([c.buf_C[i1], c.buf_C[i2], c.nav.C])
-    r, H1, H2, H3, D = residual_and_jacobians(
-        _residual_fn(cfg), positions, rotations, y, mask=mask, R_cb=cam.R_cb, lever_arm=cam.lever_arm
-    )
-    sig = jnp.stack([cam.pixel_sigma / cam.fx, cam.pixel_sigma / cam.fy] * 3)
-    R = effective_noise(D, sig) + _second_order_noise(cfg, cam, positions, rotations, y, sig)
-    rows = R.shape[-1]
-    R = jnp.where(mask[:, None, None], R, jnp.eye(rows, dtype=R.dtype))
-    H = jnp.concatenate([H3, H2[..., POSE], H1[..., POSE]], axis=-1)  # (M, rows, 27)
+    p0 = jnp.stack([c.buf_p[i1], c.buf_p[i2], c.nav.p])
+    C0 = jnp.stack([c.buf_C[i1], c.buf_C[i2], c.nav.C])
+    sig = jnp.stack([pixel_sigma / cam.fx, pixel_sigma / cam.fy] * 3)
+    res_fn = _residual_fn(cfg)
+
+    def linearize(d: Array) -> tuple[Array, Array, Array]:
+        # δ order: live 15-state, pose(t2), pose(t1); residual order: views t1, t2, t3
+        dp = jnp.stack([d[21:24], d[15:18], d[0:3]])
+        dphi = jnp.stack([d[24:27], d[18:21], d[6:9]])
+        positions = p0 + dp
+        rotations = jax.vmap(lambda a, C: so3_exp(a) @ C)(dphi, C0)
+        r, H1, H2, H3, D = residual_and_jacobians(
+            res_fn, positions, rotations, y, mask=mask, R_cb=cam.R_cb, lever_arm=cam.lever_arm
+        )
+        R = effective_noise(D, sig)
+        if cfg.second_order_noise if cfg.second_order_noise is not None else cfg.rows == 4:
+            R = R + _second_order_noise(cfg, cam, positions, rotations, y, sig)
+        R = jnp.where(mask[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
+        H = jnp.concatenate([H3, H2[..., POSE], H1[..., POSE]], axis=-1)  # (M, rows, 27)
+        return r, H, R
+
     # joint prior of [δx3 (15), pose(t2) (6), pose(t1) (6)]
     P22 = c.buf_Pf[i2][POSE][:, POSE]
     P11 = c.buf_Pf[i1][POSE][:, POSE]
@@ -228,47 +332,64 @@ def _triplet_update(
         P3c = jnp.zeros((15, 12), dtype=c.P_ll.dtype)
         Pcc = jnp.block([[P22, P21], [P21.T, P11]])
     P = jnp.block([[c.P_ll, P3c], [P3c.T, Pcc]])
+    rows = cfg.rows if cfg.method == "trifocal" else (3 if cfg.method == "threeview" else 1)
     gate = None if cfg.gate_probability is None else chi2_gate(rows, cfg.gate_probability)
-    res = structured_update(P, H, -r, R, mask=mask, gate=gate)
-    nav = inject(c.nav, res.dx[:15])
-    new = c._replace(nav=nav, P_ll=res.P[:15, :15])
+    r, H, R = linearize(jnp.zeros(27, dtype=P.dtype))
+    first = structured_update(P, H, -r, R, mask=mask, gate=gate)
+
+    def iterate(_: int, state: tuple[Array, Array]) -> tuple[Array, Array]:
+        d = state[0]
+        rj, Hj, Rj = linearize(d)
+        res = structured_update(P, Hj, -rj + jnp.einsum("frn,n->fr", Hj, d), Rj, mask=first.used)
+        return res.dx, res.P
+
+    # covariance from the last linearization point, as in the iterated EKF
+    dx, P_post = jax.lax.fori_loop(1, cfg.iterations, iterate, (first.dx, first.P))
+    nav = inject(c.nav, dx[:15])
+    new = c._replace(nav=nav, P_ll=P_post[:15, :15])
     if cfg.mode == "clone" and not loop:
         # apply the clones' corrections to the stored poses and keep the joint covariance
-        d2, d1 = res.dx[15:21], res.dx[21:27]
+        d2, d1 = dx[15:21], dx[21:27]
         buf_p = c.buf_p.at[i2].add(d2[:3]).at[i1].add(d1[:3])
         buf_C = c.buf_C.at[i2].set(so3_exp(d2[3:]) @ c.buf_C[i2]).at[i1].set(so3_exp(d1[3:]) @ c.buf_C[i1])
-        new = new._replace(P_lc=res.P[:15, 15:], P_cc=res.P[15:, 15:], buf_p=buf_p, buf_C=buf_C)
-    return new, res.nis, res.dof.astype(res.nis.dtype), jnp.sum(res.used).astype(res.nis.dtype)
+        new = new._replace(P_lc=P_post[:15, 15:], P_cc=P_post[15:, 15:], buf_p=buf_p, buf_C=buf_C)
+    return new, first.nis, first.dof.astype(first.nis.dtype), jnp.sum(first.used).astype(first.nis.dtype)
+
+
+def run_filter(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -> FilterOutput:
+    """Filter a whole sequence: one compiled program per ``config`` and input shapes.
+
+    Args:
+        inputs: the sequence (:class:`FilterInputs`).
+        config: static configuration (:class:`FilterConfig`).
+        noise: noise parameters (:class:`FilterNoise`), traced: ``jax.grad`` may take
+            derivatives with respect to them.
+
+    Returns:
+        :class:`FilterOutput`, one entry per keyframe.
+
+    Raises:
+        ValueError: for inconsistent shapes (before anything is compiled).
+    """
+    K = inputs.schedule.do_seq.shape[0]
+    n = inputs.dts.shape[0]
+    if K < 2 or n % (K - 1):
+        raise ValueError(f"dts has {n} steps, which is not a whole number of steps per keyframe interval for K = {K}")
+    for name in ("gyro", "accel"):
+        shape = getattr(inputs, name).shape
+        if shape != (n, 3):
+            raise ValueError(f"inputs.{name} must have shape ({n}, 3) like dts, got {shape}")
+    if inputs.P0.shape != (15, 15):
+        raise ValueError(f"inputs.P0 must be (15, 15), got {inputs.P0.shape}")
+    return _run_filter(inputs, config, noise)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
-def run_filter(
-    nav0: NavState,
-    P0: Array,
-    dts: Array,
-    gyro: Array,
-    accel: Array,
-    noise: ImuNoise,
-    g_n: Array,
-    cam: Camera,
-    sched: FilterSchedule,
-    cfg: FilterConfig,
-) -> FilterOutput:
-    """Filter a whole sequence (see the module docstring).
-
-    Args:
-        nav0, P0: initial estimate and covariance at keyframe 0 (IMU sample 0).
-        dts, gyro, accel: ``((K−1) L,)`` and ``((K−1) L, 3)``: the IMU samples integrated
-            between keyframes, ``L = cfg.steps_per_keyframe``.
-        noise: IMU noise (a pytree: differentiable).
-        g_n: gravity in n.
-        cam: camera pytree.
-        sched: static-shape schedule and keyframe pixels.
-        cfg: static configuration.
-    """
+def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> FilterOutput:
+    nav0, P0, dts, gyro, accel, g_n, cam, sched = inputs
     K = sched.do_seq.shape[0]
-    L = cfg.steps_per_keyframe
-    method = resolve_method(noise)
+    L = dts.shape[0] // (K - 1)
+    method: DiscretizationMethod = cfg.discretization  # type: ignore[assignment]
     dtype = P0.dtype
     z6 = jnp.zeros((6, 6), dtype=dtype)
     c0 = _Carry(
@@ -280,13 +401,15 @@ def run_filter(
     imu = (gyro.reshape(K - 1, L, 3), accel.reshape(K - 1, L, 3), dts.reshape(K - 1, L))
 
     def propagate(c: _Carry, xs: tuple[Array, Array, Array]) -> _Carry:
-        def step(cc: _Carry, x: tuple[Array, Array, Array]) -> tuple[_Carry, None]:
+        # the inner scan carries only the live state, its covariance and Φ(t_k, t_k-1); the
+        # keyframe buffers stay outside it, and the clone cross terms take Φ once at the end
+        def step(cc: tuple[InsCarry, Array], x: tuple[Array, Array, Array]) -> tuple[tuple[InsCarry, Array], None]:
             w, f, dt = x
-            nxt, Phi = ins_step_with_transition(InsCarry(cc.nav, cc.P_ll), w, f, dt, noise, g_n, method)
-            return cc._replace(nav=nxt.nav, P_ll=nxt.P, P_lc=Phi @ cc.P_lc, Phi=Phi @ cc.Phi), None
+            nxt, Phi = ins_step_with_transition(cc[0], w, f, dt, noise.imu, g_n, method)
+            return (nxt, Phi @ cc[1]), None
 
-        out, _ = jax.lax.scan(step, c._replace(Phi=jnp.eye(15, dtype=dtype)), xs)
-        return out
+        (ins, Phi), _ = jax.lax.scan(step, (InsCarry(c.nav, c.P_ll), jnp.eye(15, dtype=dtype)), xs)
+        return c._replace(nav=ins.nav, P_ll=ins.P, P_lc=Phi @ c.P_lc, Phi=Phi)
 
     def at_keyframe(c: _Carry, k: Array) -> tuple[_Carry, tuple]:
         nav_prior = c.nav
@@ -295,16 +418,16 @@ def run_filter(
         used = jnp.zeros(2, dtype)
         if cfg.method != "ins":
             # loop update first (it resets the error to the first-pass level), then sequential
-            for j, (flag, idx, slots, mask, loop) in enumerate(
+            for j, (flag, idx, uvs, mask, loop) in enumerate(
                 (
-                    (sched.do_seq, sched.seq_idx, sched.seq_slots, sched.seq_mask, False),
-                    (sched.do_loop, sched.loop_idx, sched.loop_slots, sched.loop_mask, True),
+                    (sched.do_seq, sched.seq_idx, sched.seq_uv, sched.seq_mask, False),
+                    (sched.do_loop, sched.loop_idx, sched.loop_uv, sched.loop_mask, True),
                 )[::-1]
             ):
                 slot = 1 - j  # output column: 0 sequential, 1 loop
 
-                def do(cc: _Carry, idx=idx, slots=slots, mask=mask, loop=loop) -> tuple:
-                    return _triplet_update(cfg, cam, cc, k, idx[k], slots[k], mask[k], sched.kf_uv, loop)
+                def do(cc: _Carry, idx=idx, uvs=uvs, mask=mask, loop=loop) -> tuple:
+                    return _triplet_update(cfg, cam, noise.pixel_sigma, cc, idx[k], uvs[k], mask[k], loop)
 
                 def skip(cc: _Carry) -> tuple:
                     zero = jnp.zeros((), dtype)

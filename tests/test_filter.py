@@ -1,4 +1,4 @@
-"""The experimental whole-sequence filter (issue 4 open): plumbing and the noise-free case."""
+"""The whole-sequence filter (MATH.md §9-10, §13 items 13-16)."""
 
 from __future__ import annotations
 
@@ -7,32 +7,27 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnav.filter import Camera, FilterConfig, make_schedule, run_filter
+from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth
+from jaxnav.filter import FilterConfig, run_filter
 from jaxnav.ins import nav_error, run_ins
 from jaxnav.metrics import chi2_quantile
-from jaxnav.sim import initial_covariance, simulate_run
-from jaxnav.types import NavState
+from jaxnav.sim import simulate_run
+
+SIM = jax.jit(simulate_run, static_argnames="cfg")
 
 
-def _setup(short_world, clean: bool):
+def _setup(short_world, clean: bool, seed: int = 2):
     w, arrays = short_world
-    cfg = w.cfg
-    run = jax.jit(simulate_run, static_argnames="cfg")(arrays, jax.random.key(2), cfg=cfg)
-    cam = Camera(*(jnp.asarray(x) for x in (w.camera.fx, w.camera.fy, w.camera.cx, w.camera.cy)),
-                 jnp.asarray(w.R_cb), jnp.asarray(w.lever_arm), jnp.asarray(cfg.pixel_sigma))  # fmt: skip
-    uv = arrays.kf_uv if clean else run.kf_uv
-    sched = make_schedule(w.schedule, uv, "sequential")
-    args = (run.nav0, jnp.asarray(initial_covariance(cfg)), jnp.diff(arrays.t), run.gyro[:-1], run.accel[:-1],
-            cfg.imu_noise, jnp.array([0.0, 0.0, -cfg.gravity]), cam, sched)  # fmt: skip
-    kf = w.schedule.kf_imu
-    truth = NavState(arrays.p[kf], arrays.v[kf], arrays.C[kf], run.ba[kf], run.bg[kf])
-    return w, arrays, run, args, truth
+    run = SIM(arrays, jax.random.key(seed), cfg=w.cfg)
+    if clean:
+        run = run._replace(kf_uv=arrays.kf_uv)
+    return w, arrays, run, filter_inputs(w, arrays, run, "sequential"), keyframe_truth(w, arrays, run)
 
 
 def test_ins_method_reproduces_run_ins_at_keyframes(short_world):
-    w, arrays, run, args, _ = _setup(short_world, clean=True)
-    out = run_filter(*args, FilterConfig(method="ins"))
-    ref = run_ins(run.nav0, args[1], arrays.t, run.gyro, run.accel, w.cfg.imu_noise, gravity=(0, 0, -w.cfg.gravity))
+    w, arrays, run, inputs, _ = _setup(short_world, clean=True)
+    out = run_filter(inputs, FilterConfig(method="ins"), filter_noise(w.cfg))
+    ref = run_ins(run.nav0, inputs.P0, arrays.t, run.gyro, run.accel, w.cfg.imu_noise, gravity=(0, 0, -w.cfg.gravity))
     kf = w.schedule.kf_imu
     np.testing.assert_allclose(np.asarray(out.nav.p), np.asarray(ref.nav.p)[kf], atol=1e-9)
     # same arithmetic in a different op order: rounding accumulated over 2400 steps
@@ -46,9 +41,10 @@ def test_noise_free_images_clone_mode_is_consistent_and_corrects(short_world, me
     """Noise-free image points (the filter still assumes 1 px): sequential clone-mode updates
     keep the 15-state NEES at the last keyframe below the 99.9 % χ²₁₅ quantile and cut the
     INS-only position error by more than 5x."""
-    w, arrays, run, args, truth = _setup(short_world, clean=True)
-    out = run_filter(*args, FilterConfig(method=method, mode="clone", updates="sequential"))
-    ins = run_filter(*args, FilterConfig(method="ins"))
+    w, arrays, run, inputs, truth = _setup(short_world, clean=True)
+    noise = filter_noise(w.cfg)
+    out = run_filter(inputs, FilterConfig(method=method, mode="clone", updates="sequential"), noise)
+    ins = run_filter(inputs, FilterConfig(method="ins"), noise)
     e = np.asarray(nav_error(truth, out.nav))
     e_ins = np.asarray(nav_error(truth, ins.nav))
     P = np.asarray(out.P)
@@ -57,3 +53,19 @@ def test_noise_free_images_clone_mode_is_consistent_and_corrects(short_world, me
     assert np.linalg.norm(e[-1, :3]) < np.linalg.norm(e_ins[-1, :3]) / 5
     assert bool(np.all(np.asarray(out.finite)))
     assert np.all(np.asarray(out.used)[2:, 0] >= w.cfg.min_triplets)
+
+
+def test_second_call_with_new_data_does_not_recompile(short_world):
+    """Same shapes, different run and noise values: the compiled program is reused."""
+    from jaxnav.filter import _run_filter
+
+    w, arrays, run, inputs, _ = _setup(short_world, clean=False, seed=3)
+    cfg = FilterConfig()
+    noise = filter_noise(w.cfg)
+    run_filter(inputs, cfg, noise)
+    before = _run_filter._cache_size()
+    _, _, _, inputs2, _ = _setup(short_world, clean=False, seed=4)
+    noise2 = noise._replace(pixel_sigma=jnp.asarray(1.5))
+    out = run_filter(inputs2, cfg, noise2)
+    assert _run_filter._cache_size() == before
+    assert bool(np.all(np.asarray(out.finite)))

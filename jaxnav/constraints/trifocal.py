@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
@@ -181,8 +182,52 @@ def _pixel_feature_rows(R: Array, c: Array, uv: Array, K: Array) -> Array:
     return trilinearities(T, u[0], u[1], u[2])
 
 
+_OTHER3 = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
+
+
+def _left_null_vector(D: Array) -> Array:
+    """Unit ``u (4,)`` spanning the (near-)left null space of a rank-3 ``D (4, 6)``.
+
+    ``adj(D Dᵀ) = Σ_k (Π_{l≠k} λ_l) v_k v_kᵀ`` is dominated by ``λ1 λ2 λ3 v4 v4ᵀ`` when ``λ4 ≪ λ3``,
+    so its largest column is ``v4`` up to scale: sixteen 3×3 determinants, no LAPACK call
+    (an eigen solver per feature was the slowest step of the update under ``vmap``).  Since
+    ``adj`` is of degree 6 in ``D``, pass a ``D`` of moderate scale (unit-scale normalized
+    coordinates here).
+    """
+    G = D @ D.T
+    sub = G[_OTHER3[:, None, :, None], _OTHER3[None, :, None, :]]  # (4, 4, 3, 3) minors
+    minors = (
+        sub[..., 0, 0] * (sub[..., 1, 1] * sub[..., 2, 2] - sub[..., 1, 2] * sub[..., 2, 1])
+        - sub[..., 0, 1] * (sub[..., 1, 0] * sub[..., 2, 2] - sub[..., 1, 2] * sub[..., 2, 0])
+        + sub[..., 0, 2] * (sub[..., 1, 0] * sub[..., 2, 1] - sub[..., 1, 1] * sub[..., 2, 0])
+    )
+    sign = (-1.0) ** (np.arange(4)[:, None] + np.arange(4)[None, :])
+    adj = (sign * minors).T
+    j = jnp.argmax(jnp.abs(jnp.diagonal(adj)))
+    u = adj[:, j]
+    n = jnp.linalg.norm(u)
+    # D = 0 (no motion at all) has no preferred direction: any unit vector will do
+    ok = n > jnp.finfo(D.dtype).tiny ** 0.5
+    return jnp.where(ok, u / jnp.where(ok, n, 1.0), jax.nn.one_hot(3, 4, dtype=D.dtype))
+
+
+def _complement_basis(u: Array) -> Array:
+    """Orthonormal ``Q (4, 3)`` with ``Qᵀ u = 0``: three columns of the Householder reflection
+    that maps ``e_m`` to ``∓u`` (``m`` the largest entry of ``u``), a deterministic choice."""
+    m = jnp.argmax(jnp.abs(u))
+    w = u + jnp.where(u[m] < 0, -1.0, 1.0) * jax.nn.one_hot(m, 4, dtype=u.dtype)
+    Hh = jnp.eye(4, dtype=u.dtype) - 2.0 * jnp.outer(w, w) / (w @ w)
+    return Hh[:, jnp.asarray(_OTHER3)[m]]
+
+
 def project_rows(h: Array, D: Array, rows: int) -> tuple[Array, Array]:
-    """The ``rows=3`` projection of MATH.md §6.6: ``Q = U[:, :3]`` of the SVD of ``D (4, 6)``.
+    """The ``rows=3`` projection of MATH.md §6.6 onto the row space of ``D (4, 6)``.
+
+    MATH.md takes ``Q = U[:, :3]`` of the SVD of ``D``.  Any orthonormal basis of the same
+    3-dimensional space gives the same update (an invertible transform of a feature's rows,
+    applied to ``h``, ``H`` and ``D`` alike, leaves ``K z`` and ``P⁺`` unchanged, §6.4 item 4),
+    so here ``Q`` spans the complement of ``D``'s left null vector, found without an eigen
+    solver (:func:`_left_null_vector`, :func:`_complement_basis`).
 
     Returns ``(Qᵀ h, Q)``; ``Q`` is held constant (``stop_gradient``), so differentiating the
     projected residual gives ``Qᵀ H`` and ``Qᵀ D``.  ``rows=4`` returns ``(h, I)``.
@@ -191,15 +236,7 @@ def project_rows(h: Array, D: Array, rows: int) -> tuple[Array, Array]:
         return h, jnp.eye(4, dtype=h.dtype)
     if rows != 3:
         raise ValueError(f"rows must be 3 or 4, got {rows}")
-    # left singular vectors of D = eigenvectors of the 4×4 Gram matrix D Dᵀ (ascending
-    # eigenvalues: drop the first, the degenerate direction); cheaper than an SVD of D
-    Dc = jax.lax.stop_gradient(D)
-    _, vecs = jnp.linalg.eigh(Dc @ Dc.T)
-    Q = vecs[:, 1:][:, ::-1]
-    # eigenvectors are defined up to sign: fix it (largest-magnitude entry positive) so that the
-    # projected rows do not flip sign between calls that differ only by rounding
-    pivot = jnp.take_along_axis(Q, jnp.argmax(jnp.abs(Q), axis=0)[None, :], axis=0)
-    Q = jax.lax.stop_gradient(Q * jnp.where(pivot < 0, -1.0, 1.0))
+    Q = jax.lax.stop_gradient(_complement_basis(_left_null_vector(jax.lax.stop_gradient(D))))
     return Q.T @ h, Q
 
 
