@@ -1,4 +1,4 @@
-"""Command-line interface: ``jaxnav simulate`` (more subcommands arrive with the filter).
+"""Command-line interface: ``jaxnav simulate`` (INS-only and filter Monte Carlo studies).
 
 The CLI turns on float64 (the library itself never does).
 """
@@ -66,8 +66,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         cfg = cfg.replace(duration=args.duration)
     if args.runs < 1:
         raise SystemExit("jaxnav: --runs must be at least 1")
-    if args.method not in ("ins",):
-        raise SystemExit(f"jaxnav: --method {args.method!r}: only 'ins' is built so far")
+    from jaxnav.experiments import FILTER_METHODS
+
+    methods = FILTER_METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
+    for m in methods:
+        if m not in FILTER_METHODS:
+            raise SystemExit(f"jaxnav: --method {m!r}: choose 'all' or a comma list of {', '.join(FILTER_METHODS)}")
+    modes = ("sequential", "loop") if args.mode == "both" else (args.mode,)
+    if args.workers < 1:
+        raise SystemExit("jaxnav: --workers must be at least 1")
+    if methods != ("ins",):
+        return _simulate_filter(args, cfg, methods, modes)
     out = Path(args.out) if args.out else Path("runs") / f"simulate-{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
     _prepare_out(out, args.force)
 
@@ -148,6 +157,89 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _simulate_filter(args: argparse.Namespace, cfg, methods: tuple[str, ...], modes: tuple[str, ...]) -> int:  # noqa: ANN001
+    """The filter Monte Carlo of ``jaxnav simulate`` (issue 4): report, CSV and figures."""
+    from jaxnav import plots
+    from jaxnav.experiments import monte_carlo_filter
+    from jaxnav.sim import build_world
+
+    out = Path(args.out) if args.out else Path("runs") / f"simulate-{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
+    _prepare_out(out, args.force)
+    t0 = time.perf_counter()
+    try:
+        world = build_world(cfg)
+    except ValueError as e:
+        raise SystemExit(f"jaxnav: {e}") from None
+    sch = world.schedule
+    print(f"[jaxnav] world '{cfg.name}': {cfg.duration:g} s, {len(sch.kf_t)} keyframes, "
+          f"{int(sch.seq_valid.sum())} sequential and {int(sch.loop_valid.sum())} loop triplets; "
+          f"{args.runs} runs of {', '.join(methods)} in {'/'.join(modes)} mode on {args.workers} worker(s) "
+          "(each worker compiles every configuration once first)", flush=True)  # fmt: skip
+    t1 = time.perf_counter()
+
+    def progress(done: int, total: int) -> None:
+        print(f"[jaxnav] runs {done}/{total}  ({time.perf_counter() - t1:.1f} s)", flush=True)
+
+    seeds = np.arange(args.seed, args.seed + args.runs)
+    stats = monte_carlo_filter(cfg, seeds, methods, modes, workers=args.workers, progress=progress)
+    files = ["report.json"]
+    results: dict[str, dict[str, dict]] = {}
+    t_kf = np.asarray(sch.kf_t)
+    for mode in modes:
+        results[mode] = {}
+        curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        for meth in methods:
+            st = stats[(mode, meth)]
+            results[mode][meth] = st.summary()
+            if st.err_sq is not None and st.var is not None:
+                curves[meth] = (st.err_sq / st.runs, st.var / st.runs)
+            if st.first is not None:
+                name = f"trajectory_{mode}_{meth}.csv"
+                with open(out / name, "w", newline="") as fh:
+                    w = csv.writer(fh)
+                    w.writerow(["t_s", "true_x_m", "true_y_m", "true_z_m", "est_x_m", "est_y_m", "est_z_m",
+                                "sigma_x_m", "sigma_y_m", "sigma_z_m"])  # fmt: skip
+                    f = st.first
+                    for k in range(len(f["t"])):
+                        w.writerow([f"{f['t'][k]:.4f}", *(f"{x:.6f}" for x in f["true_p"][k]),
+                                    *(f"{x:.6f}" for x in f["est_p"][k]),
+                                    *(f"{x:.6f}" for x in f["sigma_p"][k])])  # fmt: skip
+                files.append(name)
+        fig = f"monte_carlo_{mode}.png"
+        title = f"{cfg.name}, {mode} updates, {args.runs} runs: RMS (solid), σ (dashed)"
+        plots.plot_monte_carlo(out / fig, t_kf, curves, title=title)
+        files.append(fig)
+    report = {
+        "preset": cfg.name,
+        "runs": args.runs,
+        "seed": args.seed,
+        "duration_s": cfg.duration,
+        "keyframes": int(len(sch.kf_t)),
+        "sequential_triplets": int(sch.seq_valid.sum()),
+        "loop_triplets": int(sch.loop_valid.sum()),
+        "nees_dof": 15,
+        "modes": results,
+        "config": dataclasses.asdict(cfg),
+        "files": files,
+        "wall_time_s": round(time.perf_counter() - t0, 3),
+    }
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+    rows: list[tuple[str, ...]] = [
+        ("mode", "method", "runs", "final pos err [m]", "pos RMSE [m]", "NEES (15)", "NIS/dof")
+    ]
+    for mode in modes:
+        for meth in methods:
+            r = results[mode][meth]
+            nis = r["nis_per_dof_mean"]
+            rows.append((mode, meth, str(r["runs"]), f"{r['final_position_error_m']:.3f}",
+                         f"{r['position_rmse_m']:.3f}", f"{r['nees_mean']:.1f}",
+                         "-" if nis is None else f"{nis:.2f}"))  # fmt: skip
+    print()
+    _print_table(rows)
+    print(f"\n[jaxnav] wrote {out}/report.json and {len(files) - 1} more files ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
 def _json_default(o: object) -> object:
     if isinstance(o, np.generic):
         return o.item()
@@ -162,9 +254,18 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="simulate a preset scenario and navigate it")
     s.add_argument("--preset", default="paper-loop", help="paper-loop (default) or indelman")
     s.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
-    s.add_argument("--runs", type=int, default=10, help="Monte Carlo runs (default 10)")
+    s.add_argument("--runs", type=int, default=8, help="Monte Carlo runs (default 8)")
     s.add_argument("--duration", type=float, default=None, help="override the preset's duration, s")
-    s.add_argument("--method", default="ins", help="navigation method (so far: ins)")
+    s.add_argument(
+        "--method", default="all", help="all (default) or a comma list of ins, epipolar, threeview, trifocal"
+    )
+    s.add_argument(
+        "--mode",
+        default="both",
+        choices=("sequential", "loop", "both"),
+        help="update mode: sequential triplets, loop triplets (sequential in the first pass), or both",
+    )
+    s.add_argument("--workers", type=int, default=2, help="worker processes for the filter runs (default 2)")
     s.add_argument("--batch-size", type=int, default=8, help="runs per compiled batch (default 8)")
     s.add_argument("--out", default=None, help="output folder (default runs/simulate-<preset>-<time>)")
     s.add_argument("--force", action="store_true", help="write into a non-empty output folder")

@@ -221,6 +221,8 @@ class FilterStats:
     nis_count: int = 0
     loop: list = dataclasses.field(default_factory=list)
     finite: bool = True
+    first_seed: int | None = None
+    first: dict | None = None
 
     def add(self, err: np.ndarray, P: np.ndarray, out: FilterOutput, kf_t: np.ndarray) -> None:
         """Add one run: ``err (K, 15)`` (truth ⊖ estimate after updates), ``P (K, 15, 15)``."""
@@ -257,6 +259,8 @@ class FilterStats:
         self.nis_count += other.nis_count
         self.finite &= other.finite
         self.runs += other.runs
+        if other.first_seed is not None and (self.first_seed is None or other.first_seed < self.first_seed):
+            self.first_seed, self.first = other.first_seed, other.first
 
     def summary(self) -> dict[str, object]:
         """The per-method entry of ``report.json`` (MATH.md §12; issue 4 item 4)."""
@@ -315,13 +319,23 @@ def run_filter_seeds(
         run = sim(arrays, jax.random.key(int(seed)), cfg=cfg)
         truth = keyframe_truth(world, arrays, run)
         key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
+        cache: dict[str, FilterOutput] = {}
         for mode in modes:
             inputs = filter_inputs(world, arrays, run, mode, fresh_noise_key=key)
             for meth in methods:
-                out = run_filter(inputs, filter_config(meth, mode), noise)
+                # INS only does not depend on the update mode: filter it once per seed
+                if meth == "ins" and "ins" in cache:
+                    out = cache["ins"]
+                else:
+                    out = run_filter(inputs, filter_config(meth, mode), noise)
+                    cache[meth] = out
                 err = np.asarray(nav_error(truth, out.nav))
                 st = stats[(mode, meth)]
                 st.add(err, np.asarray(out.P), out, kf_t)
+                if st.first_seed is None:
+                    st.first_seed = int(seed)
+                    st.first = {"t": kf_t, "true_p": np.asarray(truth.p), "est_p": np.asarray(out.nav.p),
+                                "sigma_p": np.sqrt(np.asarray(out.P_diag)[:, :3])}  # fmt: skip
                 if mode != "sequential" and meth != "ins":
                     st.loop += _loop_rows(np.asarray(nav_error(truth, out.nav_prior)), err, out, kf_t)
     return stats

@@ -170,7 +170,9 @@ class FilterOutput(NamedTuple):
     ``nav_prior``/``nav`` are the states at each keyframe before and after its updates;
     ``P_diag`` the posterior covariance diagonal ``(K, 15)``; ``P`` the full posterior
     ``(K, 15, 15)``; ``nis``, ``dof``, ``used`` ``(K, 2)`` for the (sequential, loop) updates
-    (zero where none ran); ``finite`` ``(K,)``.
+    (zero where none ran): NIS of the update at the prior, its scalar rows, the features that
+    entered it; ``feature_used`` ``(K, 2, M)`` which features passed the gate; ``finite``
+    ``(K,)`` every state and covariance entry finite.
     """
 
     nav_prior: NavState
@@ -180,6 +182,7 @@ class FilterOutput(NamedTuple):
     nis: Array
     dof: Array
     used: Array
+    feature_used: Array
     finite: Array
 
 
@@ -353,7 +356,7 @@ def _triplet_update(
         buf_p = c.buf_p.at[i2].add(d2[:3]).at[i1].add(d1[:3])
         buf_C = c.buf_C.at[i2].set(so3_exp(d2[3:]) @ c.buf_C[i2]).at[i1].set(so3_exp(d1[3:]) @ c.buf_C[i1])
         new = new._replace(P_lc=P_post[:15, 15:], P_cc=P_post[15:, 15:], buf_p=buf_p, buf_C=buf_C)
-    return new, first.nis, first.dof.astype(first.nis.dtype), jnp.sum(first.used).astype(first.nis.dtype)
+    return new, first.nis, first.dof.astype(first.nis.dtype), first.used
 
 
 def run_filter(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -> FilterOutput:
@@ -415,7 +418,8 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
         nav_prior = c.nav
         nis = jnp.zeros(2, dtype)
         dof = jnp.zeros(2, dtype)
-        used = jnp.zeros(2, dtype)
+        M = sched.seq_mask.shape[1]
+        used = jnp.zeros((2, M), dtype=bool)
         if cfg.method != "ins":
             # loop update first (it resets the error to the first-pass level), then sequential
             for j, (flag, idx, uvs, mask, loop) in enumerate(
@@ -431,7 +435,7 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
 
                 def skip(cc: _Carry) -> tuple:
                     zero = jnp.zeros((), dtype)
-                    return cc, zero, zero, zero
+                    return cc, zero, zero, jnp.zeros(M, dtype=bool)
 
                 c, a, b, u = jax.lax.cond(flag[k], do, skip, c)
                 nis, dof, used = nis.at[slot].set(a), dof.at[slot].set(b), used.at[slot].set(u)
@@ -463,5 +467,6 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
 
     _, outs = jax.lax.scan(body, c, (jnp.arange(1, K), imu))
     outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], axis=0), out0, outs)
-    nav_prior, nav, P, nis, dof, used, fin = outs
-    return FilterOutput(nav_prior, nav, P, jnp.diagonal(P, axis1=1, axis2=2), nis, dof, used, fin)
+    nav_prior, nav, P, nis, dof, feature_used, fin = outs
+    used = jnp.sum(feature_used, axis=-1).astype(dtype)
+    return FilterOutput(nav_prior, nav, P, jnp.diagonal(P, axis1=1, axis2=2), nis, dof, used, feature_used, fin)

@@ -99,3 +99,43 @@ def plot_rms_vs_sigma(
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+_GROUPS = (
+    ("position [m]", slice(0, 3), 1.0),
+    ("velocity [m/s]", slice(3, 6), 1.0),
+    ("attitude [deg]", slice(6, 9), 180.0 / np.pi),
+    ("accel. bias [mg]", slice(9, 12), 1000.0 / 9.80665),
+    ("gyro bias [deg/h]", slice(12, 15), 180.0 / np.pi * 3600.0),
+)
+
+
+def plot_monte_carlo(
+    path: str | Path,
+    t: np.ndarray,
+    curves: dict[str, tuple[np.ndarray, np.ndarray]],
+    title: str = "Monte Carlo RMS error (solid) and filter σ (dashed)",
+) -> Path:
+    """The paper's Figure 3 layout: for position, velocity, attitude, accelerometer and gyro
+    bias, the Monte Carlo RMS of the error norm (solid) and the filter's ``√(mean tr P)``
+    (dashed) against time, one colour per method.
+
+    ``curves[method] = (err_sq_mean (K, 15), var_mean (K, 15))`` in MATH.md §2.2 units.
+    """
+    path = Path(path)
+    fig, axes = plt.subplots(len(_GROUPS), 1, figsize=(8.5, 12), sharex=True)
+    for (name, sl, scale), ax in zip(_GROUPS, axes, strict=True):
+        for k, (method, (e2, var)) in enumerate(curves.items()):
+            col = f"C{k}"
+            ax.plot(t, scale * np.sqrt(e2[:, sl].sum(1)), color=col, lw=1.2, label=f"{method} RMS")
+            ax.plot(t, scale * np.sqrt(var[:, sl].sum(1)), color=col, lw=1.0, ls="--", label=f"{method} σ")
+        ax.set_ylabel(name)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_title(title)
+    axes[0].legend(fontsize=7, ncol=2, loc="upper left")
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

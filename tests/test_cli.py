@@ -21,8 +21,8 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
 
 def test_simulate_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    r = _run(["simulate", "--duration", "8", "--runs", "3", "--batch-size", "2", "--seed", "5",
-              "--out", str(out)], tmp_path)  # fmt: skip
+    r = _run(["simulate", "--method", "ins", "--duration", "8", "--runs", "3", "--batch-size", "2",
+              "--seed", "5", "--out", str(out)], tmp_path)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "runs 3/3" in r.stdout and "final pos err" in r.stdout
     rep = json.loads((out / "report.json").read_text())
@@ -39,11 +39,33 @@ def test_simulate_end_to_end(tmp_path):
     assert err[0] < 1.0  # starts within the initial σ of 0.1 m (a few σ at most)
 
     # a second run into the same folder refuses, unless --force
-    r2 = _run(["simulate", "--duration", "8", "--runs", "1", "--out", str(out)], tmp_path)
+    r2 = _run(["simulate", "--method", "ins", "--duration", "8", "--runs", "1", "--out", str(out)], tmp_path)
     assert r2.returncode != 0 and "not empty" in r2.stderr
-    r3 = _run(["simulate", "--duration", "8", "--runs", "1", "--out", str(out), "--force"], tmp_path)
+    r3 = _run(["simulate", "--method", "ins", "--duration", "8", "--runs", "1", "--out", str(out), "--force"],
+              tmp_path)  # fmt: skip
     assert r3.returncode == 0, r3.stderr
     assert json.loads((out / "report.json").read_text())["runs"] == 1
+
+
+def test_simulate_filter_monte_carlo(tmp_path):
+    """``--method ins,trifocal --mode sequential`` on 2 worker processes: report fields,
+    trajectory CSV and the Figure-3 style PNG; the trifocal filter beats INS only."""
+    out = tmp_path / "mc"
+    r = _run(["simulate", "--method", "ins,trifocal", "--mode", "sequential", "--duration", "6", "--runs", "2",
+              "--workers", "2", "--out", str(out)], tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "report.json").read_text())
+    res = rep["modes"]["sequential"]
+    for m in ("ins", "trifocal"):
+        for key in ("final_position_error_m", "position_rmse_m", "nees_mean", "nees_position_mean", "nis_mean",
+                    "updates", "loop_updates", "all_finite"):  # fmt: skip
+            assert key in res[m], (m, key)
+        assert res[m]["runs"] == 2 and res[m]["all_finite"] is True
+    assert res["ins"]["updates"] == 0 and res["trifocal"]["updates"] == 11  # keyframes 2..12
+    assert res["trifocal"]["final_position_error_m"] < res["ins"]["final_position_error_m"]
+    assert (out / "monte_carlo_sequential.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = np.genfromtxt(out / "trajectory_sequential_trifocal.csv", delimiter=",", names=True)
+    assert len(rows) == 13
 
 
 def test_simulate_bad_arguments(tmp_path):
@@ -51,3 +73,5 @@ def test_simulate_bad_arguments(tmp_path):
     assert r.returncode != 0 and "unknown preset" in r.stderr
     r = _run(["simulate", "--runs", "0", "--out", str(tmp_path / "y")], tmp_path)
     assert r.returncode != 0 and "--runs must be at least 1" in r.stderr
+    r = _run(["simulate", "--method", "kalman", "--out", str(tmp_path / "z")], tmp_path)
+    assert r.returncode != 0 and "--method 'kalman'" in r.stderr

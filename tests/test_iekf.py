@@ -149,3 +149,23 @@ def test_effective_noise_is_D_R_Dt():
     D = np.random.default_rng(10).normal(size=(5, 3, 6))
     sig = 1.0 / 400.0
     np.testing.assert_allclose(np.asarray(effective_noise(D, sig)), D @ D.transpose(0, 2, 1) * sig**2, rtol=1e-12)
+
+
+def test_clone_joint_form_restricted_to_current_state_equals_section_9_2():
+    """MATH §13 item 13: the joint update on [δx3, pose2, pose1] (clone mode), restricted to
+    δx3, equals the §9.2 formulas P_x3z = P33 H3ᵀ + P32 H2ᵀ + P31 H1ᵀ, K = P_x3z S⁻¹,
+    δx3 = K z, P33⁺ = P33 − K S Kᵀ with the full S including the cross terms."""
+    P, H, z, R = _problem(7, N=25, r=3, n=27)
+    res = UPDATE(P, H, z, R)
+    H3, H2, H1 = H[..., :15], H[..., 15:21], H[..., 21:27]
+    P33, P32, P31 = P[:15, :15], P[:15, 15:21], P[:15, 21:27]
+    Hs = [h.reshape(-1, h.shape[-1]) for h in (H3, H2, H1)]
+    Rs = np.asarray(jax.scipy.linalg.block_diag(*R))
+    Pxz = P33 @ Hs[0].T + P32 @ Hs[1].T + P31 @ Hs[2].T
+    H21 = np.concatenate([Hs[1], Hs[2]], axis=1)
+    P2211 = P[15:, 15:]
+    S = (Hs[0] @ P33 @ Hs[0].T + Hs[0] @ P32 @ Hs[1].T + Hs[0] @ P31 @ Hs[2].T
+         + Hs[1] @ P32.T @ Hs[0].T + Hs[2] @ P31.T @ Hs[0].T + H21 @ P2211 @ H21.T + Rs)  # fmt: skip
+    K = np.linalg.solve(S, Pxz.T).T
+    np.testing.assert_allclose(np.asarray(res.dx)[:15], K @ z.reshape(-1), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(res.P)[:15, :15], P33 - K @ S @ K.T, rtol=1e-9, atol=1e-12)

@@ -231,7 +231,7 @@ def _match_slots(ids_a: np.ndarray, ids_b: np.ndarray, ids_c: np.ndarray) -> tup
 
 
 def _schedule(cfg: SimConfig, frame_imu: np.ndarray, t: np.ndarray, ids: np.ndarray,
-              num_landmarks: int) -> Schedule:  # fmt: skip
+              num_landmarks: int, p: np.ndarray) -> Schedule:  # fmt: skip
     kf_frame = np.arange(0, len(frame_imu), cfg.keyframe_every, dtype=np.int32)
     kf_imu = frame_imu[kf_frame].astype(np.int32)
     kf_t = t[kf_imu]
@@ -268,9 +268,18 @@ def _schedule(cfg: SimConfig, frame_imu: np.ndarray, t: np.ndarray, ids: np.ndar
             # a loop pair must be at least half a loop older than the current keyframe
             old_enough = kf_t[first[1:]] <= kf_t[k] - 0.5 * cfg.loop_period
             c_k = np.where(old_enough, counts[:, k], -1.0)
-            j = int(np.argmax(c_k))
-            if c_k[j] < cfg.min_triplets:
+            best = float(c_k.max())
+            if best < cfg.min_triplets:
                 continue
+            # among the pairs that see at least half as many common landmarks as the best one,
+            # take the one farthest from the current position: a loop triplet whose third view
+            # nearly coincides with the first two is close to degenerate, and the loop-time
+            # position error (metres) would then exceed the baseline it has to resolve
+            ok = c_k >= max(cfg.min_triplets, 0.5 * best)
+            pk = p[kf_imu[k]]
+            dist = np.minimum(np.linalg.norm(p[kf_imu[first[:-1]]] - pk, axis=1),
+                              np.linalg.norm(p[kf_imu[first[1:]]] - pk, axis=1))  # fmt: skip
+            j = int(np.argmax(np.where(ok, dist, -1.0)))
             i1, i2 = int(first[j]), int(first[j + 1])
             s, m = _match_slots(kf_ids[i1], kf_ids[i2], kf_ids[k])
             if m.sum() < cfg.min_triplets:
@@ -313,7 +322,7 @@ def build_world(cfg: SimConfig) -> World:
     frame_imu = np.arange(0, n, steps_per_frame, dtype=np.int32)
     ids, uv, mask = _observe(cfg, camera, R_cb, lever, p[frame_imu], C[frame_imu], landmarks,
                              priority)  # fmt: skip
-    schedule = _schedule(cfg, frame_imu, t, ids, len(landmarks))
+    schedule = _schedule(cfg, frame_imu, t, ids, len(landmarks), np.asarray(p))
     return World(cfg, t, p, v, C, omega, f, landmarks, camera, R_cb, lever, frame_imu,
                  ids, uv, mask, schedule)  # fmt: skip
 

@@ -1,0 +1,40 @@
+"""The notebooks run top to bottom at a small setting (their code cells, in order, in-process)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+NB = Path(__file__).resolve().parents[1] / "notebooks"
+
+
+def _run(name: str, env: dict[str, str]) -> dict:
+    nb = json.loads((NB / name).read_text())
+    code = "\n\n".join("".join(c["source"]) for c in nb["cells"] if c["cell_type"] == "code")
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        ns: dict = {"__name__": "__main__"}
+        exec(compile(code, str(NB / name), "exec"), ns)  # noqa: S102
+        return ns
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def test_paper_simulation_notebook_runs():
+    ns = _run("paper_simulation.ipynb", {"JAXNAV_NB_RUNS": "1", "JAXNAV_NB_DURATION": "110"})
+    stats = ns["stats"]
+    # one loop update at 107.5 s; the trifocal filter beats INS only at the end
+    tri = stats[("loop", "trifocal")].summary()
+    ins = stats[("loop", "ins")].summary()
+    assert len(tri["loop_updates"]) >= 1
+    assert tri["final_position_error_m"] < ins["final_position_error_m"]
