@@ -41,6 +41,35 @@ def _prepare_out(out: Path, force: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+def _out_folder(args: argparse.Namespace, name: str) -> Path:
+    """``--out`` or ``runs/simulate-<preset>-<time>``, checked by :func:`_prepare_out`."""
+    out = Path(args.out) if args.out else Path("runs") / f"simulate-{name}-{datetime.now():%Y%m%d-%H%M%S}"
+    _prepare_out(out, args.force)
+    return out
+
+
+def _build_world(cfg):  # noqa: ANN001, ANN202
+    from jaxnav.sim import build_world
+
+    try:
+        return build_world(cfg)
+    except ValueError as e:
+        raise SystemExit(f"jaxnav: {e}") from None
+
+
+def _write_trajectory_csv(
+    path: Path, t: np.ndarray, true_p: np.ndarray, est_p: np.ndarray, sigma_p: np.ndarray
+) -> None:
+    """One row per time: ``t_s``, true and estimated position (n, m) and the filter's σ (m)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t_s", "true_x_m", "true_y_m", "true_z_m", "est_x_m", "est_y_m", "est_z_m",
+                    "sigma_x_m", "sigma_y_m", "sigma_z_m"])  # fmt: skip
+        for j in range(len(t)):
+            w.writerow([f"{t[j]:.4f}", *(f"{x:.6f}" for x in true_p[j]), *(f"{x:.6f}" for x in est_p[j]),
+                        *(f"{x:.6f}" for x in sigma_p[j])])  # fmt: skip
+
+
 def _print_table(rows: list[tuple[str, ...]]) -> None:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     for k, r in enumerate(rows):
@@ -53,8 +82,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     """Simulate a preset and navigate it (INS only), write report, CSV and figures."""
     _configure_jax()
     from jaxnav import plots
-    from jaxnav.experiments import monte_carlo_ins
-    from jaxnav.sim import build_world, get_preset, world_arrays
+    from jaxnav.experiments import FILTER_METHODS, monte_carlo_ins
+    from jaxnav.sim import get_preset, world_arrays
 
     try:
         cfg = get_preset(args.preset)
@@ -66,8 +95,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         cfg = cfg.replace(duration=args.duration)
     if args.runs < 1:
         raise SystemExit("jaxnav: --runs must be at least 1")
-    from jaxnav.experiments import FILTER_METHODS
-
     methods = FILTER_METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
     for m in methods:
         if m not in FILTER_METHODS:
@@ -77,16 +104,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise SystemExit("jaxnav: --workers must be at least 1")
     if methods != ("ins",):
         return _simulate_filter(args, cfg, methods, modes)
-    out = Path(args.out) if args.out else Path("runs") / f"simulate-{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
-    _prepare_out(out, args.force)
+    out = _out_folder(args, cfg.name)
 
     t0 = time.perf_counter()
     print(f"[jaxnav] building world '{cfg.name}' ({cfg.duration:g} s, IMU {cfg.imu_rate_hz:g} Hz, "
           f"camera {cfg.camera_rate_hz:g} Hz) ...", flush=True)  # fmt: skip
-    try:
-        world = build_world(cfg)
-    except ValueError as e:
-        raise SystemExit(f"jaxnav: {e}") from None
+    world = _build_world(cfg)
     arrays = world_arrays(world)
     sch = world.schedule
     print(f"[jaxnav] {len(world.landmarks)} landmarks, {len(world.frame_imu)} frames, "
@@ -130,14 +153,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     nav = mc.first.nav
     sig = np.sqrt(np.maximum(np.asarray(mc.first.P), 0.0))
-    with open(out / "trajectory_ins.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["t_s", "true_x_m", "true_y_m", "true_z_m", "est_x_m", "est_y_m", "est_z_m",
-                    "sigma_x_m", "sigma_y_m", "sigma_z_m"])  # fmt: skip
-        step = max(1, int(round(cfg.imu_rate_hz / cfg.camera_rate_hz)))
-        for j in range(0, world.num_steps, step):
-            w.writerow([f"{world.t[j]:.4f}", *(f"{x:.6f}" for x in world.p[j]),
-                        *(f"{x:.6f}" for x in nav.p[j]), *(f"{x:.6f}" for x in sig[j, 0:3])])  # fmt: skip
+    step = max(1, int(round(cfg.imu_rate_hz / cfg.camera_rate_hz)))
+    sl = slice(0, world.num_steps, step)
+    _write_trajectory_csv(out / "trajectory_ins.csv", world.t[sl], world.p[sl], np.asarray(nav.p)[sl], sig[sl, 0:3])
     plots.plot_top_view(out / "top_view.png", world.p, {"INS only (run 0)": np.asarray(nav.p)},
                         world.landmarks, title=f"{cfg.name}: top view")  # fmt: skip
     plots.plot_position_error(out / "position_error_ins.png", world.t, mc.first_err[:, 0:3],
@@ -161,15 +179,10 @@ def _simulate_filter(args: argparse.Namespace, cfg, methods: tuple[str, ...], mo
     """The filter Monte Carlo of ``jaxnav simulate`` (issue 4): report, CSV and figures."""
     from jaxnav import plots
     from jaxnav.experiments import monte_carlo_filter
-    from jaxnav.sim import build_world
 
-    out = Path(args.out) if args.out else Path("runs") / f"simulate-{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
-    _prepare_out(out, args.force)
+    out = _out_folder(args, cfg.name)
     t0 = time.perf_counter()
-    try:
-        world = build_world(cfg)
-    except ValueError as e:
-        raise SystemExit(f"jaxnav: {e}") from None
+    world = _build_world(cfg)
     sch = world.schedule
     print(f"[jaxnav] world '{cfg.name}': {cfg.duration:g} s, {len(sch.kf_t)} keyframes, "
           f"{int(sch.seq_valid.sum())} sequential and {int(sch.loop_valid.sum())} loop triplets; "
@@ -195,15 +208,8 @@ def _simulate_filter(args: argparse.Namespace, cfg, methods: tuple[str, ...], mo
                 curves[meth] = (st.err_sq / st.runs, st.var / st.runs)
             if st.first is not None:
                 name = f"trajectory_{mode}_{meth}.csv"
-                with open(out / name, "w", newline="") as fh:
-                    w = csv.writer(fh)
-                    w.writerow(["t_s", "true_x_m", "true_y_m", "true_z_m", "est_x_m", "est_y_m", "est_z_m",
-                                "sigma_x_m", "sigma_y_m", "sigma_z_m"])  # fmt: skip
-                    f = st.first
-                    for k in range(len(f["t"])):
-                        w.writerow([f"{f['t'][k]:.4f}", *(f"{x:.6f}" for x in f["true_p"][k]),
-                                    *(f"{x:.6f}" for x in f["est_p"][k]),
-                                    *(f"{x:.6f}" for x in f["sigma_p"][k])])  # fmt: skip
+                f = st.first
+                _write_trajectory_csv(out / name, f["t"], f["true_p"], f["est_p"], f["sigma_p"])
                 files.append(name)
         fig = f"monte_carlo_{mode}.png"
         title = f"{cfg.name}, {mode} updates, {args.runs} runs: RMS (solid), σ (dashed)"

@@ -218,13 +218,12 @@ class FilterStats:
     nis: float = 0.0
     dof: float = 0.0
     updates: int = 0
-    nis_count: int = 0
     loop: list = dataclasses.field(default_factory=list)
     finite: bool = True
     first_seed: int | None = None
     first: dict | None = None
 
-    def add(self, err: np.ndarray, P: np.ndarray, out: FilterOutput, kf_t: np.ndarray) -> None:
+    def add(self, err: np.ndarray, P: np.ndarray, out: FilterOutput) -> None:
         """Add one run: ``err (K, 15)`` (truth ⊖ estimate after updates), ``P (K, 15, 15)``."""
         Pd = np.diagonal(P, axis1=1, axis2=2)
         nees = np.einsum("ki,ki->k", err, np.linalg.solve(P, err[..., None])[..., 0])
@@ -241,7 +240,6 @@ class FilterStats:
         self.nis += float(np.asarray(out.nis)[ran].sum())
         self.dof += float(dof[ran].sum())
         self.updates += int(ran.sum())
-        self.nis_count += int(ran.sum())
         self.finite &= bool(np.all(np.asarray(out.finite)))
         self.runs += 1
 
@@ -256,7 +254,6 @@ class FilterStats:
         self.nis += other.nis
         self.dof += other.dof
         self.updates += other.updates
-        self.nis_count += other.nis_count
         self.finite &= other.finite
         self.runs += other.runs
         if other.first_seed is not None and (self.first_seed is None or other.first_seed < self.first_seed):
@@ -283,7 +280,7 @@ class FilterStats:
             "position_rmse_m": float(np.sqrt(np.mean(np.square(self.pos_rms)))) if self.pos_rms else float("nan"),
             "nees_mean": float(np.mean(self.nees[1:]) / r) if self.nees is not None else float("nan"),
             "nees_position_mean": float(np.mean(self.nees_pos[1:]) / r) if self.nees_pos is not None else float("nan"),
-            "nis_mean": self.nis / self.nis_count if self.nis_count else None,
+            "nis_mean": self.nis / self.updates if self.updates else None,
             "nis_per_dof_mean": self.nis / self.dof if self.dof else None,
             "updates": self.updates / r,
             "loop_updates": loops,
@@ -292,6 +289,7 @@ class FilterStats:
 
 
 def _loop_rows(err_prior: np.ndarray, err_post: np.ndarray, out: FilterOutput, kf_t: np.ndarray) -> list:
+    """``(t, δp before (3), δp after (3))`` of every loop update of one run."""
     ran = np.asarray(out.dof)[:, 1] > 0
     return [[float(kf_t[k]), *err_prior[k, :3], *err_post[k, :3]] for k in np.flatnonzero(ran)]
 
@@ -331,7 +329,7 @@ def run_filter_seeds(
                     cache[meth] = out
                 err = np.asarray(nav_error(truth, out.nav))
                 st = stats[(mode, meth)]
-                st.add(err, np.asarray(out.P), out, kf_t)
+                st.add(err, np.asarray(out.P), out)
                 if st.first_seed is None:
                     st.first_seed = int(seed)
                     st.first = {"t": kf_t, "true_p": np.asarray(truth.p), "est_p": np.asarray(out.nav.p),
@@ -376,14 +374,18 @@ def monte_carlo_filter(
     chunks = [seeds[i : i + chunk] for i in range(0, len(seeds), chunk)]
     total: dict[tuple[str, str], FilterStats] = {(m, meth): FilterStats() for m in modes for meth in methods}
     done = 0
+
+    def fold(res: dict[tuple[str, str], FilterStats], n: int) -> None:
+        nonlocal done
+        for key, st in res.items():
+            total[key].merge(st)
+        done += n
+        if progress is not None:
+            progress(done, len(seeds))
+
     if workers <= 1:
-        results = (run_filter_seeds(cfg, c, methods, modes, independent_noise=independent_noise) for c in chunks)
-        for c, res in zip(chunks, results, strict=True):
-            for key, st in res.items():
-                total[key].merge(st)
-            done += len(c)
-            if progress is not None:
-                progress(done, len(seeds))
+        for c in chunks:
+            fold(run_filter_seeds(cfg, c, methods, modes, independent_noise=independent_noise), len(c))
         return total
     import concurrent.futures as cf
     import multiprocessing as mp
@@ -391,9 +393,5 @@ def monte_carlo_filter(
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
         futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise)): len(c) for c in chunks}
         for fut in cf.as_completed(futs):
-            for key, st in fut.result().items():
-                total[key].merge(st)
-            done += futs[fut]
-            if progress is not None:
-                progress(done, len(seeds))
+            fold(fut.result(), futs[fut])
     return total

@@ -1,10 +1,10 @@
 """The whole vision-aided filter over a sequence, one compiled ``lax.scan`` (MATH.md §9-10).
 
-**Status: experimental (issue 4 is open).**  With noise-free image points the clone-mode
-sequential filter is consistent (15-state NEES 12-16 over 10 s) for all three constraints.
-With 1 px image noise it is not: a single update already leaves the posterior NEES near 75
-for 27 dof although the joint prior is exact and the linearization holds; see the notes of
-the session that wrote this.  Not exported from ``jaxnav`` yet.
+**Status (issue 4 open).**  With scale-normalized residuals and the iterated update the
+clone-mode filter is consistent where its models hold (3 mg accelerometer, independent
+image noise per update: 50-run NEES inside the χ² band, NIS/dof 1.00, see
+``tests/test_filter_consistency.py``); on the ``paper-loop`` preset (10 mg) it is
+over-confident, 200-run NEES 28-61 for 15 dof (README).  Not exported from ``jaxnav`` yet.
 
 Structure: an outer ``lax.scan`` over keyframes; each step propagates the INS and the
 covariance over the (fixed) number of IMU steps since the previous keyframe with an inner
@@ -80,6 +80,13 @@ class FilterConfig:
     normalize_scale: bool = True
     second_order_noise: bool | None = None
     discretization: str = "closed_form"
+
+    @property
+    def uses_second_order_noise(self) -> bool:
+        """Whether the update adds :func:`_second_order_noise` (``None``: only trifocal rows=4)."""
+        if self.second_order_noise is not None:
+            return self.second_order_noise
+        return self.method == "trifocal" and self.rows == 4
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -318,26 +325,25 @@ def _triplet_update(
             res_fn, positions, rotations, y, mask=mask, R_cb=cam.R_cb, lever_arm=cam.lever_arm
         )
         R = effective_noise(D, sig)
-        if cfg.second_order_noise if cfg.second_order_noise is not None else cfg.rows == 4:
+        if cfg.uses_second_order_noise:
             R = R + _second_order_noise(cfg, cam, positions, rotations, y, sig)
         R = jnp.where(mask[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
         H = jnp.concatenate([H3, H2[..., POSE], H1[..., POSE]], axis=-1)  # (M, rows, 27)
         return r, H, R
 
     # joint prior of [δx3 (15), pose(t2) (6), pose(t1) (6)]
-    P22 = c.buf_Pf[i2][POSE][:, POSE]
-    P11 = c.buf_Pf[i1][POSE][:, POSE]
-    P21 = c.buf_P21[i2]
     if cfg.mode == "clone" and not loop:
         P3c = c.P_lc  # live × [clone k-1 = t2, clone k-2 = t1]
         Pcc = c.P_cc
-    else:
+    else:  # stored keyframe covariances, P31 = P32 = 0 (MATH.md §9.3)
+        P22 = c.buf_Pf[i2][POSE][:, POSE]
+        P11 = c.buf_Pf[i1][POSE][:, POSE]
+        P21 = c.buf_P21[i2]
         P3c = jnp.zeros((15, 12), dtype=c.P_ll.dtype)
         Pcc = jnp.block([[P22, P21], [P21.T, P11]])
     P = jnp.block([[c.P_ll, P3c], [P3c.T, Pcc]])
-    rows = cfg.rows if cfg.method == "trifocal" else (3 if cfg.method == "threeview" else 1)
-    gate = None if cfg.gate_probability is None else chi2_gate(rows, cfg.gate_probability)
     r, H, R = linearize(jnp.zeros(27, dtype=P.dtype))
+    gate = None if cfg.gate_probability is None else chi2_gate(r.shape[-1], cfg.gate_probability)
     first = structured_update(P, H, -r, R, mask=mask, gate=gate)
 
     def iterate(_: int, state: tuple[Array, Array]) -> tuple[Array, Array]:
