@@ -94,7 +94,7 @@ def test_sfly_1loopdown():
     assert seq.truth is not None and len(seq.truth) == 6402
     assert abs(np.mean(seq.accel[:, 2]) + 10.007) < 0.01  # body z down
     assert 1.0 < seq.truth.p[:, 2].min() < seq.truth.p[:, 2].max() < 2.0  # Vicon z up
-    assert any("not yet estimated" in n for n in seq.notes)
+    assert any("R_imu_to_vicon_body" in n for n in seq.notes)
 
 
 def test_openvins_groundtruth_text():

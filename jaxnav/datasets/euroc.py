@@ -13,6 +13,7 @@ EuRoC conventions (Burri et al. 2016; ``../shared/data/euroc_imu_groundtruth/REA
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -44,19 +45,30 @@ SHARED_EUROC = {
 
 def read_euroc_imu(path: str | Path, *, drop_bad_rows: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read an EuRoC IMU CSV; returns ``(t (N,) s, gyro (N, 3) rad/s, accel (N, 3) m/s²)``."""
-    tab = read_table(path, columns=7, time_unit="ns", drop_bad_rows=drop_bad_rows, what="EuRoC IMU")
-    return _ns_to_s(tab.time), tab.values[:, 0:3], tab.values[:, 3:6]
+    t, gyro, accel, _ = _read_imu(path, drop_bad_rows, "EuRoC IMU")
+    return t, gyro, accel
+
+
+def _read_imu(path: str | Path, drop_bad_rows: bool, what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+    """EuRoC-format IMU CSV (``t [ns], w xyz, a xyz``) plus the list of dropped rows."""
+    tab = read_table(path, columns=7, time_unit="ns", drop_bad_rows=drop_bad_rows, what=what)
+    return _ns_to_s(tab.time), tab.values[:, 0:3], tab.values[:, 3:6], [f"dropped row {m}" for m in tab.dropped]
 
 
 def read_euroc_groundtruth(path: str | Path, *, drop_bad_rows: bool = False) -> GroundTruth:
     """Read EuRoC ``state_groundtruth_estimate0/data.csv`` (17 columns, ns time)."""
+    return _read_euroc_groundtruth(path, drop_bad_rows)[0]
+
+
+def _read_euroc_groundtruth(path: str | Path, drop_bad_rows: bool) -> tuple[GroundTruth, list[str]]:
     tab = read_table(path, columns=17, time_unit="ns", drop_bad_rows=drop_bad_rows,
                      what="EuRoC ground truth")  # fmt: skip
     v = tab.values
-    return GroundTruth(
-        t=_ns_to_s(tab.time), p=v[:, 0:3], q_wxyz=_unit(v[:, 3:7], tab.path),
+    gt = GroundTruth(
+        t=_ns_to_s(tab.time), p=v[:, 0:3], q_wxyz=_unit(v[:, 3:7], tab.path, tab.lines),
         v=v[:, 7:10], bg=v[:, 10:13], ba=v[:, 13:16], source=str(tab.path),
     )  # fmt: skip
+    return gt, [f"dropped row {m}" for m in tab.dropped]
 
 
 def read_openvins_groundtruth(path: str | Path, *, drop_bad_rows: bool = False) -> GroundTruth:
@@ -66,7 +78,7 @@ def read_openvins_groundtruth(path: str | Path, *, drop_bad_rows: bool = False) 
     v = tab.values
     q_xyzw = v[:, 3:7]
     q_wxyz = np.concatenate([q_xyzw[:, 3:], q_xyzw[:, :3]], axis=1)
-    return GroundTruth(t=tab.time, p=v[:, 0:3], q_wxyz=_unit(q_wxyz, tab.path), source=str(tab.path))
+    return GroundTruth(t=tab.time, p=v[:, 0:3], q_wxyz=_unit(q_wxyz, tab.path, tab.lines), source=str(tab.path))
 
 
 def read_groundtruth(path: str | Path, *, drop_bad_rows: bool = False) -> GroundTruth:
@@ -77,33 +89,58 @@ def read_groundtruth(path: str | Path, *, drop_bad_rows: bool = False) -> Ground
     return read_openvins_groundtruth(path, drop_bad_rows=drop_bad_rows)
 
 
-def read_camera_times(path: str | Path) -> tuple[np.ndarray, list[str] | None]:
+def read_camera_times(path: str | Path, *, drop_bad_rows: bool = False) -> tuple[np.ndarray, list[str] | None]:
     """Camera frame times from ``cam0/data.csv`` (``t[ns],filename``) or a one-column list.
 
-    Returns ``(t (M,) s, filenames or None)``.
+    Returns ``(t (M,) s, filenames or None)``.  Raises :class:`DataError` naming the file and
+    line for a missing file, a non-integer time, a row with other than 1 or 2 columns (or a
+    mix of both), time not increasing and an empty file; ``drop_bad_rows=True`` drops such
+    rows instead (with a warning each).
     """
+    t, names, _ = _read_camera_times(path, drop_bad_rows)
+    return t, names
+
+
+def _read_camera_times(path: str | Path, drop_bad_rows: bool) -> tuple[np.ndarray, list[str] | None, list[str]]:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"camera times: file not found: {path}")
     times: list[int] = []
     names: list[str] = []
+    dropped: list[str] = []
+    ncols: int | None = None
+
+    def bad(lineno: int, msg: str) -> None:
+        full = f"{path}:{lineno}: {msg}"
+        if not drop_bad_rows:
+            raise DataError(f"camera times: {full} (pass drop_bad_rows=True to skip such rows)")
+        dropped.append(full)
+        warnings.warn(f"camera times: dropped row {full}", stacklevel=3)
+
     for lineno, raw in enumerate(path.read_text().splitlines(), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
         parts = [p.strip() for p in line.split(",")]
+        if len(parts) not in (1, 2) or (ncols is not None and len(parts) != ncols):
+            want = "1 (t [ns]) or 2 (t [ns], filename)" if ncols is None else str(ncols)
+            bad(lineno, f"expected {want} columns, found {len(parts)}")
+            continue
         try:
             t = int(parts[0])
         except ValueError:
-            raise DataError(f"camera times: {path}:{lineno}: {parts[0]!r} is not an integer ns time") from None
+            bad(lineno, f"{parts[0]!r} is not an integer ns time")
+            continue
         if times and t <= times[-1]:
-            raise DataError(f"camera times: {path}:{lineno}: time {t} does not increase")
+            bad(lineno, f"time {t} does not increase (previous row: {times[-1]})")
+            continue
+        ncols = len(parts)
         times.append(t)
         if len(parts) > 1:
             names.append(parts[1])
     if not times:
         raise DataError(f"camera times: {path}: no rows")
-    return _ns_to_s(np.asarray(times)), (names if len(names) == len(times) else None)
+    return _ns_to_s(np.asarray(times)), (names if ncols == 2 else None), [f"dropped row {m}" for m in dropped]
 
 
 def _load_yaml(path: Path) -> dict:
@@ -171,32 +208,48 @@ def read_euroc_asl(path: str | Path, *, name: str | None = None, drop_bad_rows: 
     """Read an EuRoC ASL folder (the folder holding ``mav0``, or ``mav0`` itself).
 
     Needs ``imu0/data.csv``; reads, when present, ``state_groundtruth_estimate0/data.csv``,
-    ``cam0/data.csv`` (frame times; the images themselves need not be there),
-    ``cam0/sensor.yaml`` and ``imu0/sensor.yaml``.
+    ``cam0/data.csv`` (frame times; the images in ``cam0/data/`` need not be there, so a
+    folder without them is valid wherever only the frame times are needed),
+    ``cam0/sensor.yaml`` and ``imu0/sensor.yaml``.  What is absent is said in
+    ``Sequence.notes``.  A present but malformed file raises :class:`DataError` naming the
+    file and line (wrong column count, NaN, time not increasing, missing calibration field);
+    with ``drop_bad_rows=True`` bad table rows are dropped instead and each one is listed in
+    ``Sequence.notes``.
     """
     root = Path(path)
     mav0 = root / "mav0" if (root / "mav0").is_dir() else root
     imu_csv = mav0 / "imu0" / "data.csv"
     if not imu_csv.is_file():
         raise DataError(f"EuRoC ASL folder {root}: expected {imu_csv} (mav0/imu0/data.csv)")
-    t, gyro, accel = read_euroc_imu(imu_csv, drop_bad_rows=drop_bad_rows)
+    t, gyro, accel, dropped = _read_imu(imu_csv, drop_bad_rows, "EuRoC IMU")
     seq = Sequence(name=name or root.name, t=t, gyro=gyro, accel=accel, gravity=EUROC_GRAVITY)
+    seq.notes.extend(dropped)
     gt_csv = mav0 / "state_groundtruth_estimate0" / "data.csv"
     if gt_csv.is_file():
-        seq.truth = read_euroc_groundtruth(gt_csv, drop_bad_rows=drop_bad_rows)
+        seq.truth, dropped = _read_euroc_groundtruth(gt_csv, drop_bad_rows)
+        seq.notes.extend(dropped)
     else:
         seq.notes.append(f"no ground truth ({gt_csv} absent)")
     cam_csv = mav0 / "cam0" / "data.csv"
     if cam_csv.is_file():
-        seq.cam_t, names = read_camera_times(cam_csv)
+        seq.cam_t, names, dropped = _read_camera_times(cam_csv, drop_bad_rows)
+        seq.notes.extend(dropped)
         if names is not None:
             seq.image_files = [str(mav0 / "cam0" / "data" / n) for n in names]
+            if not (mav0 / "cam0" / "data").is_dir():
+                seq.notes.append(f"camera frame times only: image folder {mav0 / 'cam0' / 'data'} absent")
+    else:
+        seq.notes.append(f"no camera frame times ({cam_csv} absent)")
     cam_yaml = mav0 / "cam0" / "sensor.yaml"
     if cam_yaml.is_file():
         seq.camera, seq.R_cb, seq.lever_arm = read_euroc_camera_yaml(cam_yaml)
+    else:
+        seq.notes.append(f"no camera calibration ({cam_yaml} absent)")
     imu_yaml = mav0 / "imu0" / "sensor.yaml"
     if imu_yaml.is_file():
         seq.imu_noise = read_euroc_imu_yaml(imu_yaml)
+    else:
+        seq.notes.append(f"no IMU noise figures ({imu_yaml} absent)")
     return seq
 
 
@@ -229,11 +282,10 @@ def load_shared_euroc(sequence: str = "V1_01", *, root: str | Path | None = None
     return seq
 
 
-def _unit(q: np.ndarray, path: Path) -> np.ndarray:
+def _unit(q: np.ndarray, path: Path, lines: np.ndarray | None = None) -> np.ndarray:
     n = np.linalg.norm(q, axis=1)
     bad = np.nonzero(np.abs(n - 1.0) > 1e-2)[0]
     if len(bad):
-        raise DataError(
-            f"ground truth: {path}: quaternion of data row {bad[0] + 1} has norm {n[bad[0]]:.4f}, expected 1"
-        )
+        where = f"line {lines[bad[0]]}" if lines is not None else f"data row {bad[0] + 1}"
+        raise DataError(f"ground truth: {path}: quaternion of {where} has norm {n[bad[0]]:.4f}, expected 1")
     return q / n[:, None]
