@@ -1,0 +1,217 @@
+"""The image front end as one object: frames in, triplets out, cached on disk.
+
+Example::
+
+    frames, camera = euroc_frames()                       # the shared EuRoC excerpt
+    fe = FrontEnd(FrontEndConfig(), camera, dataset="euroc_V1_01_easy_micro")
+    tri = fe.triplets(frames[0], frames[5], frames[10])   # uv (M, 3, 2) undistorted pixels
+    uv, mask = tri.padded(100)                            # static shape for the filter
+
+Two cache levels, both on disk (:mod:`jaxnav.vision.cache`) and in memory: per-frame
+features (keypoints and descriptors: a frame shared by consecutive triplets is processed once)
+and per-triplet results (a second run reads them and touches no image at all).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from jaxnav.camera import PinholeCamera
+from jaxnav.vision import features as _features
+from jaxnav.vision.cache import DiskCache, array_fingerprint, cache_key, file_fingerprint
+from jaxnav.vision.features import Features, FrontEndConfig, NoMatchesError, PairMatch, match_features
+from jaxnav.vision.triplets import Triplets, chain_triplets
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One image: an id plus a file (``path``) or an in-memory grey array (``image``).
+
+    Attributes:
+        frame_id: unique name within the dataset (EuRoC: the ns timestamp of the file name).
+        path: image file (read as 8-bit grey).
+        image: ``(H, W)`` uint8 image (takes precedence over ``path``).
+        time: acquisition time in s, if known (informational).
+    """
+
+    frame_id: str
+    path: Path | None = None
+    image: np.ndarray | None = field(default=None, repr=False)
+    time: float | None = None
+
+    def load(self) -> np.ndarray:
+        """The 8-bit grey image ``(H, W)``."""
+        if self.image is not None:
+            return _features.to_gray_u8(self.image)
+        if self.path is None:
+            raise ValueError(f"frame {self.frame_id!r} has neither an image nor a path")
+        img = cv2.imread(str(self.path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise FileNotFoundError(f"frame {self.frame_id!r}: cannot read image {self.path}")
+        return img
+
+    def fingerprint(self, mode: str = "stat") -> dict[str, Any]:
+        """Cache fingerprint: of the array's content, or of the file (``mode`` ``stat``/``content``)."""
+        if self.image is not None:
+            return array_fingerprint(self.image)
+        if self.path is None:
+            raise ValueError(f"frame {self.frame_id!r} has neither an image nor a path")
+        return file_fingerprint(self.path, mode)
+
+
+def _camera_key(camera: PinholeCamera | None) -> dict[str, Any] | None:
+    if camera is None:
+        return None
+    return {
+        "fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "skew": camera.skew,
+        "width": camera.width, "height": camera.height, "distortion": list(camera.distortion),
+    }  # fmt: skip
+
+
+class FrontEnd:
+    """SIFT/ICIMGP + ratio test + RANSAC + chaining, with a disk cache.
+
+    Args:
+        config: front-end parameters.
+        camera: calibration (intrinsics and radtan distortion of the raw images); ``None``
+            for uncalibrated images (fundamental-matrix RANSAC on raw pixels).
+        dataset: dataset name, part of every cache key and the cache sub-folder.
+        cache_dir: cache folder (default :func:`~jaxnav.vision.cache.default_cache_dir`).
+        use_cache: ``False`` keeps results in memory only.
+        fingerprint: how image files are fingerprinted: ``"stat"`` (size + mtime, default)
+            or ``"content"`` (SHA-256 of the bytes).
+
+    Attributes:
+        detector_calls: number of images run through the detector by this object.
+        cache: the :class:`~jaxnav.vision.cache.DiskCache` (``None`` when disabled).
+    """
+
+    def __init__(
+        self,
+        config: FrontEndConfig | None = None,
+        camera: PinholeCamera | None = None,
+        *,
+        dataset: str = "unnamed",
+        cache_dir: str | Path | None = None,
+        use_cache: bool = True,
+        fingerprint: str = "stat",
+    ) -> None:
+        self.config = config or FrontEndConfig()
+        self.camera = camera
+        self.dataset = dataset
+        self.cache = DiskCache(cache_dir) if use_cache else None
+        self.fingerprint_mode = fingerprint
+        self.detector_calls = 0
+        self._features: dict[str, Features] = {}
+        self.model = self.config.model(camera)
+
+    # -- keys ---------------------------------------------------------------------------
+
+    def _frame_key(self, frame: Frame) -> dict[str, Any]:
+        return {"id": frame.frame_id, "fingerprint": frame.fingerprint(self.fingerprint_mode)}
+
+    def features_key(self, frame: Frame) -> str:
+        """Cache key of a frame's features."""
+        return cache_key({
+            "kind": "features", "dataset": self.dataset, "frame": self._frame_key(frame),
+            "config": self.config.detection_key(), "camera": _camera_key(self.camera),
+        })  # fmt: skip
+
+    def triplets_key(self, frames: tuple[Frame, Frame, Frame]) -> str:
+        """Cache key of the triplets of three frames."""
+        return cache_key({
+            "kind": "triplets", "dataset": self.dataset, "frames": [self._frame_key(f) for f in frames],
+            "config": self.config.key(), "camera": _camera_key(self.camera),
+        })  # fmt: skip
+
+    # -- work ---------------------------------------------------------------------------
+
+    def features(self, frame: Frame) -> Features:
+        """Keypoints and descriptors of ``frame`` (memory, then disk cache, then the detector)."""
+        key = self.features_key(frame)
+        if key in self._features:
+            return self._features[key]
+        feats: Features | None = None
+        if self.cache is not None:
+            arrays = self.cache.load(self.dataset, "features", key)
+            if arrays is not None:
+                feats = Features.from_arrays(arrays)
+        if feats is None:
+            self.detector_calls += 1
+            feats = _features.detect_and_describe(frame.load(), self.config, self.camera)
+            if self.cache is not None:
+                meta = {"frame_id": frame.frame_id, "config": self.config.detection_key()}
+                self.cache.store(self.dataset, "features", key, feats.to_arrays(), meta)
+        self._features[key] = feats
+        return feats
+
+    def match(self, frame_a: Frame, frame_b: Frame) -> PairMatch:
+        """Ratio test + RANSAC (+ relative pose) between two frames (not disk-cached)."""
+        return match_features(self.features(frame_a), self.features(frame_b), self.config, self.camera)
+
+    def triplets(self, frame_1: Frame, frame_2: Frame, frame_3: Frame, *, strict: bool = True) -> Triplets:
+        """Triplets of views 1, 2, 3 (order ``t1 < t2 < t3``), from the cache when possible.
+
+        Args:
+            frame_1, frame_2, frame_3: the three frames.
+            strict: raise :class:`~jaxnav.vision.features.NoMatchesError` (naming the frames
+                and the reason) when there is no triplet; ``False`` returns an empty result
+                (``count == 0``; its ``padded`` mask is all False).
+        """
+        frames = (frame_1, frame_2, frame_3)
+        ids = (frame_1.frame_id, frame_2.frame_id, frame_3.frame_id)
+        key = self.triplets_key(frames)
+        tri: Triplets | None = None
+        if self.cache is not None:
+            arrays = self.cache.load(self.dataset, "triplets", key)
+            if arrays is not None:
+                tri = Triplets.from_arrays(arrays)
+        if tri is None:
+            f = (self.features(frame_1), self.features(frame_2), self.features(frame_3))
+            m12 = match_features(f[0], f[1], self.config, self.camera)
+            m23 = match_features(f[1], f[2], self.config, self.camera)
+            tri = chain_triplets(f, m12, m23, self.config, self.camera, ids)
+            if self.cache is not None:
+                self.cache.store(self.dataset, "triplets", key, tri.to_arrays(), {"frames": ids, "info": tri.info})
+        if strict and tri.count == 0:
+            raise NoMatchesError(ids, tri.reason or "no triplets")
+        return tri
+
+    def triplets_padded(
+        self, frame_1: Frame, frame_2: Frame, frame_3: Frame, m_max: int
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        """``(uv (m_max, 3, 2) undistorted pixels, mask (m_max,), count)``; never raises for
+        a lack of matches (the mask is then all False)."""
+        tri = self.triplets(frame_1, frame_2, frame_3, strict=False)
+        uv, mask = tri.padded(m_max)
+        return uv, mask, tri.count
+
+
+def euroc_frames(root: str | Path | None = None, camera: str = "cam0") -> tuple[list[Frame], PinholeCamera]:
+    """Frames and calibration of an EuRoC ASL folder (default: the shared
+    ``euroc_V1_01_easy_micro/MicroEurocDataset`` under :func:`jaxnav.datasets.data_root`).
+
+    Frame ids are the ns timestamps of ``<camera>/data.csv``; ``time`` is in s.  Raises
+    :class:`jaxnav.datasets.DataError` when the folder or its files are missing.
+    """
+    from jaxnav.datasets import DataError, data_root, read_camera_times, read_euroc_camera_yaml
+
+    base = Path(root) if root is not None else data_root() / "euroc_V1_01_easy_micro" / "MicroEurocDataset"
+    mav0 = base / "mav0" if (base / "mav0").is_dir() else base
+    cam_dir = mav0 / camera
+    t, names = read_camera_times(cam_dir / "data.csv")
+    if names is None:
+        raise DataError(f"{cam_dir / 'data.csv'}: no file names")
+    cam, _, _ = read_euroc_camera_yaml(cam_dir / "sensor.yaml")
+    frames = [
+        Frame(frame_id=Path(n).stem, path=cam_dir / "data" / n, time=float(ti)) for n, ti in zip(names, t, strict=True)
+    ]
+    missing = [f.path for f in frames if f.path is not None and not f.path.is_file()]
+    if missing:
+        raise DataError(f"{len(missing)} images listed in {cam_dir / 'data.csv'} are missing, e.g. {missing[0]}")
+    return frames, cam
