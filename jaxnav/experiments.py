@@ -38,6 +38,7 @@ from jaxnav.sim import (
     simulate_run,
     world_arrays,
 )
+from jaxnav.tune import stack_inputs
 from jaxnav.types import InsOutput, NavState
 
 
@@ -301,16 +302,18 @@ def run_filter_seeds(
     modes: tuple[str, ...],
     *,
     independent_noise: bool = False,
+    noise: FilterNoise | None = None,
 ) -> dict[tuple[str, str], FilterStats]:
     """Run every ``(mode, method)`` on every seed of one world in this process.
 
     One compile per configuration (reused across seeds: the shapes do not change).  Returns
-    one :class:`FilterStats` per ``(mode, method)``.
+    one :class:`FilterStats` per ``(mode, method)``.  ``noise``: the filter's noise model
+    (default: the simulation's true noise, :func:`filter_noise`).
     """
     world = build_world(cfg)
     arrays = world_arrays(world)
     sim = jax.jit(simulate_run, static_argnames="cfg")
-    noise = filter_noise(cfg)
+    noise = filter_noise(cfg) if noise is None else noise
     kf_t = np.asarray(world.schedule.kf_t)
     stats = {(m, meth): FilterStats() for m in modes for meth in methods}
     for seed in seeds:
@@ -337,6 +340,26 @@ def run_filter_seeds(
                 if mode != "sequential" and meth != "ins":
                     st.loop += _loop_rows(np.asarray(nav_error(truth, out.nav_prior)), err, out, kf_t)
     return stats
+
+
+def simulated_batch(
+    cfg: SimConfig, seeds: list[int] | np.ndarray, updates: str = "sequential", *, independent_noise: bool = True
+) -> tuple[World, FilterInputs, NavState]:
+    """Filter inputs and keyframe truth of several runs of one world, stacked on axis 0.
+
+    ``independent_noise``: every update gets its own pixel noise (the filter's own model,
+    :func:`filter_inputs`).  Returns ``(world, inputs (B, ...), truth (B, K, ...))``.
+    """
+    world = build_world(cfg)
+    arrays = world_arrays(world)
+    sim = jax.jit(simulate_run, static_argnames="cfg")
+    ins, trs = [], []
+    for seed in seeds:
+        run = sim(arrays, jax.random.key(int(seed)), cfg=cfg)
+        key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
+        ins.append(filter_inputs(world, arrays, run, updates, fresh_noise_key=key))
+        trs.append(keyframe_truth(world, arrays, run))
+    return world, stack_inputs(ins), stack_inputs(trs)
 
 
 def _worker(args: tuple) -> dict:

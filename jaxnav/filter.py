@@ -69,6 +69,10 @@ class FilterConfig:
             (Gauss-Markov biases).  Static, because the noise pytree is traced.
         normalize_scale: divide each residual by the size of its camera-centre baselines,
             which makes it exactly invariant to the overall scale (see :func:`_residual_fn`).
+        checkpoint: wrap the camera-interval body (propagation plus updates) in
+            ``jax.checkpoint``: under ``jax.grad`` the backward pass recomputes each interval
+            instead of storing every IMU step's intermediates (memory ∝ keyframes, not IMU
+            steps); no effect on a forward-only run.
     """
 
     method: str = "trifocal"
@@ -80,6 +84,7 @@ class FilterConfig:
     normalize_scale: bool = True
     second_order_noise: bool | None = None
     discretization: str = "closed_form"
+    checkpoint: bool = True
 
     @property
     def uses_second_order_noise(self) -> bool:
@@ -178,8 +183,10 @@ class FilterOutput(NamedTuple):
     ``P_diag`` the posterior covariance diagonal ``(K, 15)``; ``P`` the full posterior
     ``(K, 15, 15)``; ``nis``, ``dof``, ``used`` ``(K, 2)`` for the (sequential, loop) updates
     (zero where none ran): NIS of the update at the prior, its scalar rows, the features that
-    entered it; ``feature_used`` ``(K, 2, M)`` which features passed the gate; ``finite``
-    ``(K,)`` every state and covariance entry finite.
+    entered it; ``logdet`` ``(K, 2)`` the log-determinant of that update's innovation
+    covariance (so ``−½ (nis + logdet + dof log 2π)`` is its log-likelihood);
+    ``feature_used`` ``(K, 2, M)`` which features passed the gate; ``finite`` ``(K,)`` every
+    state and covariance entry finite.
     """
 
     nav_prior: NavState
@@ -189,6 +196,7 @@ class FilterOutput(NamedTuple):
     nis: Array
     dof: Array
     used: Array
+    logdet: Array
     feature_used: Array
     finite: Array
 
@@ -297,7 +305,7 @@ def _triplet_update(
     uv: Array,
     mask: Array,
     loop: bool,
-) -> tuple[_Carry, Array, Array, Array]:
+) -> tuple[_Carry, Array, Array, Array, Array]:
     """One triplet update of the current state with past keyframes ``idx = (i1, i2)``;
     ``uv (M, 3, 2)`` the triplet's pixels, ``mask (M,)`` the valid features.
 
@@ -362,7 +370,7 @@ def _triplet_update(
         buf_p = c.buf_p.at[i2].add(d2[:3]).at[i1].add(d1[:3])
         buf_C = c.buf_C.at[i2].set(so3_exp(d2[3:]) @ c.buf_C[i2]).at[i1].set(so3_exp(d1[3:]) @ c.buf_C[i1])
         new = new._replace(P_lc=P_post[:15, 15:], P_cc=P_post[15:, 15:], buf_p=buf_p, buf_C=buf_C)
-    return new, first.nis, first.dof.astype(first.nis.dtype), first.used
+    return new, first.nis, first.dof.astype(first.nis.dtype), first.logdet, first.used
 
 
 def run_filter(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -> FilterOutput:
@@ -424,6 +432,7 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
         nav_prior = c.nav
         nis = jnp.zeros(2, dtype)
         dof = jnp.zeros(2, dtype)
+        logdet = jnp.zeros(2, dtype)
         M = sched.seq_mask.shape[1]
         used = jnp.zeros((2, M), dtype=bool)
         if cfg.method != "ins":
@@ -441,10 +450,11 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
 
                 def skip(cc: _Carry) -> tuple:
                     zero = jnp.zeros((), dtype)
-                    return cc, zero, zero, jnp.zeros(M, dtype=bool)
+                    return cc, zero, zero, zero, jnp.zeros(M, dtype=bool)
 
-                c, a, b, u = jax.lax.cond(flag[k], do, skip, c)
+                c, a, b, ld, u = jax.lax.cond(flag[k], do, skip, c)
                 nis, dof, used = nis.at[slot].set(a), dof.at[slot].set(b), used.at[slot].set(u)
+                logdet = logdet.at[slot].set(ld)
         # store the keyframe record (after its updates) and shift the clones
         Ppose = c.P_ll[POSE][:, POSE]
         if cfg.mode == "clone":
@@ -462,7 +472,7 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
             P_cc = jnp.block([[Ppose, c.P_lc[POSE, :6]], [c.P_lc[POSE, :6].T, c.P_cc[:6, :6]]])
             c = c._replace(P_lc=P_lc, P_cc=P_cc)
         fin = jnp.all(jnp.isfinite(c.P_ll)) & jnp.all(jnp.isfinite(c.nav.p))
-        return c, (nav_prior, c.nav, c.P_ll, nis, dof, used, fin)
+        return c, (nav_prior, c.nav, c.P_ll, nis, dof, logdet, used, fin)
 
     c, out0 = at_keyframe(c0, jnp.asarray(0))
 
@@ -471,8 +481,11 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
         c = propagate(c, imu_k)
         return at_keyframe(c, k)
 
+    if cfg.checkpoint:
+        body = jax.checkpoint(body)
     _, outs = jax.lax.scan(body, c, (jnp.arange(1, K), imu))
     outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], axis=0), out0, outs)
-    nav_prior, nav, P, nis, dof, feature_used, fin = outs
+    nav_prior, nav, P, nis, dof, logdet, feature_used, fin = outs
     used = jnp.sum(feature_used, axis=-1).astype(dtype)
-    return FilterOutput(nav_prior, nav, P, jnp.diagonal(P, axis1=1, axis2=2), nis, dof, used, feature_used, fin)
+    P_diag = jnp.diagonal(P, axis1=1, axis2=2)
+    return FilterOutput(nav_prior, nav, P, P_diag, nis, dof, used, logdet, feature_used, fin)

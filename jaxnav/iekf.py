@@ -43,6 +43,9 @@ class UpdateResult(NamedTuple):
         nis_per_feature: ``(N,)`` NIS of each feature with its own ``S_i`` (0 where masked).
         used: ``(N,)`` bool, feature entered the update (valid and inside the gate).
         dof: number of scalar rows used (``rows × used.sum()``).
+        logdet: ``log det S`` of the innovation covariance of the accepted rows (0 when none),
+            from the determinant lemma ``det S = det R · det(I + Lᵀ A L)``; with ``nis`` it
+            gives the Gaussian log-likelihood ``−½ (nis + logdet + dof log 2π)`` of the update.
     """
 
     dx: Array
@@ -51,6 +54,7 @@ class UpdateResult(NamedTuple):
     nis_per_feature: Array
     used: Array
     dof: Array
+    logdet: Array
 
 
 def small_cholesky(S: Array) -> Array:
@@ -150,7 +154,10 @@ def structured_update(
     dx = P_post @ b
     nis = jnp.sum(u[:, None] * zt * zt) - b @ P_post @ b
     dof = r * jnp.sum(used)
-    return UpdateResult(dx, P_post, nis, nis_i, used, dof)
+    # log det S = log det R + log det M (determinant lemma with P = L Lᵀ)
+    logdet_R = 2.0 * jnp.sum(u[:, None] * jnp.log(jnp.diagonal(Lr, axis1=-2, axis2=-1)))
+    logdet = logdet_R + 2.0 * jnp.sum(jnp.log(jnp.diagonal(Lm)))
+    return UpdateResult(dx, P_post, nis, nis_i, used, dof, logdet)
 
 
 def dense_update(P: ArrayLike, H: ArrayLike, z: ArrayLike, R: ArrayLike) -> tuple[Array, Array, Array]:

@@ -139,3 +139,35 @@ def plot_monte_carlo(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_tuning(
+    path: str | Path,
+    loss: np.ndarray,
+    params: dict[str, np.ndarray],
+    true: dict[str, float] | None = None,
+    title: str = "Noise tuning",
+) -> Path:
+    """Loss against step (left) and each parameter against step (right), as the ratio to its
+    true value when ``true`` is given, else to its initial value (log scale)."""
+    path = Path(path)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
+    steps = np.arange(len(loss))
+    axes[0].plot(steps, loss, "k-")
+    axes[0].set_xlabel("step")
+    axes[0].set_ylabel("loss")
+    axes[0].grid(alpha=0.3)
+    ref = "true" if true is not None else "initial"
+    for name, v in params.items():
+        base = true[name] if true is not None else v[0]
+        axes[1].semilogy(steps, v / base, label=name)
+    axes[1].axhline(1.0, color="k", lw=0.8)
+    axes[1].set_xlabel("step")
+    axes[1].set_ylabel(f"value / {ref} value")
+    axes[1].grid(alpha=0.3, which="both")
+    axes[1].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

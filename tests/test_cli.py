@@ -75,3 +75,27 @@ def test_simulate_bad_arguments(tmp_path):
     assert r.returncode != 0 and "--runs must be at least 1" in r.stderr
     r = _run(["simulate", "--method", "kalman", "--out", str(tmp_path / "z")], tmp_path)
     assert r.returncode != 0 and "--method 'kalman'" in r.stderr
+
+
+def test_tune_end_to_end(tmp_path):
+    """``jaxnav tune mems-loop``: per-step progress, report keys in physical units with the true
+    values, loss CSV/PNG, held-out metrics for the initial, tuned and true noise; the NLL falls
+    from the 5x start (Adam moves every log-σ by about the learning rate per step)."""
+    out = tmp_path / "tune"
+    r = _run(["tune", "mems-loop", "--duration", "3", "--runs", "1", "--holdout", "1", "--steps", "3",
+              "--out", str(out)], tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "step 3/3" in r.stdout and "tuned/true" in r.stdout
+    rep = json.loads((out / "report.json").read_text())
+    keys = set(rep["true_noise"])
+    assert keys == set(rep["initial_noise"]) == set(rep["tuned_noise"]) and "pixel_sigma_px" in keys
+    assert rep["initial_noise"]["pixel_sigma_px"] == 5 * rep["true_noise"]["pixel_sigma_px"]
+    assert rep["tuned_noise"]["pixel_sigma_px"] < rep["initial_noise"]["pixel_sigma_px"]
+    assert rep["loss_final"] < rep["loss_initial"] and rep["skipped_steps"] == []
+    for which in ("initial", "tuned", "true"):
+        assert rep["held_out"][which]["all_finite"] is True
+    rows = np.genfromtxt(out / "loss.csv", delimiter=",", names=True)
+    assert len(rows) == 3 and np.all(rows["finite"] == 1)
+    assert (out / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    bad = _run(["tune", "mems-loop", "--loss", "mse", "--out", str(tmp_path / "b")], tmp_path)
+    assert bad.returncode != 0 and "loss must be one of" in bad.stderr

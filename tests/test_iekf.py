@@ -55,6 +55,10 @@ def test_structured_equals_dense_reference(r):
     assert np.linalg.eigvalsh(Pp).min() > 0
     assert np.trace(Pp) <= np.trace(P)
     assert int(res.dof) == 40 * r
+    # log det S by the determinant lemma equals the dense (rN × rN) log-determinant
+    Hs = H.reshape(-1, P.shape[0])
+    S = Hs @ P @ Hs.T + np.asarray(jax.scipy.linalg.block_diag(*R))
+    assert float(res.logdet) == pytest.approx(np.linalg.slogdet(S)[1], rel=1e-10)
 
 
 def test_linear_gaussian_problem_equals_kalman_filter():

@@ -152,6 +152,22 @@ PRESETS: dict[str, SimConfig] = {
         init_yaw_sigma_deg=0.1,
         loop_interval=20.0,
     ),
+    # paper-loop geometry with a low-cost MEMS IMU (3× the white noise and 10× the bias random
+    # walks of the ADIS16448 datasheet values in EuRoC's sensor.yaml) and 0.5 px features: a
+    # world in which the IMU noise is visible in the innovations, used for noise tuning
+    # (jaxnav.tune; at paper-loop's tactical-grade IMU only the pixel noise is identifiable)
+    "mems-loop": SimConfig(
+        name="mems-loop",
+        duration=60.0,
+        imu_rate_hz=100.0,
+        pixel_sigma=0.5,
+        accel_bias_mg=3.0,
+        init_vel_sigma=0.015,
+        vrw=3 * 2.0e-3 * 60.0,
+        arw=3 * math.degrees(1.6968e-4) * 60.0,
+        accel_bias_rw=10 * 3.0e-3,
+        gyro_bias_rw=10 * 1.9393e-5,
+    ),
 }
 
 

@@ -1,0 +1,331 @@
+"""Gradient-based tuning of the noise parameters through the whole filter (issue 6).
+
+The filter (:func:`jaxnav.filter.run_filter`) is one differentiable JAX program, so a loss
+over an entire filtered sequence can be differentiated with respect to the noise model and
+minimized with optax.  The parameters are unconstrained logarithms of standard deviations
+(:class:`NoiseParams`); three losses are provided:
+
+* ``"nll"`` (:func:`nll_loss`): the negative log-likelihood of the innovations of every
+  update, ``½ Σ (νᵀ S⁻¹ ν + log det S + n log 2π)`` per scalar row.  It needs no ground truth
+  (the prediction-error decomposition of the likelihood of the measurements; for the
+  implicit constraints the "measurement" is the pseudo-measurement ``z = −h`` of MATH.md
+  §9.1, with ``S = H P Hᵀ + D R_y Dᵀ``).  It is only meaningful without χ² gating: a gate
+  would let the loss fall by rejecting features, so :func:`tune` turns the gate off.
+* ``"position"`` (:func:`position_loss`): mean squared position error at the keyframes, m².
+* ``"nees"`` (:func:`nees_loss`): ``(ln(ANEES / 15))²`` with the 15-state NEES averaged over
+  keyframes and sequences; zero for a consistent filter (it does not identify the noise by
+  itself: many settings are consistent).
+
+Memory under ``jax.grad`` is bounded by ``FilterConfig.checkpoint`` (on by default): the
+camera-interval body is rematerialized in the backward pass.  Several sequences of equal
+shapes are filtered one after another with ``lax.map`` (no ``vmap``: batched LAPACK kernels
+were seen to deadlock on small CPU machines).
+
+:func:`tune` runs Adam with global-norm clipping and a cosine learning-rate schedule inside
+``optax.apply_if_finite``: a step whose gradient is not finite leaves the parameters and the
+optimizer state unchanged and is reported in :class:`TuneResult`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax import Array
+
+from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter
+from jaxnav.ins import nav_error
+from jaxnav.types import ImuNoise, NavState
+
+LOSSES = ("nll", "position", "nees")
+
+
+class NoiseParams(NamedTuple):
+    """Unconstrained noise parameters: natural logarithms of standard deviations.
+
+    Attributes (each a scalar; ``exp`` gives the physical value):
+        log_accel_noise: accelerometer white-noise density ``σ_a``, m/s²/√Hz.
+        log_gyro_noise: gyro white-noise density ``σ_g``, rad/s/√Hz.
+        log_accel_bias_rw: accelerometer bias random-walk density ``σ_ba``, m/s³/√Hz.
+        log_gyro_bias_rw: gyro bias random-walk density ``σ_bg``, rad/s²/√Hz.
+        log_pixel_sigma: image noise ``σ_px``, px (1σ per coordinate).
+        log_P0_scale: scale ``s`` of the initial standard deviations (``P0 → s² P0``),
+            dimensionless; ``0`` keeps the given ``P0``.
+    """
+
+    log_accel_noise: Array
+    log_gyro_noise: Array
+    log_accel_bias_rw: Array
+    log_gyro_bias_rw: Array
+    log_pixel_sigma: Array
+    log_P0_scale: Array
+
+    @classmethod
+    def from_noise(cls, noise: FilterNoise, P0_scale: float = 1.0) -> NoiseParams:
+        """From the filter's :class:`~jaxnav.filter.FilterNoise` (physical units)."""
+        f = lambda x: jnp.log(jnp.asarray(x, dtype=jnp.result_type(float)))  # noqa: E731
+        imu = noise.imu
+        return cls(f(imu.sigma_a), f(imu.sigma_g), f(imu.sigma_ba), f(imu.sigma_bg), f(noise.pixel_sigma),
+                   f(P0_scale))  # fmt: skip
+
+    def to_noise(self, tau_a: float = math.inf, tau_g: float = math.inf) -> FilterNoise:
+        """The :class:`~jaxnav.filter.FilterNoise` these parameters stand for (differentiable)."""
+        e = jnp.exp
+        imu = ImuNoise(e(self.log_accel_noise), e(self.log_gyro_noise), e(self.log_accel_bias_rw),
+                       e(self.log_gyro_bias_rw), tau_a, tau_g)  # fmt: skip
+        return FilterNoise(imu, e(self.log_pixel_sigma))
+
+    def physical(self) -> dict[str, float]:
+        """Physical values, keyed by :data:`PHYSICAL_KEYS` (units in the names)."""
+        return {PHYSICAL_KEYS[k]: float(np.exp(np.asarray(v))) for k, v in self._asdict().items()}
+
+    @classmethod
+    def from_physical(cls, values: dict[str, float]) -> NoiseParams:
+        """Inverse of :meth:`physical`; a missing key raises ``KeyError`` naming it."""
+        out = {}
+        for k, name in PHYSICAL_KEYS.items():
+            if name not in values:
+                raise KeyError(f"noise value {name!r} missing (expected keys: {sorted(PHYSICAL_KEYS.values())})")
+            out[k] = jnp.log(jnp.asarray(float(values[name]), dtype=jnp.result_type(float)))
+        return cls(**out)
+
+    def scaled(self, factor: float, *, names: tuple[str, ...] | None = None) -> NoiseParams:
+        """Every (or the named) standard deviation multiplied by ``factor`` (``P0`` scale kept)."""
+        names = tuple(k for k in self._fields if k != "log_P0_scale") if names is None else names
+        return self._replace(**{k: getattr(self, k) + math.log(factor) for k in names})
+
+
+PHYSICAL_KEYS: dict[str, str] = {
+    "log_accel_noise": "accel_noise_density_m_s2_per_sqrt_hz",
+    "log_gyro_noise": "gyro_noise_density_rad_s_per_sqrt_hz",
+    "log_accel_bias_rw": "accel_bias_random_walk_m_s3_per_sqrt_hz",
+    "log_gyro_bias_rw": "gyro_bias_random_walk_rad_s2_per_sqrt_hz",
+    "log_pixel_sigma": "pixel_sigma_px",
+    "log_P0_scale": "initial_sigma_scale",
+}
+
+
+def filter_with(params: NoiseParams, inputs: FilterInputs, cfg: FilterConfig) -> FilterOutput:
+    """:func:`~jaxnav.filter.run_filter` of one sequence with the noise ``params`` (the ``P0``
+    scale applied to ``inputs.P0``); differentiable in ``params``."""
+    s = jnp.exp(params.log_P0_scale)
+    return run_filter(inputs._replace(P0=inputs.P0 * (s * s)), cfg, params.to_noise())
+
+
+def loss_terms(name: str, out: FilterOutput, truth: NavState | None = None) -> tuple[Array, Array]:
+    """``(numerator, denominator)`` of loss ``name`` for one filtered sequence; a batch's loss
+    is ``Σ num / Σ den`` (then ``(ln(·/15))²`` for ``"nees"``, :func:`finish_loss`).
+
+    * ``"nll"``: ``Σ ½ (NIS + log det S + dof log 2π)`` over the updates (the NIS and
+      ``log det S`` at the prior linearization, MATH.md §9.1) and the number of scalar rows.
+    * ``"position"``: ``Σ_k |p̂_k − p_k|²`` (m²) over keyframes after their updates, and ``K``.
+    * ``"nees"``: ``Σ_k δx_kᵀ P_k⁻¹ δx_k`` from the second keyframe on, and ``K − 1``.
+    """
+    if name == "nll":
+        return 0.5 * jnp.sum(out.nis + out.logdet + out.dof * jnp.log(2.0 * jnp.pi)), jnp.sum(out.dof)
+    if truth is None:
+        raise ValueError(f"loss {name!r} needs the ground truth at the keyframes")
+    if name == "position":
+        d = out.nav.p - truth.p
+        return jnp.sum(d * d), jnp.asarray(d.shape[0], d.dtype)
+    if name == "nees":
+        err = nav_error(truth, out.nav)[1:]
+        # one 15 × 15 Cholesky solve per keyframe, in sequence (no batched LAPACK kernel)
+        y = jax.lax.map(lambda a: jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a[0]), a[1]),
+                        (out.P[1:], err))  # fmt: skip
+        return jnp.sum(err * y), jnp.asarray(err.shape[0], err.dtype)
+    raise ValueError(f"loss must be one of {LOSSES}, got {name!r}")
+
+
+def finish_loss(name: str, ratio: Array) -> Array:
+    """The loss value from ``Σ num / Σ den`` of :func:`loss_terms`."""
+    return jnp.log(ratio / 15.0) ** 2 if name == "nees" else ratio
+
+
+def batch_loss(
+    name: str, params: NoiseParams, inputs: FilterInputs, cfg: FilterConfig, truth: NavState | None = None
+) -> Array:
+    """Loss ``name`` over a batch of sequences (leading axis ``B`` on every leaf of
+    ``inputs`` and ``truth``, :func:`stack_inputs`), filtered one after another with
+    ``lax.map``: memory and compile size do not grow with ``B``."""
+
+    def one(xs: tuple) -> tuple[Array, Array]:
+        inp, tr = xs
+        return loss_terms(name, filter_with(params, inp, cfg), tr)
+
+    num, den = jax.lax.map(one, (inputs, truth))
+    return finish_loss(name, jnp.sum(num) / jnp.sum(den))
+
+
+def nll_loss(params: NoiseParams, inputs: FilterInputs, cfg: FilterConfig) -> Array:
+    """Innovation negative log-likelihood per scalar row (nats) over a batch of sequences;
+    needs no ground truth (see :func:`loss_terms`)."""
+    return batch_loss("nll", params, inputs, cfg)
+
+
+def position_loss(params: NoiseParams, inputs: FilterInputs, cfg: FilterConfig, truth: NavState) -> Array:
+    """Mean squared keyframe position error, m², over a batch; ``truth`` ``(B, K, ...)``."""
+    return batch_loss("position", params, inputs, cfg, truth)
+
+
+def nees_loss(params: NoiseParams, inputs: FilterInputs, cfg: FilterConfig, truth: NavState) -> Array:
+    """``(ln(ANEES / 15))²``: the 15-state NEES averaged over keyframes (from the second on)
+    and sequences, against its expectation 15 for a consistent filter (MATH.md §13 item 15)."""
+    return batch_loss("nees", params, inputs, cfg, truth)
+
+
+def stack_inputs(items: list) -> Any:
+    """Stack a list of equal-shape pytrees (e.g. :class:`FilterInputs`) along a new axis 0."""
+    if not items:
+        raise ValueError("need at least one sequence")
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+
+
+@dataclass(frozen=True)
+class TuneConfig:
+    """Optimizer settings of :func:`tune`.
+
+    Attributes:
+        loss: ``"nll"``, ``"position"`` or ``"nees"``.
+        steps: optimizer steps.
+        learning_rate: Adam's peak step size in log-σ (0.1 changes a σ by about 10 % a step).
+        final_lr_fraction: the cosine schedule decays to this fraction of the peak.
+        clip_norm: global-norm clipping of the gradient.
+        batch_size: sequences per step (``None``: all of them every step); drawn with ``seed``.
+        seed: seed of the minibatch draws (the run is reproducible from it).
+        fixed: parameter names held at their initial values (default: the ``P0`` scale).
+        max_consecutive_errors: stop after this many non-finite steps in a row (each one is
+            skipped: parameters and optimizer state unchanged).
+    """
+
+    loss: str = "nll"
+    steps: int = 100
+    learning_rate: float = 0.1
+    final_lr_fraction: float = 0.1
+    clip_norm: float = 1.0
+    batch_size: int | None = None
+    seed: int = 0
+    fixed: tuple[str, ...] = ("log_P0_scale",)
+    max_consecutive_errors: int = 10
+
+    def __post_init__(self) -> None:
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.steps < 1:
+            raise ValueError(f"steps must be >= 1, got {self.steps}")
+        for name in self.fixed:
+            if name not in NoiseParams._fields:
+                raise ValueError(f"fixed: unknown parameter {name!r}; choose from {NoiseParams._fields}")
+
+
+class TuneResult(NamedTuple):
+    """Outcome of :func:`tune`: final parameters and one entry per step.
+
+    ``loss``/``grad_norm`` ``(steps,)`` at the parameters before each step; ``finite``
+    ``(steps,)`` whether that step's loss and gradient were finite (a non-finite step changes
+    nothing); ``params`` the parameters before each step (a :class:`NoiseParams` of
+    ``(steps,)`` arrays); ``skipped`` the indices of the non-finite steps.
+    """
+
+    final: NoiseParams
+    loss: np.ndarray
+    grad_norm: np.ndarray
+    finite: np.ndarray
+    params: NoiseParams
+    skipped: list[int]
+
+
+def optimizer(tc: TuneConfig) -> optax.GradientTransformation:
+    """Adam with global-norm clipping and a cosine schedule; a non-finite gradient leaves the
+    parameters and Adam's moments unchanged (``optax.apply_if_finite``; :func:`tune` stops
+    after ``tc.max_consecutive_errors`` of them in a row, before optax would pass one on)."""
+    schedule = optax.cosine_decay_schedule(tc.learning_rate, tc.steps, alpha=tc.final_lr_fraction)
+    inner = optax.chain(optax.clip_by_global_norm(tc.clip_norm), optax.adam(schedule))
+    return optax.apply_if_finite(inner, max_consecutive_errors=2**30)
+
+
+def _opt_key(tc: TuneConfig) -> TuneConfig:
+    """The fields of ``tc`` that the compiled step depends on (the others do not recompile)."""
+    return TuneConfig(loss=tc.loss, steps=tc.steps, learning_rate=tc.learning_rate,
+                      final_lr_fraction=tc.final_lr_fraction, clip_norm=tc.clip_norm, fixed=())  # fmt: skip
+
+
+@partial(jax.jit, static_argnames=("cfg", "tc"))
+def _step(params: NoiseParams, state: optax.OptState, free: NoiseParams, inp: FilterInputs,
+          truth: NavState | None, cfg: FilterConfig, tc: TuneConfig) -> tuple:  # fmt: skip
+    """One optimizer step (compiled once per filter config, optimizer settings and shapes)."""
+    value, g = jax.value_and_grad(batch_loss, argnums=1)(tc.loss, params, inp, cfg, truth)
+    g = jax.tree.map(lambda gi, m: jnp.where(m, gi, 0.0), g, free)
+    ok = jnp.isfinite(value) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(g)]))
+    gnorm = optax.tree.norm(jax.tree.map(lambda gi: jnp.where(ok, gi, 0.0), g))
+    g = jax.tree.map(lambda gi: jnp.where(ok, gi, jnp.nan), g)  # a non-finite loss skips the step too
+    updates, state = optimizer(tc).update(g, state, params)
+    return optax.apply_updates(params, updates), state, value, gnorm, ok
+
+
+def tune(
+    params0: NoiseParams,
+    inputs: FilterInputs,
+    cfg: FilterConfig,
+    tc: TuneConfig,
+    *,
+    truth: NavState | None = None,
+    progress: Callable[[int, float, NoiseParams], None] | None = None,
+) -> TuneResult:
+    """Minimize ``tc.loss`` over the noise parameters with optax.
+
+    Args:
+        params0: starting point.
+        inputs: a batch of sequences (leading axis ``B`` on every leaf, :func:`stack_inputs`).
+        cfg: the filter configuration; for ``"nll"`` its χ² gate is switched off (see the
+            module docstring).
+        tc: :class:`TuneConfig`.
+        truth: keyframe truth ``(B, K, ...)``, required by ``"position"`` and ``"nees"``.
+        progress: called after every step with ``(step, loss, params after the step)``.
+
+    Returns:
+        :class:`TuneResult`.
+    """
+    if tc.loss != "nll" and truth is None:
+        raise ValueError(f"loss {tc.loss!r} needs the ground truth (truth=...)")
+    if tc.loss == "nll":
+        cfg = dataclasses.replace(cfg, gate_probability=None)
+        truth = None
+    B = int(inputs.dts.shape[0])
+    bs = B if tc.batch_size is None else min(int(tc.batch_size), B)
+    free = NoiseParams(*(jnp.asarray(k not in tc.fixed) for k in NoiseParams._fields))
+    key = _opt_key(tc)
+    rng = np.random.default_rng(tc.seed)
+    # strong float dtype on every leaf: a weakly typed leaf would compile another program
+    params = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.result_type(float)), params0)
+    state = optimizer(key).init(params)
+    losses, norms, oks, hist = [], [], [], []
+    bad = 0
+    for i in range(tc.steps):
+        inp, tr = inputs, truth
+        if bs < B:
+            idx = np.sort(rng.choice(B, size=bs, replace=False))
+            inp = jax.tree.map(lambda x, idx=idx: x[idx], inputs)
+            tr = None if truth is None else jax.tree.map(lambda x, idx=idx: x[idx], truth)
+        hist.append(params)
+        params, state, value, gnorm, ok = _step(params, state, free, inp, tr, cfg=cfg, tc=key)
+        losses.append(float(value))
+        norms.append(float(gnorm))
+        oks.append(bool(ok))
+        bad = 0 if oks[-1] else bad + 1
+        if progress is not None:
+            progress(i, losses[-1], params)
+        if bad >= tc.max_consecutive_errors:
+            break
+    stacked = NoiseParams._make(np.asarray([float(getattr(h, k)) for h in hist]) for k in NoiseParams._fields)
+    finite = np.asarray(oks)
+    return TuneResult(params, np.asarray(losses), np.asarray(norms), finite, stacked,
+                      [int(i) for i in np.flatnonzero(~finite)])  # fmt: skip

@@ -1,0 +1,127 @@
+"""Noise tuning through the whole filter (issue 6): gradients, recovery, NaN safety."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from jaxnav.experiments import filter_noise, simulated_batch
+from jaxnav.filter import FilterConfig
+from jaxnav.sim import get_preset
+from jaxnav.tune import LOSSES, NoiseParams, TuneConfig, filter_with, finish_loss, loss_terms, nll_loss, tune
+
+MEMS = get_preset("mems-loop")
+NO_GATE = FilterConfig(gate_probability=None)
+RECOVERY = TuneConfig(steps=60, learning_rate=0.15)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """3 s of mems-loop with 12 feature slots: one sequence, small shapes (fast compiles)."""
+    cfg = MEMS.replace(duration=3.0, max_features=12)
+    _, inputs, truth = simulated_batch(cfg, [3])
+    return cfg, inputs, truth
+
+
+@pytest.fixture(scope="module")
+def recovery_data():
+    """4 runs of 20 s of mems-loop, independent image noise per update."""
+    cfg = MEMS.replace(duration=20.0)
+    _, inputs, _ = simulated_batch(cfg, range(4))
+    return inputs, NoiseParams.from_noise(filter_noise(cfg))
+
+
+def test_noise_params_round_trip():
+    noise = filter_noise(MEMS)
+    p = NoiseParams.from_noise(noise)
+    back = p.to_noise()
+    for a, b in zip(list(back.imu[:4]) + [back.pixel_sigma], list(noise.imu[:4]) + [noise.pixel_sigma], strict=True):
+        assert float(a) == pytest.approx(float(b), rel=1e-12)
+    phys = p.physical()
+    assert phys["pixel_sigma_px"] == pytest.approx(0.5)
+    assert phys["accel_noise_density_m_s2_per_sqrt_hz"] == pytest.approx(6.0e-3)
+    q = NoiseParams.from_physical(phys)
+    assert all(float(a) == pytest.approx(float(b), abs=1e-12) for a, b in zip(p, q, strict=True))
+    del phys["pixel_sigma_px"]
+    with pytest.raises(KeyError, match="pixel_sigma_px"):
+        NoiseParams.from_physical(phys)
+    s = p.scaled(5.0)
+    assert math.exp(float(s.log_gyro_noise - p.log_gyro_noise)) == pytest.approx(5.0)
+    assert float(s.log_P0_scale) == float(p.log_P0_scale)
+
+
+def test_loss_gradients_match_finite_differences(tiny):
+    """``check_grads`` (forward and reverse mode, first order) of the three losses of one
+    filtered sequence (stacked into one vector: one set of compiles) with respect to all six
+    log parameters, at a point 2x off the truth.
+
+    check_grads compares the JVP with central finite differences (step 1e-4 in log-sigma) and
+    the VJP with the JVP.  In float64 the central-difference truncation error is about
+    eps^2 |f'''| / 6, 1e-8 relative here, so rtol = 1e-5 leaves room for that and still
+    catches a wrong derivative (a missing chain-rule term is an O(1) relative error).  No χ²
+    gate: gating makes the losses piecewise in the set of features used.
+    """
+    _, inputs, truth = tiny
+    inp, tr = jax.tree.map(lambda x: x[0], (inputs, truth))
+    p = NoiseParams.from_noise(filter_noise(MEMS)).scaled(2.0)
+
+    @jax.jit
+    def losses(q: NoiseParams) -> jax.Array:
+        out = filter_with(q, inp, NO_GATE)
+        return jnp.stack([finish_loss(n, jnp.divide(*loss_terms(n, out, tr))) for n in LOSSES])
+
+    assert np.all(np.isfinite(np.asarray(losses(p))))
+    check_grads(losses, (p,), order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-5)
+
+
+def test_nll_is_lowest_near_the_true_pixel_noise(tiny):
+    """The innovation NLL (no truth needed) at the true pixel sigma beats 2x too small or too
+    large: the image noise dominates the innovations, so the NLL's curvature in it is large."""
+    _, inputs, _ = tiny
+    p = NoiseParams.from_noise(filter_noise(MEMS))
+    f = jax.jit(lambda q: nll_loss(q, inputs, NO_GATE))
+    at = float(f(p))
+    for k in (0.5, 2.0):
+        assert float(f(p.scaled(k, names=("log_pixel_sigma",)))) > at
+
+
+def test_nll_tuning_recovers_the_true_noise(recovery_data):
+    """Recovery (issue 6): 4 runs of 20 s of mems-loop (truth: the filter's own models,
+    independent image noise per update), every sigma started 5x too large, 60 Adam steps.
+
+    Tolerances from the Cramér-Rao bound of these data, ``sd(ln σ) = diag(F⁻¹)^½`` with ``F``
+    the Hessian of the total NLL at the truth (``benchmarks/bench_tune.py --crb``; measured
+    per 20 s run: σ_a 0.47, σ_g 0.12, σ_ba 0.13, σ_bg 0.48, σ_px 0.007, so for 4 runs 0.23,
+    0.06, 0.06, 0.24, 0.004).  Pixel σ, σ_g and σ_ba must come within 25 % (>= 3.5 CRB σ);
+    σ_a and σ_bg, which these data determine only to ±23 %, within 3 CRB σ (a factor 2.0),
+    i.e. well inside the 5x start.  Measured: 1.19, 0.96, 1.01, 1.16, 0.99 (all within 25 %).
+    """
+    inputs, true = recovery_data
+    res = tune(true.scaled(5.0), inputs, FilterConfig(), RECOVERY)
+    ratio = dict(zip(NoiseParams._fields, np.exp(np.asarray(res.final) - np.asarray(true)), strict=True))
+    print("tuned / true:", {k: round(float(v), 3) for k, v in ratio.items()})
+    assert not res.skipped and len(res.loss) == RECOVERY.steps
+    for k in ("log_pixel_sigma", "log_gyro_noise", "log_accel_bias_rw"):
+        assert abs(math.log(ratio[k])) < math.log(1.25), (k, ratio[k])
+    for k in ("log_accel_noise", "log_gyro_bias_rw"):
+        assert abs(math.log(ratio[k])) < 3 * 0.24, (k, ratio[k])
+    assert ratio["log_P0_scale"] == 1.0  # held fixed by default
+    assert res.loss[-1] < res.loss[0]
+
+
+def test_non_finite_gradient_is_skipped_and_reported(recovery_data):
+    """A step whose loss is not finite changes nothing: a P0 scale of e^400 overflows the
+    covariance to inf, so every step is non-finite; the parameters stay at the start, the
+    steps are reported, and the loop stops after ``max_consecutive_errors`` (same shapes and
+    optimizer settings as the recovery test, so the compiled step is reused)."""
+    inputs, true = recovery_data
+    p = true.scaled(5.0)._replace(log_P0_scale=jnp.asarray(400.0))
+    tc = TuneConfig(steps=RECOVERY.steps, learning_rate=RECOVERY.learning_rate, fixed=(), max_consecutive_errors=3)
+    res = tune(p, inputs, FilterConfig(), tc)
+    assert res.skipped == [0, 1, 2] and not res.finite.any() and len(res.loss) == 3
+    assert all(float(a) == float(b) for a, b in zip(res.final, p, strict=True))
