@@ -255,10 +255,13 @@ class _Carry(NamedTuple):
     P_lc: Array  # (15, 12): live × [clone A (k-1), clone B (k-2)]
     P_cc: Array  # (12, 12)
     Phi: Array  # (15, 15) transition since the previous keyframe (paper mode)
-    buf_p: Array  # (K, 3) keyframe positions (clone corrections applied in clone mode)
-    buf_C: Array  # (K, 3, 3)
-    buf_P21: Array  # (K, 6, 6) pose cross-covariance of keyframe k with k-1
-    buf_Pf: Array  # (K, 15, 15) full covariance of each keyframe (paper mode's P21 = Φ21 P11)
+    # keyframe records in R slots, keyframe k in slot k % R (R = K with loop updates, else 3:
+    # sequential triplets (k-2, k-1, k) need only the last two; a small carry also keeps the
+    # memory of jax.grad, which saves the carry of every checkpointed interval, O(K) not O(K²))
+    buf_p: Array  # (R, 3) keyframe positions (clone corrections applied in clone mode)
+    buf_C: Array  # (R, 3, 3)
+    buf_P21: Array  # (R, 6, 6) pose cross-covariance of keyframe k with k-1
+    buf_Pf: Array  # (R, 15, 6) pose columns P[:, pose] of each keyframe's covariance
 
 
 def _residual_fn(cfg: FilterConfig):  # noqa: ANN202
@@ -315,7 +318,8 @@ def _triplet_update(
     ``z_j = −h(x̂ ⊕ δ_j) + H_j δ_j`` against the same prior; the gate and the reported NIS
     are those of the first linearization (at the prior), the covariance that of the last.
     """
-    i1, i2 = idx[0], idx[1]
+    R = c.buf_p.shape[0]
+    i1, i2 = idx[0] % R, idx[1] % R
     y = jnp.stack([(uv[..., 0] - cam.cx) / cam.fx, (uv[..., 1] - cam.cy) / cam.fy], axis=-1)
     y = jnp.where(mask[:, None, None], y, 0.0)
     p0 = jnp.stack([c.buf_p[i1], c.buf_p[i2], c.nav.p])
@@ -344,8 +348,8 @@ def _triplet_update(
         P3c = c.P_lc  # live × [clone k-1 = t2, clone k-2 = t1]
         Pcc = c.P_cc
     else:  # stored keyframe covariances, P31 = P32 = 0 (MATH.md §9.3)
-        P22 = c.buf_Pf[i2][POSE][:, POSE]
-        P11 = c.buf_Pf[i1][POSE][:, POSE]
+        P22 = c.buf_Pf[i2][POSE]
+        P11 = c.buf_Pf[i1][POSE]
         P21 = c.buf_P21[i2]
         P3c = jnp.zeros((15, 12), dtype=c.P_ll.dtype)
         Pcc = jnp.block([[P22, P21], [P21.T, P11]])
@@ -398,7 +402,27 @@ def run_filter(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -
             raise ValueError(f"inputs.{name} must have shape ({n}, 3) like dts, got {shape}")
     if inputs.P0.shape != (15, 15):
         raise ValueError(f"inputs.P0 must be (15, 15), got {inputs.P0.shape}")
+    _check_sequential_triplets(inputs.schedule)
     return _run_filter(inputs, config, noise)
+
+
+def _check_sequential_triplets(sched: FilterSchedule) -> None:
+    """Sequential triplets must be ``(k-2, k-1, k)`` (the clones and the 3-slot keyframe
+    buffer rely on it); checked when the schedule is concrete (not under an outer jit)."""
+    if isinstance(sched.do_seq, jax.core.Tracer) or isinstance(sched.seq_idx, jax.core.Tracer):
+        return
+    do = np.asarray(sched.do_seq, dtype=bool)
+    if do.ndim != 1:  # a batch (e.g. inside lax.map) is checked per sequence elsewhere
+        return
+    idx = np.asarray(sched.seq_idx)
+    k = np.flatnonzero(do)
+    bad = k[(idx[k, 0] != k - 2) | (idx[k, 1] != k - 1)]
+    if len(bad):
+        j = int(bad[0])
+        raise ValueError(
+            f"schedule.seq_idx[{j}] = {idx[j].tolist()}: a sequential triplet ending at keyframe {j} must use "
+            f"keyframes ({j - 2}, {j - 1}); put other pairs in the loop part of the schedule"
+        )
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -406,14 +430,15 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
     nav0, P0, dts, gyro, accel, g_n, cam, sched = inputs
     K = sched.do_seq.shape[0]
     L = dts.shape[0] // (K - 1)
+    R = K if cfg.updates != "sequential" else min(K, 3)
     method: DiscretizationMethod = cfg.discretization  # type: ignore[assignment]
     dtype = P0.dtype
     z6 = jnp.zeros((6, 6), dtype=dtype)
     c0 = _Carry(
         nav=nav0, P_ll=P0, P_lc=jnp.zeros((15, 12), dtype), P_cc=jnp.zeros((12, 12), dtype),
-        Phi=jnp.eye(15, dtype=dtype), buf_p=jnp.zeros((K, 3), dtype), buf_C=jnp.zeros((K, 3, 3), dtype),
-        buf_P21=jnp.zeros((K, 6, 6), dtype),
-        buf_Pf=jnp.zeros((K, 15, 15), dtype),
+        Phi=jnp.eye(15, dtype=dtype), buf_p=jnp.zeros((R, 3), dtype), buf_C=jnp.zeros((R, 3, 3), dtype),
+        buf_P21=jnp.zeros((R, 6, 6), dtype),
+        buf_Pf=jnp.zeros((R, 15, 6), dtype),
     )  # fmt: skip
     imu = (gyro.reshape(K - 1, L, 3), accel.reshape(K - 1, L, 3), dts.reshape(K - 1, L))
 
@@ -460,11 +485,11 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
         if cfg.mode == "clone":
             P21 = c.P_lc[POSE, :6]  # live pose × clone A (= keyframe k-1)
         else:  # paper mode: P21 = Φ(t_k, t_k-1) P_k-1 (pure inertial propagation in between)
-            P21 = (c.Phi @ c.buf_Pf[jnp.maximum(k - 1, 0)])[POSE][:, POSE]
+            P21 = c.Phi[POSE] @ c.buf_Pf[jnp.maximum(k - 1, 0) % R]
         c = c._replace(
-            buf_p=c.buf_p.at[k].set(c.nav.p), buf_C=c.buf_C.at[k].set(c.nav.C),
-            buf_P21=c.buf_P21.at[k].set(jnp.where(k > 0, P21, z6)),
-            buf_Pf=c.buf_Pf.at[k].set(c.P_ll),
+            buf_p=c.buf_p.at[k % R].set(c.nav.p), buf_C=c.buf_C.at[k % R].set(c.nav.C),
+            buf_P21=c.buf_P21.at[k % R].set(jnp.where(k > 0, P21, z6)),
+            buf_Pf=c.buf_Pf.at[k % R].set(c.P_ll[:, POSE]),
         )  # fmt: skip
         if cfg.mode == "clone":
             A = c.P_ll[:, POSE]  # new clone A = current pose
