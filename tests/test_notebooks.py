@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 
@@ -38,3 +39,13 @@ def test_paper_simulation_notebook_runs():
     ins = stats[("loop", "ins")].summary()
     assert len(tri["loop_updates"]) >= 1
     assert tri["final_position_error_m"] < ins["final_position_error_m"]
+
+
+def test_noise_tuning_notebook_runs():
+    """Same data shapes and optimizer settings as tests/test_tune.py's recovery test (so the
+    compiled step is shared); 2 held-out runs."""
+    ns = _run("noise_tuning.ipynb", {"JAXNAV_NB_HELD_OUT": "2"})
+    assert ns["res"].skipped == []
+    assert abs(np.log(ns["ratio"]["pixel_sigma_px"])) < np.log(1.25)
+    rows = ns["rows"]
+    assert rows["tuned"]["nees_mean"] > rows["initial (5x)"]["nees_mean"]  # less conservative than the start
