@@ -415,6 +415,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default=None, help="output folder (default runs/tune-<preset>-<time>)")
     t.add_argument("--force", action="store_true", help="write into a non-empty output folder")
     t.set_defaults(func=cmd_tune)
+
+    from jaxnav.pipeline import add_run_parser
+
+    add_run_parser(sub)
     return p
 
 

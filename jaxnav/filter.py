@@ -318,8 +318,8 @@ def _triplet_update(
     ``z_j = −h(x̂ ⊕ δ_j) + H_j δ_j`` against the same prior; the gate and the reported NIS
     are those of the first linearization (at the prior), the covariance that of the last.
     """
-    R = c.buf_p.shape[0]
-    i1, i2 = idx[0] % R, idx[1] % R
+    slots = c.buf_p.shape[0]  # keyframe k is stored in slot k % slots
+    i1, i2 = idx[0] % slots, idx[1] % slots
     y = jnp.stack([(uv[..., 0] - cam.cx) / cam.fx, (uv[..., 1] - cam.cy) / cam.fy], axis=-1)
     y = jnp.where(mask[:, None, None], y, 0.0)
     p0 = jnp.stack([c.buf_p[i1], c.buf_p[i2], c.nav.p])

@@ -1,0 +1,319 @@
+"""``jaxnav run`` on real sequences: synthetic features along real trajectories
+(:mod:`jaxnav.sim.along`), real EqVIO tracks, IMU padding, faults and the CLI's errors.
+
+Every filter run here has the same shapes (K = 96 keyframes, L = 42 IMU steps per interval,
+M = 48 feature slots), so each method compiles once for the whole module: 1LoopDown at
+0.2 s keyframes (every 10th frame of the 50 Hz camera), EuRoC V1_01 and the EqVIO replay at
+0.2 s (every 4th frame of 20 Hz); 96 keyframes are 19 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+import pytest
+
+from jaxnav import pipeline as pl
+from jaxnav.sim import along
+
+from .conftest import require_data
+
+K, L, M = 96, 42, 48
+
+
+def _prep(dataset: str, path: str, **kw):
+    require_data()
+    seq, tracks = pl.load_dataset(dataset, path)
+    kw.setdefault("keyframe_every", 10 if dataset == "sfly" else 4)
+    return pl.prepare(dataset, seq, tracks=tracks, num_keyframes=K, pad_to=L, max_features=M, **kw)
+
+
+@pytest.fixture(scope="module")
+def sfly():
+    return _prep("sfly", "shared")
+
+
+@pytest.fixture(scope="module")
+def sfly_ins(sfly):
+    return pl.run_method(sfly, "ins", timing=False)
+
+
+def _ate(prep, r) -> float:
+    return pl.summarize(prep, r)["ate_rmse_m"]
+
+
+# ---- along.py -----------------------------------------------------------------------------
+
+
+def test_interpolate_truth_slerp_and_spline():
+    """Midway between two truth samples rotating about z by 0.2 rad, slerp gives exactly the
+    0.1 rad rotation (a linear blend of DCMs would not be orthonormal); a quadratic position
+    track is reproduced by the cubic spline to rounding; a time across a long gap is invalid."""
+    from jaxnav.types import GroundTruth
+
+    t = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 10.0])
+    yaw = 0.2 * t
+    q = np.stack([np.cos(yaw / 2), 0 * t, 0 * t, np.sin(yaw / 2)], axis=1)
+    p = np.stack([t**2, 2 * t, 0 * t], axis=1)
+    at = along.interpolate_truth(GroundTruth(t=t, p=p, q_wxyz=q), np.array([0.5, 2.5, 7.0]), max_gap=1.5)
+    c, s = math.cos(0.1), math.sin(0.1)
+    np.testing.assert_allclose(at.C[0], [[c, -s, 0], [s, c, 0], [0, 0, 1]], atol=1e-12)
+    assert abs(at.p[1, 0] - 6.25) < 0.05 and abs(at.p[1, 1] - 5.0) < 1e-12
+    np.testing.assert_allclose(at.v[1, 1], 2.0, atol=1e-9)  # spline derivative where no truth v
+    assert at.valid.tolist() == [True, True, False]
+
+
+def test_synthetic_observations_satisfy_the_trifocal_constraint(sfly):
+    """Noise-free synthetic pixels at the true poses: the trifocal residual of every scheduled
+    triplet is zero to rounding (it would not be with a wrong frame, extrinsic or pixel
+    convention), and the noisy ones are O(1 px / f) away."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxnav.constraints import trifocal_residual
+
+    seq = sfly.seq
+    kf_t = sfly.kf_t[:12]
+    from jaxnav.camera import PinholeCamera
+
+    cam = PinholeCamera(fx=450.0, fy=450.0, cx=375.5, cy=239.5, width=752, height=480)
+    R_cb = along.downward_R_cb(seq.accel)
+    tr = along.synthetic_along(seq.truth, kf_t, cam, R_cb, np.zeros(3), pixel_sigma=0.0, max_features=M)
+    sch = tr.schedule
+    ks = np.nonzero(np.asarray(sch.do_seq))[0]
+    assert len(ks) >= 8
+
+    @jax.jit
+    def residual(p, C, y):  # one compile: every triplet padded to M slots
+        return trifocal_residual(p, C, y, R_cb=jnp.asarray(R_cb), lever_arm=jnp.zeros(3))
+
+    worst = 0.0
+    for k in ks:
+        i1, i2 = (int(x) for x in np.asarray(sch.seq_idx[k]))
+        uv = np.asarray(sch.seq_uv[k])
+        y = np.stack([(uv[..., 0] - cam.cx) / cam.fx, (uv[..., 1] - cam.cy) / cam.fy], axis=-1)
+        idx = [i1, i2, int(k)]
+        r = np.asarray(residual(jnp.asarray(tr.truth.p[idx]), jnp.asarray(tr.truth.C[idx]), jnp.asarray(y)))
+        worst = max(worst, float(np.abs(r[np.asarray(sch.seq_mask[k])]).max()))
+    assert worst < 1e-10, worst
+
+
+# ---- IMU intervals --------------------------------------------------------------------------
+
+
+def _irregular_imu(seed: int = 0):
+    rng = np.random.default_rng(seed)
+    dt = 0.005 * (1 + 0.2 * rng.uniform(-1, 1, 400))
+    dt[[50, 51, 52, 200]] *= 3.0  # gaps: unequal sample counts between keyframes
+    t = 100.0 + np.concatenate([[0.0], np.cumsum(dt)])
+    n = len(t)
+    gyro = 0.3 * np.stack([np.sin(t), np.cos(0.7 * t), 0.2 * np.sin(2 * t)], 1) + 0.01 * rng.standard_normal((n, 3))
+    accel = np.array([0.0, 0.0, 9.81]) + 0.5 * np.stack([np.cos(t), np.sin(1.3 * t), 0 * t], 1)
+    return t, gyro, accel
+
+
+def _ins_vs_run_ins(t, gyro, accel, kf_t, ref_t, ref_gyro, ref_accel, pad_to):
+    import jax.numpy as jnp
+
+    from jaxnav.camera import PinholeCamera
+    from jaxnav.filter import FilterConfig, FilterNoise, FilterSchedule, run_filter
+    from jaxnav.ins import run_ins
+    from jaxnav.rotations import euler_zyx_to_dcm
+    from jaxnav.types import ImuNoise, NavState, Sequence
+
+    seq = Sequence(name="irregular", t=t, gyro=gyro, accel=accel)
+    Kk = len(kf_t)
+    sched = FilterSchedule(jnp.zeros(Kk, bool), jnp.zeros((Kk, 2), jnp.int32), jnp.zeros((Kk, 4, 3, 2)),
+                           jnp.zeros((Kk, 4), bool), jnp.zeros(Kk, bool), jnp.zeros((Kk, 2), jnp.int32),
+                           jnp.zeros((Kk, 4, 3, 2)), jnp.zeros((Kk, 4), bool))  # fmt: skip
+    nav0 = NavState(jnp.array([1.0, 2.0, 3.0]), jnp.array([0.5, -0.2, 0.1]), euler_zyx_to_dcm(0.1, -0.05, 0.7),
+                    jnp.array([0.01, 0.02, -0.03]), jnp.array([1e-3, -2e-3, 5e-4]))  # fmt: skip
+    noise = ImuNoise(0.01, 1e-3, 1e-3, 1e-5)
+    cam = pl.filter_camera_from(PinholeCamera(1.0, 1.0, 0.0, 0.0, 2, 2), np.eye(3), np.zeros(3))
+    inputs, iv, _ = pl.filter_inputs_from_sequence(seq, kf_t, sched, cam, np.eye(15) * 1e-4, nav0=nav0, pad_to=pad_to)
+    assert len(set(iv.counts.tolist())) > 1 and (iv.dts == 0).any()  # really unequal, really padded
+    out = run_filter(inputs, FilterConfig(method="ins"), FilterNoise(noise, jnp.asarray(1.0)))
+    i0 = int(np.searchsorted(ref_t, kf_t[0]))
+    i1 = int(np.searchsorted(ref_t, kf_t[-1]))
+    ref = run_ins(nav0, np.eye(15) * 1e-4, ref_t[i0 : i1 + 1], ref_gyro[i0 : i1 + 1], ref_accel[i0 : i1 + 1], noise,
+                  gravity=(0.0, 0.0, -9.80665))  # fmt: skip
+    at = np.searchsorted(ref_t[i0 : i1 + 1], kf_t)
+    np.testing.assert_allclose(np.asarray(out.nav.p), np.asarray(ref.nav.p)[at], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(np.asarray(out.nav.C), np.asarray(ref.nav.C)[at], atol=1e-11, rtol=0)
+    Pr = np.asarray(ref.P)[at]
+    np.testing.assert_allclose(np.asarray(out.P), Pr, rtol=1e-9, atol=1e-12 * np.abs(Pr).max())
+
+
+def test_padding_unequal_intervals_matches_run_ins():
+    """Keyframes on IMU samples with unequal sample counts between them (irregular stamps and
+    gaps), padded with dt = 0 steps: the filter's INS equals run_ins over the raw samples to
+    1e-9 m (both integrate the same samples in the same order; padding adds exact no-ops)."""
+    t, gyro, accel = _irregular_imu()
+    kf_t = t[[10, 47, 90, 130, 176, 199, 240, 290]]
+    _ins_vs_run_ins(t, gyro, accel, kf_t, t, gyro, accel, pad_to=60)
+
+
+def test_keyframe_between_samples_splits_the_held_sample():
+    """Keyframe times between IMU stamps: the interval is split there and both parts hold the
+    earlier sample, i.e. the same as run_ins over the record with that held sample inserted at
+    each keyframe time (1e-9 m)."""
+    t, gyro, accel = _irregular_imu(1)
+    kf_t = 0.4 * t[[10, 47, 90, 130, 176, 199, 240, 290]] + 0.6 * t[[11, 48, 91, 131, 177, 200, 241, 291]]
+    j = np.searchsorted(t, kf_t) - 1
+    ref_t = np.concatenate([t, kf_t])
+    order = np.argsort(ref_t, kind="stable")
+    ref_g = np.concatenate([gyro, gyro[j]])[order]
+    ref_a = np.concatenate([accel, accel[j]])[order]
+    _ins_vs_run_ins(t, gyro, accel, kf_t, ref_t[order], ref_g, ref_a, pad_to=60)
+
+
+def test_clean_imu_drops_nan_and_duplicates_and_reports_gaps():
+    t, gyro, accel = _irregular_imu()
+    t2 = np.insert(t, 100, t[99])  # duplicated stamp
+    g2 = np.insert(gyro, 100, gyro[99], axis=0)
+    a2 = np.insert(accel, 100, accel[99], axis=0)
+    g2[7, 1] = np.nan
+    tc, gc, ac, notes = pl.clean_imu(t2, g2, a2, gap_factor=2.0)
+    assert len(tc) == len(t) - 1 and np.all(np.diff(tc) > 0) and np.isfinite(gc).all()
+    text = " ".join(notes)
+    assert "NaN" in text and "duplicates" in text and "gaps" in text
+
+
+# ---- real sequences -------------------------------------------------------------------------
+
+
+def test_sfly_1loopdown_synthetic_trifocal_and_threeview_beat_ins(sfly, sfly_ins):
+    """1LoopDown (real IMU, Vicon truth, synthetic 50 Hz downward camera): INS only drifts by
+    tens of metres in 19 s (ATE 54.5 m: uncompensated 0.014 rad/s gyro bias, 2 % accelerometer
+    scale); trifocal updates keep the ATE 116x lower (0.47 m; 0.58 m with another landmark and
+    noise seed), three-view 21x (2.55 m), measured 2026-12-13.  Asserted: 20x and 5x, which
+    a filter that is lost (gate rejecting every feature after the 2 s hover near t = 10 s, as
+    with a 5x smaller accelerometer noise: 6.3 m) fails, with margin for the realization."""
+    ins = _ate(sfly, sfly_ins)
+    res = {m: pl.run_method(sfly, m, timing=(m == "trifocal"), max_timed=6) for m in ("threeview", "trifocal")}
+    tri, tv = _ate(sfly, res["trifocal"]), _ate(sfly, res["threeview"])
+    print(f"\n1LoopDown ATE: ins {ins:.3f} m, threeview {tv:.3f} m ({ins / tv:.1f}x), trifocal {tri:.3f} m "
+          f"({ins / tri:.1f}x)")  # fmt: skip
+    assert ins > 10.0
+    assert tri < ins / 20 and tv < ins / 5
+    for r in res.values():
+        assert r.finite and r.ran.sum() > K / 3
+    e = pl.summarize(sfly, res["trifocal"])
+    assert e["update_time_ms_median"] is not None and 0 < e["update_time_ms_median"] <= e["update_time_ms_max"]
+
+
+def test_vanishing_features_are_skipped_without_nan(sfly, sfly_ins):
+    """No features for 3 s (keyframes 8-11 s after the start): every triplet touching those
+    keyframes is unscheduled, so the filter skips them (dof 0) and coasts on the INS; the
+    output stays finite and, with updates before and after, far below INS only."""
+    prep = pl.prepare("sfly", sfly.seq, keyframe_every=10, num_keyframes=K, pad_to=L, max_features=M,
+                      blackout=[(8.0, 11.0)])  # fmt: skip
+    rel = prep.kf_t - prep.kf_t[0]
+    dark = (rel >= 8.0) & (rel <= 11.0)
+    assert prep.extra["zero_feature_keyframes"] == dark.sum() > 10
+    r = pl.run_method(prep, "trifocal", timing=False)
+    hit = np.zeros(K, bool)
+    for k in range(2, K):
+        hit[k] = dark[k - 2 : k + 1].any()
+    assert not np.asarray(prep.inputs.schedule.do_seq)[hit].any()
+    assert np.all(np.asarray(r.out.dof)[hit] == 0)
+    assert r.ran[~hit].sum() > K / 3
+    assert r.finite and np.isfinite(r.p).all() and np.isfinite(np.asarray(r.out.P)).all()
+    ate, ins = _ate(prep, r), _ate(sfly, sfly_ins)
+    print(f"\n1LoopDown with a 3 s feature blackout: trifocal ATE {ate:.3f} m (INS only {ins:.3f} m)")
+    assert ate < ins / 5
+
+
+def test_euroc_v101_synthetic_runs_finite_beats_ins_and_writes_outputs(tmp_path):
+    """EuRoC V1_01 (shared copy, 6-25 s: the MAV moves), cam0 with the real intrinsics and
+    T_BS looking at a synthetic room: trifocal ATE 0.46 m, 6.7x below INS only (3.10 m),
+    measured; asserted 3x.  The outputs (report.json, TUM trajectories, figures) are written and hold
+    no NaN."""
+    prep = _prep("euroc", "V1_01", start=6.0)
+    res = {m: pl.run_method(prep, m, timing=(m == "trifocal"), max_timed=4) for m in ("ins", "trifocal")}
+    ins, tri = _ate(prep, res["ins"]), _ate(prep, res["trifocal"])
+    print(f"\nEuRoC V1_01 ATE: ins {ins:.3f} m, trifocal {tri:.3f} m ({ins / tri:.1f}x)")
+    assert res["trifocal"].finite and tri < ins / 3
+    rep = pl.write_outputs(tmp_path, prep, res)
+    on_disk = json.loads((tmp_path / "report.json").read_text())
+    assert on_disk["methods"]["trifocal"]["ate_rmse_m"] == pytest.approx(tri)
+    for key in ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "update_time_ms_median",
+                "update_time_ms_max", "features_per_update_mean"):  # fmt: skip
+        assert math.isfinite(rep["methods"]["trifocal"][key])
+    tum = np.loadtxt(tmp_path / "trajectory_trifocal.tum")
+    assert tum.shape == (K, 8) and np.isfinite(tum).all()
+    np.testing.assert_allclose(tum[:, 0], prep.kf_t)  # the dataset's own clock
+    np.testing.assert_allclose(np.linalg.norm(tum[:, 4:], axis=1), 1.0, atol=1e-12)
+    for name in ("features_per_update.png", "update_time.png", "position_error.png", "truth.tum"):
+        assert (tmp_path / name).stat().st_size > 0
+
+
+def test_eqvio_real_tracks_run_finite_and_beat_ins():
+    """EqVIO's real feature tracks (first 30 s of V1_01, from 5 s): trifocal with real
+    features stays finite: ATE 0.11 m against 3.43 m for INS only (32x, measured); asserted
+    4x (the tracks carry real outliers and real pixel errors, hence the margin)."""
+    prep = _prep("eqvio", "shared", features="tracks", start=5.0)
+    assert prep.extra["scheduled_sequential"] > K / 2
+    res = {m: pl.run_method(prep, m, timing=False) for m in ("ins", "trifocal")}
+    ins, tri = _ate(prep, res["ins"]), _ate(prep, res["trifocal"])
+    print(f"\nEqVIO tracks ATE: ins {ins:.3f} m, trifocal {tri:.3f} m ({ins / tri:.1f}x)")
+    assert res["trifocal"].finite and tri < ins / 4
+
+
+# ---- the command -----------------------------------------------------------------------------
+
+
+def _args(**kw) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="command")
+    pl.add_run_parser(sub)
+    argv = ["run", kw.pop("dataset"), kw.pop("path")]
+    for k, v in kw.items():
+        argv += [f"--{k}"] if v is True else [f"--{k}", str(v)]
+    return p.parse_args(argv)
+
+
+def test_cmd_run_missing_path_exits_with_a_clear_message(tmp_path):
+    missing = tmp_path / "no_such_folder"
+    with pytest.raises(SystemExit) as e:
+        pl.cmd_run(_args(dataset="euroc", path=str(missing), out=str(tmp_path / "o1")))
+    assert str(missing) in str(e.value.code) and "does not exist" in str(e.value.code)
+    with pytest.raises(SystemExit) as e:
+        pl.cmd_run(_args(dataset="sfly", path=str(missing), out=str(tmp_path / "o2")))
+    assert str(missing) in str(e.value.code)
+
+
+def test_cmd_run_missing_calibration_and_bad_imu_rows(tmp_path):
+    """An ASL folder with IMU and truth but no cam0/sensor.yaml: a clear message, no
+    traceback; a NaN IMU row: the reader's message, naming the file and line."""
+    mav0 = tmp_path / "seq" / "mav0"
+    (mav0 / "imu0").mkdir(parents=True)
+    (mav0 / "state_groundtruth_estimate0").mkdir()
+    (mav0 / "cam0").mkdir()
+    t = (1_000_000_000 + np.arange(400) * 5_000_000).astype(np.int64)
+    rows = [f"{ti},0,0,0,0,0,9.81" for ti in t]
+    (mav0 / "imu0" / "data.csv").write_text("#t,wx,wy,wz,ax,ay,az\n" + "\n".join(rows) + "\n")
+    gt = [f"{ti},{i * 1e-3},0,1,1,0,0,0,0.2,0,0,0,0,0,0,0,0" for i, ti in enumerate(t)]
+    (mav0 / "state_groundtruth_estimate0" / "data.csv").write_text("\n".join(gt) + "\n")
+    (mav0 / "cam0" / "data.csv").write_text("\n".join(f"{ti},{ti}.png" for ti in t[::10]) + "\n")
+    with pytest.raises(SystemExit) as e:
+        pl.cmd_run(_args(dataset="euroc", path=str(tmp_path / "seq"), out=str(tmp_path / "o")))
+    assert "no camera calibration" in str(e.value.code)
+    rows[50] = f"{t[50]},nan,0,0,0,0,9.81"
+    (mav0 / "imu0" / "data.csv").write_text("\n".join(rows) + "\n")
+    with pytest.raises(SystemExit) as e:
+        pl.cmd_run(_args(dataset="euroc", path=str(tmp_path / "seq"), out=str(tmp_path / "o"), force=True))
+    assert "data.csv" in str(e.value.code)
+
+
+def test_cmd_run_refuses_a_non_empty_out(tmp_path):
+    require_data()
+    out = tmp_path / "full"
+    out.mkdir()
+    (out / "x").write_text("keep")
+    with pytest.raises(SystemExit) as e:
+        pl.cmd_run(_args(dataset="sfly", path="shared", out=str(out)))
+    assert "not empty" in str(e.value.code)
