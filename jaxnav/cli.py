@@ -17,29 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _configure_jax() -> None:
-    """float64 on; and, unless the user set it, single-threaded Eigen in XLA:CPU, whose
-    multi-threaded pool can deadlock on large vmapped scans (seen here with 200 vmapped INS
-    runs on 2 cores).  Must run before JAX creates its CPU client."""
-    import os
-
-    if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-
-
-def _prepare_out(out: Path, force: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise SystemExit(f"jaxnav: --out {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise SystemExit(
-            f"jaxnav: output folder {out} is not empty; choose another --out or pass --force "
-            "to overwrite the files jaxnav writes there"
-        )
-    out.mkdir(parents=True, exist_ok=True)
+from jaxnav._cli_util import configure_jax as _configure_jax
+from jaxnav._cli_util import json_default as _json_default
+from jaxnav._cli_util import prepare_out as _prepare_out
+from jaxnav._cli_util import print_table as _print_table
 
 
 def _out_folder(args: argparse.Namespace, name: str) -> Path:
@@ -47,6 +28,21 @@ def _out_folder(args: argparse.Namespace, name: str) -> Path:
     out = Path(args.out) if args.out else Path("runs") / f"simulate-{name}-{datetime.now():%Y%m%d-%H%M%S}"
     _prepare_out(out, args.force)
     return out
+
+
+def _preset(name: str, duration: float | None):  # noqa: ANN202
+    """The preset called ``name`` with ``--duration`` applied; a clear exit on bad values."""
+    from jaxnav.sim import get_preset
+
+    try:
+        cfg = get_preset(name)
+    except ValueError as e:
+        raise SystemExit(f"jaxnav: {e}") from None
+    if duration is not None:
+        if duration <= 0:
+            raise SystemExit("jaxnav: --duration must be positive")
+        cfg = cfg.replace(duration=duration)
+    return cfg
 
 
 def _build_world(cfg):  # noqa: ANN001, ANN202
@@ -71,29 +67,14 @@ def _write_trajectory_csv(
                         *(f"{x:.6f}" for x in sigma_p[j])])  # fmt: skip
 
 
-def _print_table(rows: list[tuple[str, ...]]) -> None:
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    for k, r in enumerate(rows):
-        print("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))
-        if k == 0:
-            print("  ".join("-" * w for w in widths))
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Simulate a preset and navigate it (INS only), write report, CSV and figures."""
     _configure_jax()
     from jaxnav import plots
     from jaxnav.experiments import FILTER_METHODS, monte_carlo_ins
-    from jaxnav.sim import get_preset, world_arrays
+    from jaxnav.sim import world_arrays
 
-    try:
-        cfg = get_preset(args.preset)
-    except ValueError as e:
-        raise SystemExit(f"jaxnav: {e}") from None
-    if args.duration is not None:
-        if args.duration <= 0:
-            raise SystemExit("jaxnav: --duration must be positive")
-        cfg = cfg.replace(duration=args.duration)
+    cfg = _preset(args.preset, args.duration)
     if args.runs < 1:
         raise SystemExit("jaxnav: --runs must be at least 1")
     methods = FILTER_METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
@@ -252,17 +233,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     _configure_jax()
     from jaxnav import plots
     from jaxnav.experiments import filter_config, filter_noise, run_filter_seeds, simulated_batch
-    from jaxnav.sim import get_preset
     from jaxnav.tune import LOSSES, PHYSICAL_KEYS, NoiseParams, TuneConfig, tune
 
-    try:
-        cfg = get_preset(args.target)
-    except ValueError as e:
-        raise SystemExit(f"jaxnav: tune: {e} (real-data tuning: see `jaxnav tune --help`)") from None
-    if args.duration is not None:
-        if args.duration <= 0:
-            raise SystemExit("jaxnav: --duration must be positive")
-        cfg = cfg.replace(duration=args.duration)
+    cfg = _preset(args.target, args.duration)
     for name, v in (("--steps", args.steps), ("--runs", args.runs), ("--holdout", args.holdout)):
         if v < 1:
             raise SystemExit(f"jaxnav: {name} must be at least 1")
@@ -364,14 +337,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
     _print_table(rows)
     print(f"\n[jaxnav] wrote {out}/report.json, loss.csv, loss.png ({time.perf_counter() - t0:.1f} s)")
     return 0
-
-
-def _json_default(o: object) -> object:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, tuple | list):
-        return list(o)
-    return str(o)
 
 
 def build_parser() -> argparse.ArgumentParser:

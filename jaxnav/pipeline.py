@@ -61,6 +61,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from jaxnav._cli_util import configure_jax, prepare_out
+from jaxnav._cli_util import json_default as _json_default
+
 if TYPE_CHECKING:
     from jaxnav.filter import FilterInputs, FilterNoise, FilterOutput
     from jaxnav.types import Sequence
@@ -764,14 +767,6 @@ def write_outputs(out: Path, prep: Prepared, results: dict[str, MethodResult]) -
     return rep
 
 
-def _json_default(o: object) -> object:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
-
-
 def plot_figures(out: Path, prep: Prepared, results: dict[str, MethodResult]) -> list[Path]:
     """Figures like the paper's 5-7: matched features per update, time per update, and the
     position error against time for INS only, three-view and trifocal (and epipolar)."""
@@ -942,27 +937,11 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:  # noqa: ANN001
     return r
 
 
-def _prepare_out(out: Path, force: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise SystemExit(f"jaxnav: --out {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise SystemExit(
-            f"jaxnav: output folder {out} is not empty; choose another --out or pass --force "
-            "to overwrite the files jaxnav writes there"
-        )
-    out.mkdir(parents=True, exist_ok=True)
-
-
 def cmd_run(args: argparse.Namespace) -> int:
     """``jaxnav run``: load, prepare, run every method, write report, trajectories, figures."""
-    import os
     from datetime import datetime
 
-    if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+    configure_jax()
     methods = METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
     for m in methods:
         if m not in METHODS:
@@ -993,7 +972,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                                    groundtruth=args.groundtruth)  # fmt: skip
         say(f"read {args.dataset} {seq.name}: {len(seq)} IMU samples over {seq.duration:.1f} s")
         out = Path(args.out) if args.out else Path("runs") / f"run-{args.dataset}-{datetime.now():%Y%m%d-%H%M%S}"
-        _prepare_out(out, args.force)
+        prepare_out(out, args.force)
         prep = prepare(
             args.dataset, seq, features=features, tracks=tracks, start=start, duration=args.duration,
             keyframe_every=args.keyframe_every, max_features=args.max_features, pixel_sigma=args.pixel_sigma,
