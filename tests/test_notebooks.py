@@ -49,3 +49,18 @@ def test_noise_tuning_notebook_runs():
     assert abs(np.log(ns["ratio"]["pixel_sigma_px"])) < np.log(1.25)
     rows = ns["rows"]
     assert rows["tuned"]["nees_mean"] > rows["initial (5x)"]["nees_mean"]  # less conservative than the start
+
+
+def test_real_data_notebook_runs():
+    """1LoopDown and EuRoC at the shapes of tests/test_pipeline.py (compiles shared): the
+    vision-aided filters beat INS only by the factors that test argues (trifocal 20x, three-view
+    5x on 1LoopDown; 3x on EuRoC with synthetic features and 4x with the real EqVIO tracks)."""
+    from .conftest import require_data
+
+    require_data()
+    ns = _run("real_data.ipynb", {})
+    ate = ns["ate"]
+    assert ate["trifocal"] * 20 < ate["ins"] and ate["threeview"] * 5 < ate["ins"]
+    rows = ns["rows"]
+    assert rows["EuRoC V1_01, synthetic"]["trifocal"] * 3 < rows["EuRoC V1_01, synthetic"]["ins"]
+    assert rows["EqVIO V1_01, real tracks"]["trifocal"] * 4 < rows["EqVIO V1_01, real tracks"]["ins"]
