@@ -8,6 +8,7 @@ figures and the trajectory CSV).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -310,9 +311,8 @@ def run_filter_seeds(
     one :class:`FilterStats` per ``(mode, method)``.  ``noise``: the filter's noise model
     (default: the simulation's true noise, :func:`filter_noise`).
     """
-    world = build_world(cfg)
-    arrays = world_arrays(world)
-    sim = jax.jit(simulate_run, static_argnames="cfg")
+    world, arrays = _world(cfg)
+    sim = _SIM
     noise = filter_noise(cfg) if noise is None else noise
     kf_t = np.asarray(world.schedule.kf_t)
     stats = {(m, meth): FilterStats() for m in modes for meth in methods}
@@ -342,6 +342,17 @@ def run_filter_seeds(
     return stats
 
 
+_SIM = jax.jit(simulate_run, static_argnames="cfg")
+
+
+@functools.lru_cache(maxsize=4)
+def _world(cfg: SimConfig) -> tuple[World, WorldArrays]:
+    """The world of ``cfg`` and its arrays, built once per process (a 215 s world takes 2-3 s;
+    a Monte Carlo worker asks for it once per chunk of seeds)."""
+    world = build_world(cfg)
+    return world, world_arrays(world)
+
+
 def simulated_batch(
     cfg: SimConfig, seeds: list[int] | np.ndarray, updates: str = "sequential", *, independent_noise: bool = True
 ) -> tuple[World, FilterInputs, NavState]:
@@ -350,9 +361,8 @@ def simulated_batch(
     ``independent_noise``: every update gets its own pixel noise (the filter's own model,
     :func:`filter_inputs`).  Returns ``(world, inputs (B, ...), truth (B, K, ...))``.
     """
-    world = build_world(cfg)
-    arrays = world_arrays(world)
-    sim = jax.jit(simulate_run, static_argnames="cfg")
+    world, arrays = _world(cfg)
+    sim = _SIM
     ins, trs = [], []
     for seed in seeds:
         run = sim(arrays, jax.random.key(int(seed)), cfg=cfg)

@@ -1,0 +1,38 @@
+"""The plain-NumPy reference filter (``benchmarks/numpy_filter.py``) agrees with ``run_filter``.
+
+The reference is what ``benchmarks/bench_filter.py`` times JAX against; this keeps it honest:
+same default configuration (trifocal rows=3, clone mode, sequential updates, χ² gate, two
+Gauss-Newton iterations, scale normalization, closed-form Φ/Q_d), analytic Jacobians in NumPy.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from jaxnav.experiments import filter_inputs, filter_noise
+from jaxnav.filter import FilterConfig, run_filter
+from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+import numpy_filter  # noqa: E402
+
+
+def test_numpy_reference_matches_run_filter():
+    cfg = get_preset("paper-loop").replace(duration=3.0, max_features=16)
+    w = build_world(cfg)
+    arrays = world_arrays(w)
+    run = jax.jit(simulate_run, static_argnames="cfg")(arrays, jax.random.key(0), cfg=cfg)
+    inputs = filter_inputs(w, arrays, run, "sequential")
+    noise = filter_noise(cfg)
+    out = run_filter(inputs, FilterConfig(), noise)
+    ref = numpy_filter.run_filter_numpy(inputs, noise, FilterConfig())
+    assert int(np.sum(np.asarray(out.dof)[:, 0] > 0)) >= 3  # several trifocal updates ran
+    np.testing.assert_array_equal(np.asarray(out.used)[:, 0], ref["used"])
+    np.testing.assert_allclose(np.asarray(out.nav.p), ref["p"], rtol=0, atol=1e-6)
+    Pn = np.diagonal(ref["P"], axis1=1, axis2=2)
+    np.testing.assert_allclose(np.asarray(out.P_diag), Pn, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(np.asarray(out.nis)[:, 0], ref["nis"], rtol=1e-6, atol=1e-9)
