@@ -1,5 +1,6 @@
-"""Command-line interface: ``jaxnav simulate`` (INS-only and filter Monte Carlo studies) and
-``jaxnav tune`` (gradient-based noise tuning through the whole filter).
+"""Command-line interface: ``jaxnav simulate`` (INS-only and filter Monte Carlo studies),
+``jaxnav tune`` (gradient-based noise tuning through the whole filter), ``jaxnav run`` (real
+data, :mod:`jaxnav.pipeline`) and ``jaxnav batch`` (many sequences, :mod:`jaxnav.batch`).
 
 The CLI turns on float64 (the library itself never does).
 """
@@ -381,9 +382,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--force", action="store_true", help="write into a non-empty output folder")
     t.set_defaults(func=cmd_tune)
 
+    from jaxnav.batch import add_batch_parser
     from jaxnav.pipeline import add_run_parser
 
     add_run_parser(sub)
+    add_batch_parser(sub)
     return p
 
 

@@ -1,0 +1,864 @@
+"""Many filtered sequences at once, sharded over every device and host (issue 7).
+
+:func:`run_many` filters a stacked batch of equal-shape sequences (leading axis ``B``) with
+:func:`jaxnav.filter.run_filter`'s program.  The batch is split over a 1-D device mesh
+(``jax.sharding.Mesh`` with axis ``"batch"``) with ``jax.shard_map``; **each device filters
+its own slice one run after another with ``lax.map`` — there is no ``vmap``.**  Measured on
+this 2-core machine (215 s ``paper-loop``, trifocal, sequential updates, B = 8): one device
+3.55 s with ``lax.map`` against 5.26 s with ``vmap`` (batched 27×27 ``eigh``/``cholesky`` are
+slower than one at a time); two host devices with ``lax.map`` 1.87 s, 1.9× one device,
+while ``vmap`` on two host devices hung (no CPU progress for minutes, even with
+``--xla_cpu_multi_thread_eigen=false``) in the one try made.  ``vmap`` stays available as
+``strategy="vmap"`` (for accelerators, where it may pay).  A batch of one on one device keeps
+the plain unbatched :func:`~jaxnav.filter.run_filter` path.
+
+Nothing here is CPU-specific: the mesh is made of ``jax.devices()`` whatever their platform
+(CPU host devices, GPUs, TPUs); only :func:`configure_host_devices` is about the CPU, and it
+does nothing when another platform is in use.  (No GPU was available to test it on.)
+
+Unequal sequences
+-----------------
+:func:`pad_sequences` pads sequences of different lengths to one shape — padded IMU steps
+have ``dt = 0`` (they change nothing), padded keyframes run no update — and returns the mask
+of the real keyframes.  Every real keyframe's output is the one of the sequence run alone.
+
+Using every core of a CPU-only machine
+--------------------------------------
+XLA shows a CPU as one device unless ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+is set **before JAX starts** (:func:`configure_host_devices` does it, and ``jaxnav batch``
+calls it).  The alternative is :class:`WorkerPool` (``jaxnav batch --workers N``): N spawned
+processes with one device each.  ``benchmarks/bench_batch.py`` (215 s paper-loop, trifocal,
+B = 32, quiet machine): one device 2.31 runs/s; two host devices 4.04 runs/s (1.75×); two
+workers 4.55 runs/s (1.97×).  Workers ran about 10 % faster, but they compile once per
+worker, hold a copy of every program and only exist on the CPU; host devices are the
+default because the same code then runs on accelerators and under ``jax.distributed``.
+
+Several processes or hosts (``jax.distributed``)
+------------------------------------------------
+After ``jax.distributed.initialize`` the mesh spans every process's devices.  Each process
+passes **its own** runs (the same number in every process) with ``process_local=True``; the
+global batch is assembled with ``jax.make_array_from_process_local_data`` (process ``i``
+holds global rows ``i·b … (i+1)·b − 1``).  The result is a global array; :func:`to_host`
+gathers it on every process (``process_allgather``) and :func:`local_rows` returns this
+process's rows only.  Two processes on one machine::
+
+    # worker.py — run as: python worker.py 0 & python worker.py 1
+    import os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    pid = int(sys.argv[1])
+    jax.distributed.initialize("localhost:12355", num_processes=2, process_id=pid)
+    from jaxnav.batch import run_many, to_host
+    from jaxnav.experiments import filter_noise, simulated_batch
+    from jaxnav.filter import FilterConfig
+    from jaxnav.sim import get_preset
+
+    cfg = get_preset("paper-loop").replace(duration=5.0, max_features=16)
+    seeds = [2 * pid, 2 * pid + 1]                  # this process's runs
+    _, inputs, truth = simulated_batch(cfg, seeds)
+    out = run_many(inputs, FilterConfig(), filter_noise(cfg), process_local=True)
+    p = to_host(out.nav.p)                          # (4, K, 3): seeds 0, 1, 2, 3 on both
+    jax.distributed.shutdown()
+
+On a GPU cluster the same code runs with one process per GPU (or per host); drop the
+``XLA_FLAGS`` line.
+
+The ``jaxnav batch`` command
+----------------------------
+``jaxnav batch MANIFEST --out DIR`` (:func:`cmd_batch`, :func:`run_manifest`) filters every
+sequence of a manifest and writes ``DIR/sequences/<name>.json`` per sequence (atomically:
+a temporary file renamed into place, marked ``"complete": true``) and
+``DIR/summary.csv`` / ``DIR/summary.md`` with each sequence's ATE (position RMSE over the
+keyframes against the truth, m) and run time.  Re-running the same command skips every
+sequence whose report is complete and was made from the same entry.
+
+The manifest is a JSON list of entries, or ``{"defaults": {...}, "sequences": [...]}``
+(``defaults`` fill in missing keys), or a folder: its ``manifest.json``, else every
+``*.json`` in it (one entry or a list each; an entry's name defaults to the file's stem).
+A simulated entry::
+
+    {"name": "pl-3", "preset": "paper-loop", "seed": 3, "duration": 30,
+     "method": "trifocal", "updates": "sequential"}
+
+optional keys: ``"sim"`` (other :class:`~jaxnav.sim.SimConfig` fields, e.g.
+``{"max_features": 32}``), ``"filter"`` (other :class:`~jaxnav.filter.FilterConfig`
+fields), ``"independent_noise"`` (bool, default false).  A real-data entry
+``{"name": ..., "dataset": "euroc", "path": ...}`` goes to the loader registered with
+:func:`register_dataset`; none is registered yet, so it raises :class:`NotSupportedError`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter
+
+AXIS = "batch"
+STRATEGIES = ("map", "vmap")
+
+# ---- devices ---------------------------------------------------------------------------------
+
+
+def configure_host_devices(n: int | None = None) -> bool:
+    """Ask XLA for ``n`` CPU devices (default: every core) and single-threaded Eigen.
+
+    Only takes effect if JAX has not started its backends yet (returns whether it could);
+    ``XLA_FLAGS`` already naming a device count is left alone.  Harmless on GPU/TPU: the
+    flag only concerns the host platform.
+    """
+    n = n or os.cpu_count() or 1
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        flags += f" --xla_force_host_platform_device_count={n}"
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        flags += " --xla_cpu_multi_thread_eigen=false"
+    os.environ["XLA_FLAGS"] = flags.strip()
+    try:
+        from jax._src import xla_bridge
+
+        return not xla_bridge.backends_are_initialized()
+    except (ImportError, AttributeError):  # pragma: no cover - private API moved
+        return True
+
+
+def batch_mesh(devices: Sequence[Any] | None = None) -> Mesh:
+    """1-D mesh with axis ``"batch"`` over ``devices`` (default ``jax.devices()``: every device
+    of every process)."""
+    devs = list(jax.devices() if devices is None else devices)
+    return Mesh(np.array(devs), (AXIS,))
+
+
+# ---- running a batch -------------------------------------------------------------------------
+
+
+def _batch_size(tree: Any) -> int:
+    sizes = {int(x.shape[0]) for x in jax.tree.leaves(tree)}
+    if len(sizes) != 1:
+        raise ValueError(f"every leaf of the inputs needs the same leading batch axis, got sizes {sorted(sizes)}")
+    return sizes.pop()
+
+
+def _check_shapes(inputs: FilterInputs) -> None:
+    """:func:`run_filter`'s shape checks, on the batched inputs (before anything compiles)."""
+    K = inputs.schedule.do_seq.shape[1]
+    n = inputs.dts.shape[1]
+    if K < 2 or n % (K - 1):
+        raise ValueError(f"dts has {n} steps, which is not a whole number of steps per keyframe interval for K = {K}")
+    for name in ("gyro", "accel"):
+        shape = getattr(inputs, name).shape[1:]
+        if shape != (n, 3):
+            raise ValueError(f"inputs.{name} must have shape (B, {n}, 3) like dts, got {getattr(inputs, name).shape}")
+    if inputs.P0.shape[1:] != (15, 15):
+        raise ValueError(f"inputs.P0 must be (B, 15, 15), got {inputs.P0.shape}")
+
+
+_COMPILED: dict[tuple, Callable] = {}
+
+
+def _program(mesh: Mesh, config: FilterConfig, strategy: str, chunk: int | None) -> Callable:
+    """The jitted, sharded program (cached per mesh, config and strategy)."""
+    key = (mesh, config, strategy, chunk)
+    if key not in _COMPILED:
+
+        def per_device(inputs: FilterInputs, noise: FilterNoise) -> FilterOutput:
+            one = lambda x: run_filter(x, config, noise)  # noqa: E731
+            if strategy == "vmap":
+                return jax.vmap(one)(inputs)
+            return jax.lax.map(one, inputs, batch_size=chunk)
+
+        # check_vma=False: the filter's lax.cond branches mix per-device and replicated values
+        f = jax.shard_map(per_device, mesh=mesh, in_specs=(P(AXIS), P()), out_specs=P(AXIS), check_vma=False)
+        _COMPILED[key] = jax.jit(f)
+    return _COMPILED[key]
+
+
+def _pad_batch(tree: Any, n: int) -> Any:
+    """Repeat the last run so that the batch has ``n`` entries (results are sliced off)."""
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], n - x.shape[0], axis=0)]), tree)
+
+
+def run_many(
+    inputs: FilterInputs,
+    config: FilterConfig,
+    noise: FilterNoise,
+    *,
+    mesh: Mesh | None = None,
+    strategy: str = "map",
+    chunk: int | None = None,
+    process_local: bool = False,
+) -> FilterOutput:
+    """Filter a batch of equal-shape sequences (leading axis ``B`` on every input leaf).
+
+    Args:
+        inputs: stacked :class:`~jaxnav.filter.FilterInputs` (``jaxnav.tune.stack_inputs``,
+            :func:`pad_sequences` or ``experiments.simulated_batch``).
+        config: static :class:`~jaxnav.filter.FilterConfig` (one for the whole batch).
+        noise: :class:`~jaxnav.filter.FilterNoise`, shared by every run (replicated).
+        mesh: 1-D device mesh with axis ``"batch"`` (default :func:`batch_mesh`: all devices).
+        strategy: ``"map"`` (default; each device filters its runs one after another with
+            ``lax.map``) or ``"vmap"`` (each device vmaps over its runs).
+        chunk: with ``"map"``, ``lax.map``'s ``batch_size`` (vmap this many at a time);
+            ``None``: strictly one at a time.
+        process_local: under ``jax.distributed`` (several processes), ``inputs`` are this
+            process's runs; every process passes the same number, which must be a multiple
+            of its local device count.  The output is then the global batch (process ``i``'s
+            runs after process ``i − 1``'s), see :func:`to_host`/:func:`local_rows`.
+
+    Returns:
+        :class:`~jaxnav.filter.FilterOutput` with the leading axis ``B`` (sharded over the
+        mesh when the batch was split; entries for padding runs are removed).
+    """
+    if strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    B = _batch_size(inputs)
+    if B < 1:
+        raise ValueError("need at least one sequence")
+    _check_shapes(inputs)
+    multi = jax.process_count() > 1
+    if mesh is None:  # fewer runs than devices: use only B of them (no padding runs)
+        devs = jax.devices()
+        mesh = batch_mesh(devs if multi or B >= len(devs) else devs[:B])
+    ndev = mesh.devices.size
+    if not multi and B == 1 and ndev == 1:  # the unbatched path (vmap of one is ~1.5x slower)
+        out = run_filter(jax.tree.map(lambda x: x[0], inputs), config, noise)
+        return jax.tree.map(lambda x: x[None], out)
+    prog = _program(mesh, config, strategy, chunk)
+    if multi and process_local:
+        nloc = len([d for d in mesh.devices.flat if d.process_index == jax.process_index()])
+        if B % nloc:
+            raise ValueError(f"process_local batch of {B} is not a multiple of this process's {nloc} devices")
+        shard = NamedSharding(mesh, P(AXIS))
+        rep = NamedSharding(mesh, P())
+        g_in = jax.tree.map(lambda x: jax.make_array_from_process_local_data(shard, np.asarray(x)), inputs)
+        g_noise = jax.tree.map(lambda x: jax.make_array_from_process_local_data(rep, np.asarray(x)), noise)
+        return prog(g_in, g_noise)
+    if multi:
+        raise ValueError("under jax.distributed pass each process's own runs with process_local=True")
+    padded = -(-B // ndev) * ndev
+    if padded != B:
+        inputs = _pad_batch(inputs, padded)
+    inputs = jax.device_put(inputs, NamedSharding(mesh, P(AXIS)))
+    noise = jax.device_put(noise, NamedSharding(mesh, P()))
+    out = prog(inputs, noise)
+    return out if padded == B else jax.tree.map(lambda x: x[:B], out)
+
+
+def to_host(tree: Any) -> Any:
+    """Every leaf as a NumPy array of the whole (global) batch, on every process."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree.map(np.asarray, tree)
+
+
+def local_rows(x: Array) -> np.ndarray:
+    """This process's rows of a batch-sharded global array (in global order)."""
+    shards = sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0)
+    seen, parts = set(), []
+    for s in shards:
+        start = s.index[0].start or 0
+        if start not in seen:
+            seen.add(start)
+            parts.append(np.asarray(s.data))
+    return np.concatenate(parts)
+
+
+# ---- worker processes (the CPU alternative to host devices) ----------------------------------
+
+
+def _worker_init() -> None:
+    """Runs first in each spawned worker: one CPU device, single-threaded Eigen and BLAS."""
+    flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", ""))
+    if "xla_cpu_multi_thread_eigen" not in flags:
+        flags += " --xla_cpu_multi_thread_eigen=false"
+    os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=1").strip()
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    jax.config.update("jax_enable_x64", True)
+
+
+def _worker_run(args: tuple) -> FilterOutput:
+    inputs, config, noise = args
+    return to_host(run_many(inputs, config, noise))
+
+
+class WorkerPool:
+    """``workers`` spawned processes with one device each; :meth:`run` splits a batch into
+    contiguous parts, one per worker, and filters them at the same time (each worker
+    compiles once per shape and keeps its compiled programs between calls).
+
+    On this 2-core machine two workers measured ~10 % faster than two host devices at
+    B = 8 and 32 (``benchmarks/bench_batch.py``); host devices compile once in one process
+    and also run on accelerators, so :func:`run_many` keeps using devices.
+    """
+
+    def __init__(self, workers: int | None = None) -> None:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        self.workers = workers or os.cpu_count() or 1
+        if self.workers < 1:
+            raise ValueError("workers must be at least 1")
+        self._ex = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+
+    def run(self, inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -> FilterOutput:
+        """Like :func:`run_many` (outputs as NumPy arrays)."""
+        B = _batch_size(inputs)
+        _check_shapes(inputs)
+        host = jax.tree.map(np.asarray, (inputs, noise))
+        parts = [p for p in np.array_split(np.arange(B), min(self.workers, B)) if len(p)]
+        futs = [
+            self._ex.submit(_worker_run, (jax.tree.map(lambda x: x[p[0] : p[-1] + 1], host[0]), config, host[1]))  # noqa: B023
+            for p in parts
+        ]
+        outs = [f.result() for f in futs]
+        return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+
+    def close(self) -> None:
+        self._ex.shutdown()
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---- unequal lengths -------------------------------------------------------------------------
+
+
+def _pad_axis(x: np.ndarray, n: int, axis: int = 0, value: float = 0) -> np.ndarray:
+    if x.shape[axis] == n:
+        return x
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, n - x.shape[axis])
+    return np.pad(x, widths, constant_values=value)
+
+
+def pad_sequences(seqs: Sequence[FilterInputs]) -> tuple[FilterInputs, np.ndarray]:
+    """Stack sequences with different numbers of keyframes ``K_i`` (and IMU steps per interval
+    ``L_i``) into one batch of shape ``K = max K_i``, ``L = max L_i``.
+
+    Each keyframe interval is padded with ``dt = 0`` IMU steps (zero samples) at its end, and
+    each sequence with keyframes that run no update (``do_seq = do_loop = False``, masks
+    false, pixels zero) — never NaN: a ``dt = 0`` step changes neither state nor covariance,
+    so every real keyframe gives what the sequence gives alone.
+
+    Returns:
+        ``(inputs (B, ...), mask (B, K))`` with ``mask[b, k]`` true for real keyframes.
+    """
+    if not seqs:
+        raise ValueError("need at least one sequence")
+    Ks = [int(s.schedule.do_seq.shape[0]) for s in seqs]
+    Ls = [int(s.dts.shape[0]) // (k - 1) for s, k in zip(seqs, Ks, strict=True)]
+    for s, k, L in zip(seqs, Ks, Ls, strict=True):
+        if k < 2 or s.dts.shape[0] != (k - 1) * L:
+            raise ValueError(f"a sequence has {s.dts.shape[0]} IMU steps for {k} keyframes")
+    K, L = max(Ks), max(Ls)
+    out = []
+    for s, k, Li in zip(seqs, Ks, Ls, strict=True):
+        s = jax.tree.map(np.asarray, s)
+
+        def imu(x: np.ndarray, k: int = k, Li: int = Li) -> np.ndarray:
+            x = x.reshape(k - 1, Li, *x.shape[1:])
+            x = _pad_axis(_pad_axis(x, L, axis=1), K - 1, axis=0)
+            return x.reshape((K - 1) * L, *x.shape[2:])
+
+        sch = s.schedule
+        sched = type(sch)(*(_pad_axis(v, K) for v in sch))
+        out.append(s._replace(dts=imu(s.dts), gyro=imu(s.gyro), accel=imu(s.accel), schedule=sched))
+    stacked = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *out)
+    mask = np.arange(K)[None, :] < np.asarray(Ks)[:, None]
+    return stacked, mask
+
+
+# ---- Monte Carlo -----------------------------------------------------------------------------
+
+
+def position_ate(est_p: np.ndarray, true_p: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """ATE: position RMSE over the keyframes (``(..., K, 3)`` → ``(...)``), m."""
+    sq = np.sum((np.asarray(est_p) - np.asarray(true_p)) ** 2, axis=-1)
+    if mask is None:
+        return np.sqrt(np.mean(sq, axis=-1))
+    return np.sqrt(np.sum(np.where(mask, sq, 0.0), axis=-1) / np.sum(mask, axis=-1))
+
+
+@dataclass
+class MonteCarloResult:
+    """Output of :func:`monte_carlo`: ``output`` (B, K, ...) as NumPy, ``truth`` the keyframe
+    truth (B, K, ...), ``ate_m`` (B,) per-run ATE, ``seeds``, ``world``, ``run_s`` wall time of
+    the filtering (compile included)."""
+
+    seeds: np.ndarray
+    output: FilterOutput
+    truth: Any
+    ate_m: np.ndarray
+    world: Any
+    run_s: float
+
+    def stats(self):  # noqa: ANN201
+        """The runs as one :class:`jaxnav.experiments.FilterStats` (NEES, NIS, RMSE, ...)."""
+        from jaxnav.experiments import FilterStats
+        from jaxnav.ins import nav_error
+
+        st = FilterStats()
+        err = np.asarray(nav_error(self.truth, self.output.nav))
+        for b in range(len(self.seeds)):
+            st.add(err[b], np.asarray(self.output.P[b]), jax.tree.map(lambda x: x[b], self.output))  # noqa: B023
+        return st
+
+
+def monte_carlo(
+    preset: str | Any,
+    seeds: Sequence[int] | np.ndarray,
+    config: FilterConfig,
+    noise: FilterNoise | None = None,
+    *,
+    independent_noise: bool = False,
+    mesh: Mesh | None = None,
+    strategy: str = "map",
+) -> MonteCarloResult:
+    """Simulate one world (a preset name or a :class:`~jaxnav.sim.SimConfig`), one run per
+    seed, and filter all of them with :func:`run_many` (sharded over every device).
+
+    ``noise``: the filter's noise model (default: the simulation's true noise).
+    ``independent_noise``: every update gets its own pixel noise (see
+    ``experiments.filter_inputs``).
+    """
+    from jaxnav.experiments import filter_noise, simulated_batch
+    from jaxnav.sim import get_preset
+
+    cfg = get_preset(preset) if isinstance(preset, str) else preset
+    seeds = np.asarray(seeds, dtype=np.int64)
+    if seeds.ndim != 1 or len(seeds) < 1:
+        raise ValueError("need at least one seed")
+    world, inputs, truth = simulated_batch(cfg, seeds, config.updates, independent_noise=independent_noise)
+    noise = filter_noise(cfg) if noise is None else noise
+    t0 = time.perf_counter()
+    out = to_host(run_many(inputs, config, noise, mesh=mesh, strategy=strategy))
+    run_s = time.perf_counter() - t0
+    truth = jax.tree.map(np.asarray, truth)
+    return MonteCarloResult(seeds, out, truth, position_ate(out.nav.p, truth.p), world, run_s)
+
+
+# ---- manifests -------------------------------------------------------------------------------
+
+
+class NotSupportedError(ValueError):
+    """A manifest entry of a kind this version cannot run yet."""
+
+
+@dataclass
+class LoadedSequence:
+    """One manifest entry made ready to filter: unbatched ``inputs``, keyframe truth positions
+    ``true_p (K, 3)``, keyframe times ``kf_t (K,)``, and the filter's ``config`` and ``noise``."""
+
+    name: str
+    entry: dict
+    inputs: FilterInputs
+    true_p: np.ndarray
+    kf_t: np.ndarray
+    config: FilterConfig
+    noise: FilterNoise
+
+    @property
+    def imu_steps(self) -> int:
+        return int(self.inputs.dts.shape[0])
+
+    def group_key(self) -> tuple:
+        """Sequences with equal keys can be filtered in one batch (same program, same noise)."""
+        shapes = tuple((tuple(x.shape), str(x.dtype)) for x in jax.tree.leaves(self.inputs))
+        noise = tuple(np.asarray(x).tobytes() for x in jax.tree.leaves(self.noise))
+        return (self.config, shapes, noise)
+
+
+DatasetLoader = Callable[[dict], LoadedSequence]
+_DATASETS: dict[str, DatasetLoader] = {}
+
+
+def register_dataset(name: str, loader: DatasetLoader) -> None:
+    """Register the loader of real-data manifest entries ``{"dataset": name, ...}``: it gets the
+    entry (with ``name``) and returns a :class:`LoadedSequence` (inputs, truth, config, noise)."""
+    _DATASETS[name] = loader
+
+
+_SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "filter", "independent_noise"}
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+_WORLDS: dict[Any, tuple] = {}
+_SIMULATE: list[Callable] = []
+
+
+def _world(cfg: Any) -> tuple:
+    """``(world, arrays)`` of a SimConfig, built once per config (entries share worlds)."""
+    from jaxnav.sim import build_world, world_arrays
+
+    if cfg not in _WORLDS:
+        if len(_WORLDS) >= 8:
+            _WORLDS.pop(next(iter(_WORLDS)))
+        w = build_world(cfg)
+        _WORLDS[cfg] = (w, world_arrays(w))
+    return _WORLDS[cfg]
+
+
+def _simulate(arrays: Any, seed: int, cfg: Any) -> Any:
+    from jaxnav.sim import simulate_run
+
+    if not _SIMULATE:
+        _SIMULATE.append(jax.jit(simulate_run, static_argnames="cfg"))
+    return _SIMULATE[0](arrays, jax.random.key(seed), cfg=cfg)
+
+
+def _sim_sequence(entry: dict) -> LoadedSequence:
+    from jaxnav.experiments import filter_config, filter_inputs, filter_noise, keyframe_truth
+    from jaxnav.sim import get_preset
+
+    extra = set(entry) - _SIM_KEYS
+    if extra:
+        raise ValueError(
+            f"entry {entry['name']!r}: unknown keys {sorted(extra)}; simulated entries take {sorted(_SIM_KEYS)}"
+        )
+    cfg = get_preset(entry["preset"])
+    changes = dict(entry.get("sim", {}))
+    if "duration" in entry:
+        changes["duration"] = float(entry["duration"])
+    cfg = cfg.replace(**changes) if changes else cfg
+    method, updates = entry.get("method", "trifocal"), entry.get("updates", "sequential")
+    fcfg = filter_config(method, updates, **entry.get("filter", {}))
+    world, arrays = _world(cfg)
+    seed = int(entry.get("seed", 0))
+    run = _simulate(arrays, seed, cfg)
+    key = jax.random.fold_in(jax.random.key(seed), 1) if entry.get("independent_noise", False) else None
+    inputs = filter_inputs(world, arrays, run, fcfg.updates, fresh_noise_key=key)
+    truth = keyframe_truth(world, arrays, run)
+    return LoadedSequence(entry["name"], entry, inputs, np.asarray(truth.p), np.asarray(world.schedule.kf_t),
+                          fcfg, filter_noise(cfg))  # fmt: skip
+
+
+def load_sequence(entry: dict) -> LoadedSequence:
+    """A manifest entry → :class:`LoadedSequence`: simulated (``"preset"``) or real data
+    (``"dataset"``, through :func:`register_dataset`)."""
+    if "dataset" in entry:
+        ds = entry["dataset"]
+        if ds not in _DATASETS:
+            raise NotSupportedError(
+                f"entry {entry.get('name')!r}: real-data entries (dataset {ds!r}) are not supported yet; "
+                f"a loader must be registered with jaxnav.batch.register_dataset({ds!r}, loader)"
+            )
+        return _DATASETS[ds](entry)
+    if "preset" in entry:
+        return _sim_sequence(entry)
+    raise ValueError(f"entry {entry.get('name')!r} needs a 'preset' (simulated) or a 'dataset' (real data)")
+
+
+def read_manifest(path: str | Path) -> list[dict]:
+    """The entries of a manifest file or folder (see the module docstring), names checked."""
+    path = Path(path)
+    items: list[tuple[dict, str | None]] = []
+
+    def take(doc: Any, stem: str | None, where: Path) -> None:
+        defaults: dict = {}
+        if isinstance(doc, dict) and "sequences" in doc:
+            defaults, doc = doc.get("defaults", {}), doc["sequences"]
+        docs = doc if isinstance(doc, list) else [doc]
+        for d in docs:
+            if not isinstance(d, dict):
+                raise ValueError(f"{where}: every manifest entry must be a JSON object, got {d!r}")
+            items.append(({**defaults, **d}, stem if len(docs) == 1 else None))
+
+    if path.is_dir():
+        files = [path / "manifest.json"] if (path / "manifest.json").exists() else sorted(path.glob("*.json"))
+        if not files:
+            raise ValueError(f"{path}: no manifest.json and no *.json entries")
+    elif path.exists():
+        files = [path]
+    else:
+        raise ValueError(f"manifest {path} not found")
+    for f in files:
+        try:
+            doc = json.loads(f.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{f}: not valid JSON ({err})") from None
+        take(doc, f.stem if path.is_dir() and f.name != "manifest.json" else None, f)
+    entries, names = [], set()
+    for i, (e, stem) in enumerate(items):
+        name = str(e.get("name") or stem or f"seq-{i:03d}")
+        if not _NAME_RE.match(name):
+            raise ValueError(f"sequence name {name!r}: use letters, digits, '.', '_' and '-' only")
+        if name in names:
+            raise ValueError(f"sequence name {name!r} appears twice in the manifest")
+        names.add(name)
+        entries.append({**e, "name": name})
+    return entries
+
+
+def _entry_hash(entry: dict) -> str:
+    return hashlib.sha256(json.dumps(entry, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def report_path(out: Path, name: str) -> Path:
+    return Path(out) / "sequences" / f"{name}.json"
+
+
+def completed_report(out: Path, entry: dict) -> dict | None:
+    """The report of ``entry`` in ``out`` if it is complete and made from the same entry."""
+    try:
+        rep = json.loads(report_path(out, entry["name"]).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if isinstance(rep, dict) and rep.get("complete") is True and rep.get("entry_hash") == _entry_hash(entry):
+        return rep
+    return None
+
+
+Runner = Callable[[list[LoadedSequence]], list[FilterOutput]]
+
+
+def _default_runner(seqs: list[LoadedSequence]) -> list[FilterOutput]:
+    """Filter one group of equal-shape sequences with :func:`run_many`."""
+    from jaxnav.tune import stack_inputs
+
+    out = to_host(run_many(stack_inputs([s.inputs for s in seqs]), seqs[0].config, seqs[0].noise))
+    return [jax.tree.map(lambda x: x[i], out) for i in range(len(seqs))]  # noqa: B023
+
+
+def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: int) -> dict:
+    est = np.asarray(out.nav.p)
+    err = np.linalg.norm(est - s.true_p, axis=-1)
+    dof = np.asarray(out.dof)
+    return {
+        "name": s.name,
+        "entry": s.entry,
+        "entry_hash": _entry_hash(s.entry),
+        "filter_config": dataclasses.asdict(s.config),
+        "keyframes": int(est.shape[0]),
+        "imu_steps": s.imu_steps,
+        "ate_m": float(np.sqrt(np.mean(err**2))),
+        "final_position_error_m": float(err[-1]),
+        "max_position_error_m": float(err.max()),
+        "updates": int(np.sum(dof > 0)),
+        "nis_per_dof": float(np.asarray(out.nis)[dof > 0].sum() / dof.sum()) if dof.sum() else None,
+        "all_finite": bool(np.all(np.asarray(out.finite))),
+        "time_s": run_s,  # share of its batch's wall time (the first batch of a kind compiles)
+        "batch": batch,
+        "devices": jax.device_count(),
+        "trajectory": {
+            "t_s": s.kf_t.round(4).tolist(),
+            "est_p_m": est.round(6).tolist(),
+            "true_p_m": s.true_p.round(6).tolist(),
+        },  # fmt: skip
+        "complete": True,
+    }
+
+
+SUMMARY_COLUMNS = ("name", "source", "keyframes", "imu_steps", "ate_m", "final_position_error_m", "time_s", "status")
+
+
+def _summary_row(rep: dict, status: str) -> dict:
+    e = rep["entry"]
+    src = f"dataset:{e['dataset']}" if "dataset" in e else f"{e.get('preset')}/seed {e.get('seed', 0)}"
+    return {"name": rep["name"], "source": src, "keyframes": rep["keyframes"], "imu_steps": rep["imu_steps"],
+            "ate_m": f"{rep['ate_m']:.4f}", "final_position_error_m": f"{rep['final_position_error_m']:.4f}",
+            "time_s": f"{rep['time_s']:.3f}", "status": status}  # fmt: skip
+
+
+def write_summary(out: Path, rows: list[dict]) -> None:
+    """``summary.csv`` and ``summary.md`` (written atomically)."""
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=SUMMARY_COLUMNS)
+    w.writeheader()
+    w.writerows(rows)
+    _write_atomic(Path(out) / "summary.csv", buf.getvalue())
+    lines = ["| " + " | ".join(SUMMARY_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_COLUMNS)]
+    lines += ["| " + " | ".join(str(r[c]) for c in SUMMARY_COLUMNS) + " |" for r in rows]
+    _write_atomic(Path(out) / "summary.md", "\n".join(lines) + "\n")
+
+
+def run_manifest(
+    entries: list[dict],
+    out: str | Path,
+    *,
+    batch_size: int | None = None,
+    runner: Runner | None = None,
+    workers: int = 0,
+    progress: Callable[[str], None] | None = print,
+) -> list[dict]:
+    """Filter every entry not already done in ``out``; write reports and the summary.
+
+    Sequences with the same filter config, shapes and noise run together in batches of
+    ``batch_size`` (default: the device count) through ``runner`` (default :func:`run_many`);
+    each sequence's report is written as soon as its batch is done, so an interrupted run
+    loses at most one batch.  ``workers > 0``: run the batches in a :class:`WorkerPool` of
+    that many processes instead of over this process's devices.  Returns the summary rows
+    (status ``"done"`` or ``"skipped"``).
+    """
+    out = Path(out)
+    (out / "sequences").mkdir(parents=True, exist_ok=True)
+    pool = WorkerPool(workers) if workers > 0 and runner is None else None
+    if runner is None:
+        runner = _default_runner if pool is None else partial(_pool_runner, pool)
+    try:
+        return _run_manifest(entries, out, batch_size or (pool.workers if pool else jax.device_count()), runner,
+                             progress, pool)  # fmt: skip
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _pool_runner(pool: WorkerPool, seqs: list[LoadedSequence]) -> list[FilterOutput]:
+    from jaxnav.tune import stack_inputs
+
+    out = pool.run(stack_inputs([s.inputs for s in seqs]), seqs[0].config, seqs[0].noise)
+    return [jax.tree.map(lambda x: x[i], out) for i in range(len(seqs))]  # noqa: B023
+
+
+def _run_manifest(
+    entries: list[dict],
+    out: Path,
+    bs: int,
+    runner: Runner,
+    progress: Callable[[str], None] | None,
+    pool: WorkerPool | None,
+) -> list[dict]:
+    if bs < 1:
+        raise ValueError("batch_size must be at least 1")
+    say = progress or (lambda _s: None)
+    reports: dict[str, tuple[dict, str]] = {}
+    todo = []
+    for e in entries:
+        rep = completed_report(out, e)
+        if rep is None:
+            todo.append(e)
+        else:
+            reports[e["name"]] = (rep, "skipped")
+    n_total = len(entries)
+    where = (
+        f"{pool.workers} worker processes" if pool else f"{jax.device_count()} device(s) ({jax.devices()[0].platform})"
+    )
+    say(f"[jaxnav] batch: {n_total} sequences, {len(reports)} already done, {len(todo)} to run on "
+        f"{where}, batches of up to {bs}")  # fmt: skip
+    t0 = time.perf_counter()
+    done = len(reports)
+    pending: dict[tuple, list[LoadedSequence]] = {}
+
+    def flush(seqs: list[LoadedSequence]) -> None:
+        nonlocal done
+        t1 = time.perf_counter()
+        outs = runner(seqs)
+        dt = (time.perf_counter() - t1) / len(seqs)
+        for s, o in zip(seqs, outs, strict=True):
+            rep = _sequence_report(s, o, dt, len(seqs))
+            _write_atomic(report_path(out, s.name), json.dumps(rep, indent=1))
+            reports[s.name] = (rep, "done")
+            done += 1
+            say(f"[jaxnav] [{done}/{n_total}] {s.name}: ATE {rep['ate_m']:.3f} m, "
+                f"{rep['keyframes']} keyframes, {dt:.2f} s")  # fmt: skip
+
+    # load lazily: a batch runs as soon as `bs` sequences of one kind (config, shapes,
+    # noise) are ready, so memory holds at most one batch per kind
+    for e in todo:
+        s = load_sequence(e)
+        group = pending.setdefault(s.group_key(), [])
+        group.append(s)
+        if len(group) == bs:
+            flush(group)
+            group.clear()
+    for group in pending.values():
+        if group:
+            flush(group)
+    rows = [_summary_row(*reports[e["name"]]) for e in entries]
+    write_summary(out, rows)
+    say(f"[jaxnav] wrote {out / 'summary.csv'} and {out / 'summary.md'} ({time.perf_counter() - t0:.1f} s)")
+    return rows
+
+
+def add_batch_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """``jaxnav batch MANIFEST --out DIR`` (wire into ``jaxnav.cli``)."""
+    b = subparsers.add_parser("batch", help="filter every sequence of a manifest (resumable), sharded over all devices")
+    b.add_argument("manifest", help="manifest JSON file, or a folder (its manifest.json, else every *.json)")
+    b.add_argument("--out", required=True, help="output folder; sequences already reported there are skipped")
+    b.add_argument("--batch-size", type=int, default=None, help="sequences per sharded call (default: devices)")
+    b.add_argument("--devices", type=int, default=None,
+                   help="CPU host devices (default: every core; only before JAX has started)")  # fmt: skip
+    b.add_argument("--workers", type=int, default=0,
+                   help="N worker processes of one device each instead of host devices (0: devices)")  # fmt: skip
+    b.set_defaults(func=cmd_batch)
+    return b
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    """Run ``jaxnav batch``; returns the exit code."""
+    configure_host_devices(getattr(args, "devices", None))
+    jax.config.update("jax_enable_x64", True)
+    if args.batch_size is not None and args.batch_size < 1:
+        raise SystemExit("jaxnav: --batch-size must be at least 1")
+    if (getattr(args, "workers", 0) or 0) < 0:
+        raise SystemExit("jaxnav: --workers must be 0 (devices) or more")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"jaxnav: --out {out} exists and is not a folder")
+    try:
+        entries = read_manifest(args.manifest)
+        for e in entries:  # fail on unsupported entries before anything runs
+            if "dataset" in e and e["dataset"] not in _DATASETS:
+                load_sequence(e)
+        run_manifest(entries, out, batch_size=args.batch_size, workers=getattr(args, "workers", 0) or 0)
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"jaxnav: {e}") from None
+    sys.stdout.flush()
+    return 0
+
+
+__all__ = [
+    "LoadedSequence",
+    "MonteCarloResult",
+    "NotSupportedError",
+    "add_batch_parser",
+    "batch_mesh",
+    "cmd_batch",
+    "configure_host_devices",
+    "load_sequence",
+    "local_rows",
+    "monte_carlo",
+    "pad_sequences",
+    "position_ate",
+    "read_manifest",
+    "register_dataset",
+    "run_manifest",
+    "run_many",
+    "to_host",
+    "WorkerPool",
+]

@@ -1,0 +1,282 @@
+"""jaxnav.batch: sharded batches, jax.distributed, padding, and the resumable batch command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxnav import batch
+from jaxnav.experiments import filter_noise, simulated_batch
+from jaxnav.filter import FilterConfig, run_filter
+from jaxnav.sim import get_preset
+
+# tiny shapes keep the compiles short; the epipolar filter uses the same update code
+# (structured_update: eigh and cholesky) as the trifocal one and compiles in half the time
+CFG = get_preset("paper-loop").replace(duration=4.0, max_features=16)
+FCFG = FilterConfig(method="epipolar", iterations=1, updates="sequential")
+ROOT = Path(__file__).resolve().parents[1]
+
+PRELUDE = """
+import os, sys, json, pickle
+import numpy as np
+import jax
+jax.config.update("jax_enable_x64", True)
+from jaxnav import batch
+from jaxnav.filter import FilterConfig
+FCFG = FilterConfig(method="epipolar", iterations=1, updates="sequential")
+INPUTS, NOISE = pickle.loads(open(os.environ["JAXNAV_TEST_INPUTS"], "rb").read())
+"""
+
+
+def _env(devices: int, inputs: Path) -> dict:
+    env = dict(os.environ)
+    env["JAXNAV_TEST_INPUTS"] = str(inputs)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} --xla_cpu_multi_thread_eigen=false"
+    env["OPENBLAS_NUM_THREADS"] = "1"
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop("JAX_PLATFORMS", None)
+    env["JAX_PLATFORMS"] = "cpu"
+    return env
+
+
+def _script(tmp_path: Path, name: str, body: str) -> Path:
+    p = tmp_path / name
+    p.write_text(PRELUDE + textwrap.dedent(body))
+    return p
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory):
+    """Eight runs of CFG, each filtered alone on one device with plain run_filter; the inputs
+    are also pickled for the subprocesses (which then need not simulate)."""
+    _, inputs, _ = simulated_batch(CFG, list(range(8)))
+    noise = filter_noise(CFG)
+    outs = [run_filter(jax.tree.map(lambda x: x[b], inputs), FCFG, noise) for b in range(8)]  # noqa: B023
+    assert len(jax.devices()) == 1
+    path = tmp_path_factory.mktemp("batch") / "inputs.pkl"
+    path.write_bytes(pickle.dumps((jax.tree.map(np.asarray, inputs), jax.tree.map(np.asarray, noise))))
+    return inputs, jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *outs), path
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_sharded_batch_matches_single_device_and_is_split(tmp_path: Path, reference) -> None:  # noqa: ANN001
+    script = _script(
+        tmp_path,
+        "shard.py",
+        """
+        assert jax.device_count() == 4, jax.devices()
+        out = batch.run_many(INPUTS, FCFG, NOISE)
+        shards = out.P.addressable_shards
+        np.savez(sys.argv[1], *[np.asarray(x) for x in jax.tree.leaves(out)])
+        print(json.dumps({
+            "devices": len(out.P.sharding.device_set),
+            "shard_rows": sorted(int(s.data.shape[0]) for s in shards),
+            "shard_devices": len({s.device for s in shards}),
+            "shard_starts": sorted(int(s.index[0].start or 0) for s in shards),
+        }))
+    """,
+    )
+    dst = tmp_path / "shard.npz"
+    cmd = [sys.executable, str(script), str(dst)]
+    res = subprocess.run(cmd, env=_env(4, reference[2]), capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads(res.stdout.strip().splitlines()[-1])
+    assert r["devices"] == 4
+    assert r["shard_devices"] == 4 and r["shard_rows"] == [2, 2, 2, 2] and r["shard_starts"] == [0, 2, 4, 6]
+    got = np.load(dst)
+    leaves = jax.tree.leaves(reference[1])
+    assert len(got.files) == len(leaves)
+    for i, ref in enumerate(leaves):
+        a = got[f"arr_{i}"]
+        assert a.shape == ref.shape
+        if a.dtype == bool:
+            np.testing.assert_array_equal(a, ref)
+        else:
+            np.testing.assert_allclose(a, ref, rtol=0, atol=1e-12)
+
+
+def test_two_process_distributed_matches_one_process(tmp_path: Path, reference) -> None:  # noqa: ANN001
+    port = _free_port()
+    script = _script(
+        tmp_path,
+        "dist.py",
+        f"""
+        pid = int(sys.argv[1])
+        jax.distributed.initialize(f"127.0.0.1:{port}", num_processes=2, process_id=pid,
+                                   initialization_timeout=120)
+        assert jax.process_count() == 2 and jax.device_count() == 2 and jax.local_device_count() == 1
+        mine = jax.tree.map(lambda x: x[2 * pid: 2 * pid + 2], INPUTS)  # this process's runs
+        out = batch.run_many(mine, FCFG, NOISE, process_local=True)
+        assert out.P.shape[0] == 4
+        mine = batch.local_rows(out.nav.p)
+        full = batch.to_host(out)
+        if pid == 0:
+            np.savez(sys.argv[2], p=full.nav.p, P=full.P, nis=full.nis, mine=mine)
+        else:
+            np.savez(sys.argv[2] + ".1.npz", mine=mine)
+        jax.distributed.shutdown()
+    """,
+    )
+    dst = tmp_path / "dist.npz"
+    env = _env(1, reference[2])
+    procs = [
+        subprocess.Popen([sys.executable, str(script), str(i), str(dst)], env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+        for i in range(2)
+    ]  # fmt: skip
+    try:
+        outs = [p.communicate(timeout=240) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for p, (_, err) in zip(procs, outs, strict=True):
+        assert p.returncode == 0, err[-3000:]
+    got = np.load(dst)
+    reference = reference[1]
+    assert got["p"].shape[0] == 4
+    np.testing.assert_allclose(got["p"], reference.nav.p[:4], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got["P"], reference.P[:4], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got["nis"], reference.nis[:4], rtol=0, atol=1e-9)
+    # each process holds its own rows of the global batch
+    np.testing.assert_array_equal(got["mine"], got["p"][:2])
+    np.testing.assert_array_equal(np.load(str(dst) + ".1.npz")["mine"], got["p"][2:])
+
+
+def test_padded_sequences_match_each_run_alone() -> None:
+    # K 9 / 13 keyframes, L 100 / 50 IMU steps per interval
+    entries = [{"name": "a", "preset": "paper-loop", "seed": 5, "duration": 4.0, "sim": {"max_features": 16}},
+               {"name": "b", "preset": "paper-loop", "seed": 6, "duration": 3.0,
+                "sim": {"max_features": 16, "keyframe_every": 5}}]  # fmt: skip
+    seqs, noise = [batch.load_sequence(e).inputs for e in entries], filter_noise(CFG)
+    stacked, mask = batch.pad_sequences(seqs)
+    K = [s.schedule.do_seq.shape[0] for s in seqs]
+    assert mask.shape == (2, max(K)) and mask.sum(axis=1).tolist() == K
+    for leaf in jax.tree.leaves(stacked):
+        if np.issubdtype(np.asarray(leaf).dtype, np.floating):
+            assert np.all(np.isfinite(np.asarray(leaf)))  # padded, never NaN
+    out = batch.run_many(stacked, FCFG, noise)
+    for b, s in enumerate(seqs):
+        alone = run_filter(s, FCFG, noise)
+        k = K[b]
+        assert int(np.asarray(alone.used)[:, 0].sum()) > 0  # the updates really ran
+        for name in ("p", "v", "C", "ba", "bg"):
+            np.testing.assert_allclose(np.asarray(getattr(out.nav, name))[b, :k], np.asarray(getattr(alone.nav, name)),
+                                       rtol=0, atol=1e-10)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(out.P)[b, :k], np.asarray(alone.P), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(out.nis)[b, :k], np.asarray(alone.nis), rtol=0, atol=1e-8)
+
+
+def _entries(n: int) -> list[dict]:
+    common = {"preset": "paper-loop", "duration": 4.0, "method": "epipolar", "updates": "sequential"}
+    return [{"name": f"pl-{s}", "seed": s, **common, "sim": {"max_features": 16}, "filter": {"iterations": 1}}
+            for s in range(n)]  # fmt: skip
+
+
+def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[str] = []
+    real = batch._default_runner
+
+    class Interrupted(Exception):
+        pass
+
+    def interrupted(seqs):  # noqa: ANN001, ANN202
+        if calls:
+            raise Interrupted
+        calls.extend(s.name for s in seqs)
+        return real(seqs)
+
+    out = tmp_path / "out"
+    with pytest.raises(Interrupted):
+        batch.run_manifest(_entries(3), out, batch_size=1, runner=interrupted, progress=None)
+    assert calls == ["pl-0"]
+    rep0 = json.loads((out / "sequences" / "pl-0.json").read_text())
+    assert rep0["complete"] and rep0["ate_m"] > 0
+    assert not (out / "sequences" / "pl-1.json").exists()
+    assert not list((out / "sequences").glob(".*tmp"))  # atomic writes leave no temporaries
+
+    manifest = tmp_path / "manifest.json"
+    manifest.write_text(json.dumps({"defaults": {"preset": "paper-loop"}, "sequences": _entries(3)}))
+    calls.clear()
+
+    def counting(seqs):  # noqa: ANN001, ANN202
+        calls.extend(s.name for s in seqs)
+        return real(seqs)
+
+    monkeypatch.setattr(batch, "_default_runner", counting)
+    args = argparse.Namespace(manifest=str(manifest), out=str(out), batch_size=2, devices=None, workers=0)
+    assert batch.cmd_batch(args) == 0
+    assert sorted(calls) == ["pl-1", "pl-2"]  # pl-0 was not redone
+    rows = list(__import__("csv").DictReader(open(out / "summary.csv")))
+    assert [r["name"] for r in rows] == ["pl-0", "pl-1", "pl-2"]
+    assert [r["status"] for r in rows] == ["skipped", "done", "done"]
+    assert all(float(r["ate_m"]) > 0 for r in rows)
+    md = (out / "summary.md").read_text()
+    assert "| pl-2 |" in md and "ate_m" in md
+
+    # a third call does nothing; a truncated report is redone
+    calls.clear()
+    assert batch.cmd_batch(args) == 0
+    assert calls == []
+    (out / "sequences" / "pl-1.json").write_text('{"name": "pl-1", "comp')
+    assert batch.cmd_batch(args) == 0
+    assert calls == ["pl-1"]
+
+
+def test_manifest_real_data_hook_and_validation(tmp_path: Path, reference) -> None:  # noqa: ANN001
+    with pytest.raises(batch.NotSupportedError, match="not supported yet"):
+        batch.load_sequence({"name": "mh01", "dataset": "euroc", "path": "/data/MH_01"})
+    d = tmp_path / "m"
+    d.mkdir()
+    (d / "a.json").write_text(json.dumps({"preset": "paper-loop", "seed": 1}))
+    (d / "b.json").write_text(
+        json.dumps([{"name": "x", "preset": "paper-loop"}, {"name": "y", "preset": "paper-loop"}])
+    )
+    assert [e["name"] for e in batch.read_manifest(d)] == ["a", "x", "y"]
+    (d / "c.json").write_text(json.dumps({"name": "x", "preset": "paper-loop"}))
+    with pytest.raises(ValueError, match="twice"):
+        batch.read_manifest(d)
+    with pytest.raises(ValueError, match="unknown keys"):
+        batch.load_sequence({"name": "z", "preset": "paper-loop", "sede": 3})
+    m = tmp_path / "bad.json"
+    m.write_text(json.dumps([{"name": "e", "dataset": "euroc", "path": "x"}]))
+    with pytest.raises(SystemExit, match="not supported yet"):
+        batch.cmd_batch(argparse.Namespace(manifest=str(m), out=str(tmp_path / "o"), batch_size=None, devices=None))
+    with pytest.raises(ValueError, match="same leading batch axis"):
+        batch.run_many(reference[0]._replace(P0=reference[0].P0[:1]), FCFG, filter_noise(CFG))
+
+
+def test_monte_carlo_matches_single_runs(reference) -> None:  # noqa: ANN001
+    mc = batch.monte_carlo(CFG, [0, 1], FCFG, independent_noise=True)
+    ref = reference[1]
+    np.testing.assert_allclose(mc.output.nav.p, ref.nav.p[:2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mc.output.P, ref.P[:2], rtol=0, atol=1e-12)
+    ate = np.sqrt(np.mean(np.sum((ref.nav.p[:2] - mc.truth.p) ** 2, axis=-1), axis=-1))
+    np.testing.assert_allclose(mc.ate_m, ate, rtol=1e-12)
+    assert np.all(mc.ate_m > 0) and mc.ate_m.shape == (2,)
+    summary = mc.stats().summary()
+    assert summary["runs"] == 2 and summary["all_finite"]
+
+
+def test_worker_pool_matches_single_runs(reference) -> None:  # noqa: ANN001
+    inputs, ref, _ = reference
+    with batch.WorkerPool(2) as pool:
+        out = pool.run(jax.tree.map(lambda x: x[:2], inputs), FCFG, filter_noise(CFG))
+    np.testing.assert_allclose(out.nav.p, ref.nav.p[:2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out.P, ref.P[:2], rtol=0, atol=1e-12)
