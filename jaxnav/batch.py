@@ -29,9 +29,10 @@ is set **before JAX starts** (:func:`configure_host_devices` does it, and ``jaxn
 calls it).  The alternative is :class:`WorkerPool` (``jaxnav batch --workers N``): N spawned
 processes with one device each.  ``benchmarks/bench_batch.py`` (215 s paper-loop, trifocal,
 B = 32, quiet machine): one device 2.31 runs/s; two host devices 4.04 runs/s (1.75×); two
-workers 4.55 runs/s (1.97×).  Workers ran about 10 % faster, but they compile once per
-worker, hold a copy of every program and only exist on the CPU; host devices are the
-default because the same code then runs on accelerators and under ``jax.distributed``.
+workers 4.55 runs/s (1.97×).  Workers ran about 10 % faster, so ``jaxnav batch`` uses one
+per core on a CPU-only machine (``--workers 0`` for host devices); they compile once per
+worker and hold a copy of every program.  :func:`run_many` itself uses the devices it finds,
+so the same call runs on accelerators and under ``jax.distributed``.
 
 Several processes or hosts (``jax.distributed``)
 ------------------------------------------------
@@ -813,8 +814,9 @@ def add_batch_parser(subparsers: Any) -> argparse.ArgumentParser:
     b.add_argument("--batch-size", type=int, default=None, help="sequences per sharded call (default: devices)")
     b.add_argument("--devices", type=int, default=None,
                    help="CPU host devices (default: every core; only before JAX has started)")  # fmt: skip
-    b.add_argument("--workers", type=int, default=0,
-                   help="N worker processes of one device each instead of host devices (0: devices)")  # fmt: skip
+    b.add_argument("--workers", type=int, default=None,
+                   help="N worker processes of one device each (0: devices; default: one per core on a "
+                        "CPU-only machine, where workers measured ~10%% faster, else devices)")  # fmt: skip
     b.set_defaults(func=cmd_batch)
     return b
 
@@ -825,7 +827,11 @@ def cmd_batch(args: argparse.Namespace) -> int:
     jax.config.update("jax_enable_x64", True)
     if args.batch_size is not None and args.batch_size < 1:
         raise SystemExit("jaxnav: --batch-size must be at least 1")
-    if (getattr(args, "workers", 0) or 0) < 0:
+    workers = getattr(args, "workers", None)
+    if workers is None:  # the faster of the two on CPU (module docstring), devices elsewhere
+        cores = os.cpu_count() or 1
+        workers = cores if cores > 1 and jax.default_backend() == "cpu" else 0
+    if workers < 0:
         raise SystemExit("jaxnav: --workers must be 0 (devices) or more")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -835,7 +841,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
         for e in entries:  # fail on unsupported entries before anything runs
             if "dataset" in e and e["dataset"] not in _DATASETS:
                 load_sequence(e)
-        run_manifest(entries, out, batch_size=args.batch_size, workers=getattr(args, "workers", 0) or 0)
+        run_manifest(entries, out, batch_size=args.batch_size, workers=workers)
     except (ValueError, TypeError) as e:
         raise SystemExit(f"jaxnav: {e}") from None
     sys.stdout.flush()
