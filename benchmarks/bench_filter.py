@@ -14,7 +14,7 @@ Prints four tables (nothing is asserted; the goals are printed next to the numbe
    ("sequential",), workers=2)``: total wall time (worker start-up, world build and compile
    included) and runs per second (fewer than 200 runs: the 200-run time is extrapolated
    linearly, labelled);
-4. one triplet update (``jaxnav.filter._triplet_update``, jitted, 2 Gauss-Newton iterations,
+4. one triplet update (``jaxnav.filter.triplet_update``, jitted, 2 Gauss-Newton iterations,
    gate) for ``--sizes`` features of a synthetic triplet on the paper-loop geometry, against
    the NumPy reference's update; µs per feature and the incremental slope (linearity).
    ``bench_update.py`` times the bare ``structured_update`` (random H, R) against the dense
@@ -43,7 +43,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import numpy_filter as nf  # noqa: E402
 
 from jaxnav.experiments import filter_config, filter_inputs, filter_noise, monte_carlo_filter  # noqa: E402
-from jaxnav.filter import FilterConfig, _Carry, _triplet_update, run_filter  # noqa: E402
+from jaxnav.filter import FilterConfig, run_filter, triplet_update  # noqa: E402
 from jaxnav.ins import nav_error  # noqa: E402
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays  # noqa: E402
 from jaxnav.types import NavState  # noqa: E402
@@ -228,16 +228,12 @@ def update_scaling(w, run, noise, sizes: list[int], repeats: int) -> None:  # no
         p, C, uv = _synthetic_triplet(w, k, N, rng)
         nav = NavState(jnp.asarray(p[2]), jnp.asarray(np.asarray(w.v)[np.asarray(w.schedule.kf_imu)[k]]),
                        jnp.asarray(C[2]), jnp.zeros(3), jnp.zeros(3))  # fmt: skip
-        # three ring slots, keyframes k-2, k-1, k in slots 0, 1, 2
-        carry = _Carry(nav=nav, P_ll=jnp.asarray(Pj[:15, :15]), P_lc=jnp.asarray(Pj[:15, 15:]),
-                       P_cc=jnp.asarray(Pj[15:, 15:]), Phi=jnp.eye(15), buf_p=jnp.asarray(p), buf_C=jnp.asarray(C),
-                       buf_P21=jnp.zeros((3, 6, 6)),
-                       buf_Pf=jnp.zeros((3, 15, 6)))  # fmt: skip
-        idx = jnp.array([0, 1])
         mask = jnp.ones(N, dtype=bool)
-        f = jax.jit(lambda c, uv, m, idx=idx: _triplet_update(fc, cam, noise.pixel_sigma, c, idx, uv, m, False))
+        Pjj, pp, CC = jnp.asarray(Pj), jnp.asarray(p[:2]), jnp.asarray(C[:2])
+        f = jax.jit(lambda nav, P, pp, CC, uv, m: triplet_update(fc, cam, noise.pixel_sigma, nav, P, pp, CC, uv, m))
         uvj = jnp.asarray(uv)
-        first, med, res, mn = _time_jax(lambda f=f, carry=carry, uvj=uvj, mask=mask: f(carry, uvj, mask), repeats)
+        first, med, res, mn = _time_jax(lambda f=f, nav=nav, Pjj=Pjj, pp=pp, CC=CC, uvj=uvj, mask=mask:
+                                        f(nav, Pjj, pp, CC, uvj, mask), repeats)  # fmt: skip
 
         # the NumPy reference's update (linearize + gated update + 1 Gauss-Newton iteration)
         def np_update(p=p, C=C, uv=uv) -> np.ndarray:
@@ -271,16 +267,16 @@ def update_scaling(w, run, noise, sizes: list[int], repeats: int) -> None:  # no
             dx_np = np_update()
             tn.append(time.perf_counter() - t0)
         t_np = statistics.median(tn)
-        dp = float(np.abs(np.asarray(res[0].nav.p) - (p[2] + dx_np[:3])).max())
+        dp = float(np.abs(np.asarray(res.nav.p) - (p[2] + dx_np[:3])).max())
         slope = "" if prev is None else f"{1e6 * (mn - prev[1]) / (N - prev[0]):.1f}"
-        n_used = int(np.sum(np.asarray(res[4])))
+        n_used = int(np.sum(np.asarray(res.used)))
         rows.append(
             (str(N), f"{first - med:.2f}", f"{1e3 * med:.3f}", f"{1e3 * mn:.3f}", f"{1e6 * med / N:.1f}", slope,
              f"{1e3 * t_np:.2f}",
              f"{t_np / med:.1f}", str(n_used), f"{dp:.1e}")
         )  # fmt: skip
         prev = (N, mn)
-    print("4. one triplet update (_triplet_update, jitted: residual + Jacobians, gate, 2 Gauss-Newton iterations, "
+    print("4. one triplet update (triplet_update, jitted: residual + Jacobians, gate, 2 Gauss-Newton iterations, "
           f"n = 27), synthetic triplet at keyframe {k} of paper-loop")  # fmt: skip
     _table(("N", "compile [s]", f"JAX [ms] (median of {repeats})", "fastest [ms]", "µs/feature",
             "Δt/ΔN [µs] (fastest)", "NumPy [ms]", "NumPy/JAX", "used", "|Δp| JAX-NumPy [m]"), rows)  # fmt: skip

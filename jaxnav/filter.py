@@ -28,6 +28,7 @@ per-feature χ² gate); injection and reset by MATH.md §2.3.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -375,6 +376,52 @@ def _triplet_update(
         buf_C = c.buf_C.at[i2].set(so3_exp(d2[3:]) @ c.buf_C[i2]).at[i1].set(so3_exp(d1[3:]) @ c.buf_C[i1])
         new = new._replace(P_lc=P_post[:15, 15:], P_cc=P_post[15:, 15:], buf_p=buf_p, buf_C=buf_C)
     return new, first.nis, first.dof.astype(first.nis.dtype), first.logdet, first.used
+
+
+class TripletUpdate(NamedTuple):
+    """Result of :func:`triplet_update`: the corrected current state, the joint posterior
+    ``(27, 27)`` of ``[δx(t3), pose(t2), pose(t1)]``, the NIS and scalar rows of the update at
+    the prior, and ``(M,)`` the features that passed the gate."""
+
+    nav: NavState
+    P: Array
+    nis: Array
+    dof: Array
+    used: Array
+
+
+def triplet_update(
+    config: FilterConfig,
+    camera: Camera,
+    pixel_sigma: Array,
+    nav: NavState,
+    P: Array,
+    past_p: Array,
+    past_C: Array,
+    uv: Array,
+    mask: Array,
+) -> TripletUpdate:
+    """One sequential triplet update on its own, exactly as :func:`run_filter` does it in
+    ``clone`` mode (MATH.md §9.2-9.3): for timing one update, or for checking it in isolation.
+
+    Args:
+        config: filter configuration (method, rows, gate, iterations).
+        camera: :class:`Camera`.  pixel_sigma: image noise, px.
+        nav: the current state at t3.  P: ``(27, 27)`` joint prior of
+            ``[δx(t3) (15), pose(t2) (6), pose(t1) (6)]`` (pose = δp, φ).
+        past_p, past_C: ``(2, 3)`` positions and ``(2, 3, 3)`` ``C_b^n`` at ``(t1, t2)``.
+        uv: ``(M, 3, 2)`` pixels in the images at ``(t1, t2, t3)``; mask: ``(M,)`` valid ones.
+    """
+    dtype = P.dtype
+    pad = lambda x: jnp.concatenate([x, jnp.zeros((1, *x.shape[1:]), x.dtype)])  # noqa: E731
+    c = _Carry(
+        nav=nav, P_ll=P[:15, :15], P_lc=P[:15, 15:], P_cc=P[15:, 15:], Phi=jnp.eye(15, dtype=dtype),
+        buf_p=pad(past_p), buf_C=pad(past_C), buf_P21=jnp.zeros((3, 6, 6), dtype), buf_Pf=jnp.zeros((3, 15, 6), dtype),
+    )  # fmt: skip
+    cfg = dataclasses.replace(config, mode="clone")
+    new, nis, dof, _, used = _triplet_update(cfg, camera, pixel_sigma, c, jnp.array([0, 1]), uv, mask, False)
+    P_post = jnp.block([[new.P_ll, new.P_lc], [new.P_lc.T, new.P_cc]])
+    return TripletUpdate(new.nav, P_post, nis, dof, used)
 
 
 def run_filter(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -> FilterOutput:

@@ -40,7 +40,7 @@ Choices (documented here because the datasets do not fix them):
 * **Image noise**: ``pixel_sigma`` (1 px default) is both the synthetic noise and the
   filter's model; for real tracks 1.5 px by default.
 * **Update time** (:func:`time_updates`): wall-clock time of one compiled triplet update of
-  the filter (``jaxnav.filter._triplet_update``: residuals and autodiff Jacobians over the
+  the filter (``jaxnav.filter.triplet_update``: residuals and autodiff Jacobians over the
   ``M`` feature slots, χ² gating, the iterated implicit-EKF update, Joseph form, injection),
   jitted on its own and called once per scheduled keyframe after a warm-up call, with
   ``block_until_ready``; it excludes the IMU propagation and includes Python dispatch.
@@ -584,28 +584,23 @@ _UPDATE_FNS: dict = {}
 def _update_fn(cfg):  # noqa: ANN001, ANN202
     import jax
 
-    from jaxnav.filter import _triplet_update
+    from jaxnav.filter import triplet_update
 
     if cfg not in _UPDATE_FNS:
-
-        def f(cam, sigma, carry, idx, uv, mask):  # noqa: ANN001, ANN202
-            return _triplet_update(cfg, cam, sigma, carry, idx, uv, mask, False)
-
-        _UPDATE_FNS[cfg] = jax.jit(f)
+        _UPDATE_FNS[cfg] = jax.jit(lambda *a: triplet_update(cfg, *a))
     return _UPDATE_FNS[cfg]
 
 
 def time_updates(prep: Prepared, cfg, out, *, max_updates: int | None = None) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
     """Wall time (ms) of each scheduled sequential update, alone (module docstring).
 
-    The update is evaluated at the filter's own prior at that keyframe (``nav_prior``, the
-    stored keyframe poses and covariances), so its inputs are realistic; its cost does not
-    depend on the values.  Returns ``(ms (U,), keyframes (U,))``.
+    The update (:func:`jaxnav.filter.triplet_update`, the filter's own) is evaluated at the
+    filter's prior state at that keyframe (``nav_prior``) with the stored keyframe poses and a
+    joint prior built from the keyframe covariances, so its inputs are realistic; its cost
+    does not depend on the values.  Returns ``(ms (U,), keyframes (U,))``.
     """
     import jax
     import jax.numpy as jnp
-
-    from jaxnav.filter import _Carry
 
     if cfg.method == "ins":
         return np.zeros(0), np.zeros(0, np.int64)
@@ -617,21 +612,16 @@ def time_updates(prep: Prepared, cfg, out, *, max_updates: int | None = None) ->
         return np.zeros(0), np.zeros(0, np.int64)
     f = _update_fn(cfg)
     P = jnp.asarray(out.P)
-    K = P.shape[0]
-    dt = P.dtype
     pose = np.array([0, 1, 2, 6, 7, 8])
 
-    def carry(k: int) -> _Carry:
-        Pk = P[k - 1]
-        Pcc = jax.scipy.linalg.block_diag(P[k - 1][pose][:, pose], P[k - 2][pose][:, pose])
-        return _Carry(
-            nav=jax.tree.map(lambda a: a[k], out.nav_prior), P_ll=Pk, P_lc=jnp.zeros((15, 12), dt), P_cc=Pcc,
-            Phi=jnp.eye(15, dtype=dt), buf_p=jnp.asarray(out.nav.p), buf_C=jnp.asarray(out.nav.C),
-            buf_P21=jnp.zeros((K, 6, 6), dt), buf_Pf=P,
-        )  # fmt: skip
+    def args(k: int) -> tuple:
+        i1, i2 = (int(x) for x in np.asarray(sched.seq_idx[k]))
+        joint = jax.scipy.linalg.block_diag(P[k - 1], P[i2][pose][:, pose], P[i1][pose][:, pose])
+        nav = jax.tree.map(lambda a: a[k], out.nav_prior)
+        return (prep.inputs.camera, jnp.asarray(prep.noise.pixel_sigma), nav, joint,
+                jnp.asarray(out.nav.p)[jnp.array([i1, i2])], jnp.asarray(out.nav.C)[jnp.array([i1, i2])],
+                sched.seq_uv[k], sched.seq_mask[k])  # fmt: skip
 
-    cam, sig = prep.inputs.camera, jnp.asarray(prep.noise.pixel_sigma)
-    args = lambda k: (cam, sig, carry(k), sched.seq_idx[k], sched.seq_uv[k], sched.seq_mask[k])  # noqa: E731
     jax.block_until_ready(f(*args(int(ks[0]))))  # compile and warm up
     jax.block_until_ready(f(*args(int(ks[0]))))
     ms = []
@@ -737,7 +727,7 @@ def report_dict(prep: Prepared, results: dict[str, MethodResult]) -> dict:
         },  # fmt: skip
         "initial_sigma": np.sqrt(np.diag(np.asarray(prep.inputs.P0))).tolist(),
         **prep.extra,
-        "update_time_definition": "wall time of one separately jitted triplet update (jaxnav.filter._triplet_update) "
+        "update_time_definition": "wall time of one separately jitted triplet update (jaxnav.filter.triplet_update) "
         "per scheduled keyframe after a warm-up call, block_until_ready; excludes IMU propagation",
         "methods": {m: summarize(prep, r) for m, r in results.items()},
         "notes": prep.notes,
