@@ -43,12 +43,21 @@ def test_paper_simulation_notebook_runs():
 
 def test_noise_tuning_notebook_runs():
     """Same data shapes and optimizer settings as tests/test_tune.py's recovery test (so the
-    compiled step is shared); 2 held-out runs."""
-    ns = _run("noise_tuning.ipynb", {"JAXNAV_NB_HELD_OUT": "2"})
+    compiled step is shared); 2 held-out runs; the EuRoC part with 5 steps."""
+    from .conftest import require_data
+
+    require_data()
+    ns = _run("noise_tuning.ipynb", {"JAXNAV_NB_HELD_OUT": "2", "JAXNAV_NB_EUROC_STEPS": "5"})
     assert ns["res"].skipped == []
     assert abs(np.log(ns["ratio"]["pixel_sigma_px"])) < np.log(1.25)
     rows = ns["rows"]
     assert rows["tuned"]["nees_mean"] > rows["initial (5x)"]["nees_mean"]  # less conservative than the start
+    # real IMU: every step finite, and the NLL raises the datasheet's IMU densities (Adam moves
+    # each log-σ by about the learning rate per step, here in the direction of larger noise)
+    eu = ns["res_euroc"]
+    assert eu.skipped == [] and eu.loss[-1] < eu.loss[0]
+    assert float(eu.final.log_accel_noise) > float(ns["sheet"].log_accel_noise)
+    assert all(np.isfinite(v["tuned"][0]) for v in ns["euroc_rows"].values())
 
 
 def test_real_data_notebook_runs():
