@@ -317,3 +317,153 @@ def test_cmd_run_refuses_a_non_empty_out(tmp_path):
     with pytest.raises(SystemExit) as e:
         pl.cmd_run(_args(dataset="sfly", path="shared", out=str(out)))
     assert "not empty" in str(e.value.code)
+
+
+# ---- rendered images end to end, wrong matches on real tracks ------------------------------
+
+
+def test_sfly_rendered_images_end_to_end_beat_ins(sfly, sfly_ins, tmp_path):
+    """Render → SIFT → RANSAC → triplets → trifocal IEKF on 1LoopDown: downward views of a
+    textured floor rendered at the Vicon poses of the same 96 keyframes (0.2 s, 19 s) as the
+    synthetic-feature prep, so that prep's INS run is the baseline (INS ignores features; the
+    keyframe times are checked equal).  Measured 2026-12-14: render + front end 10 s, 88 of
+    the 94 possible triplets scheduled (the other 6 are the hover near t = 10 s, "baseline too
+    short", not a front-end failure), each with the full M = 48 matches, all 88 updates ran;
+    trifocal ATE 0.24 m against 54.5 m INS only (226x).  Asserted: >= 80 % of the keyframes
+    after the second scheduled, >= M/2 matches per scheduled triplet, >= 90 % of them run,
+    ATE < 1 m and < INS/20 (the bound of the synthetic test, which a lost filter, 6.3 m, fails).
+    Rendering is seeded and SIFT deterministic, so the margin only has to cover OpenCV/BLAS
+    versions, not a noise realization."""
+    prep = _prep("sfly", "shared", features="rendered", cache_dir=tmp_path / "frontend")
+    np.testing.assert_array_equal(prep.kf_t, sfly.kf_t)
+    sch = prep.inputs.schedule
+    do = np.asarray(sch.do_seq)
+    n = np.asarray(sch.seq_mask).sum(axis=1)
+    r = pl.run_method(prep, "trifocal", timing=False)
+    ins, tri = _ate(sfly, sfly_ins), _ate(prep, r)
+    print(f"\n1LoopDown rendered: {int(do.sum())}/{K - 2} triplets scheduled, matches per triplet "
+          f"min {int(n[do].min()) if do.any() else 0} mean {n[do].mean():.1f}, updates ran {int(r.ran.sum())}, "
+          f"used per update {r.used[r.ran].mean():.1f}; ATE trifocal {tri:.3f} m, ins {ins:.3f} m "
+          f"({ins / tri:.0f}x); skipped {prep.extra['skipped_triplets']}")  # fmt: skip
+    assert do[2:].mean() >= 0.8
+    assert n[do].min() >= M // 2
+    assert r.ran[do].mean() >= 0.9 and r.used[r.ran].mean() >= M // 2
+    assert r.finite and np.isfinite(r.p).all() and np.isfinite(np.asarray(r.out.P)).all()
+    assert tri < 1.0 and tri < ins / 20
+
+
+_WRONG_SEEDS = range(12)
+
+
+def _wrong_matches(schedule, fraction: float, seed: int):
+    """A copy of ``schedule.seq_uv`` where, in every scheduled sequential triplet,
+    ``round(fraction * n_valid)`` valid slots get the third-view pixel of another (random)
+    valid feature of the same image; returns ``(uv, corrupted (K, M), displacement px (K, M))``."""
+    rng = np.random.default_rng(seed)
+    uv0 = np.asarray(schedule.seq_uv)
+    mask = np.asarray(schedule.seq_mask)
+    uv, bad, dist = uv0.copy(), np.zeros(mask.shape, bool), np.zeros(mask.shape)
+    for k in np.nonzero(np.asarray(schedule.do_seq))[0]:
+        valid = np.nonzero(mask[k])[0]
+        for j in rng.choice(valid, int(round(fraction * len(valid))), replace=False):
+            o = rng.choice(valid[valid != j])
+            uv[k, j, 2] = uv0[k, o, 2]
+            bad[k, j] = True
+            dist[k, j] = np.linalg.norm(uv0[k, o, 2] - uv0[k, j, 2])
+    return uv, bad, dist
+
+
+@pytest.fixture(scope="module")
+def eqvio_wrong_matches():
+    """EqVIO real tracks (as in the EqVIO test) with 30 % wrong third-view matches, trifocal with
+    the default gate, for 12 seeds of the corruption; plus the clean and INS-only runs."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxnav.filter import FilterConfig, run_filter
+    from jaxnav.metrics import ate
+
+    prep = _prep("eqvio", "shared", features="tracks", start=5.0)
+    v = prep.truth_valid
+    cfg = FilterConfig(method="trifocal")
+
+    def run(schedule):
+        out = jax.block_until_ready(run_filter(prep.inputs._replace(schedule=schedule), cfg, prep.noise))
+        p = np.asarray(out.nav.p)
+        return out, (ate(p[v], prep.truth_p[v], align="none").rmse if np.isfinite(p).all() else math.inf)
+
+    sch = prep.inputs.schedule
+    clean = run(sch)
+    runs = []
+    for seed in _WRONG_SEEDS:
+        uv, bad, dist = _wrong_matches(sch, 0.3, seed)
+        out, a = run(sch._replace(seq_uv=jnp.asarray(uv)))
+        runs.append((seed, out, a, bad, dist))
+    return prep, clean, _ate(prep, pl.run_method(prep, "ins", timing=False)), runs
+
+
+def test_eqvio_30pct_wrong_matches_are_gated_without_nan(eqvio_wrong_matches):
+    """Faults on real data: 30 % of every scheduled triplet's valid slots get the third-view
+    pixel of another feature of the same image (a swapped match, typically hundreds of px
+    off: median 330 px).  For every one of 12 corruption seeds the filter emits no NaN or Inf
+    (state, covariance, NIS), reports what it skipped (``used`` = the gate's survivors, fewer
+    than handed over wherever a wrong match was handed over), and gates the wrong matches:
+    measured 2026-12-14, 1-4 of 544 corrupted slots pass per seed (pooled 0.44 %), mostly at
+    the first update (keyframe 3, prior = P0, where the innovation covariance is dominated
+    by H P0 Hᵀ and the 0.999 χ² gate is wide).  Asserted: <= 5 % per seed (worst measured
+    0.74 %) and <= 3 % pooled (7x the measured rate).  Without a working gate every corrupted
+    slot would be used (the gate is the only thing that drops a valid slot; the clean run
+    keeps 97 % of its features), so the bound separates a gate from none with wide margin."""
+    prep, (out0, ate0), ins, runs = eqvio_wrong_matches
+    mask = np.asarray(prep.inputs.schedule.seq_mask)
+    do = np.asarray(prep.inputs.schedule.do_seq)
+    passed_all = n_bad_all = 0
+    for seed, out, a, bad, dist in runs:
+        fu = np.asarray(out.feature_used[:, 0, :])
+        used = np.asarray(out.used[:, 0])
+        passed = int((fu & bad).sum())
+        print(f"\nseed {seed}: corrupted {int(bad.sum())} (median {np.median(dist[bad]):.0f} px), passed {passed} "
+              f"at keyframes {sorted({int(k) for k in np.nonzero(fu & bad)[0]})}, clean kept "
+              f"{fu[mask & ~bad & do[:, None]].mean():.3f}, ATE {a:.3f} m", end="")  # fmt: skip
+        assert bool(np.all(np.asarray(out.finite)))
+        for x in (out.nav.p, out.nav.C, out.nav.v, out.P, out.nis):
+            assert np.isfinite(np.asarray(x)).all()
+        assert not (fu & ~mask).any()  # only valid slots can be used
+        np.testing.assert_array_equal(used, fu.sum(axis=1))
+        assert np.all(used[do] < mask[do].sum(axis=1))  # every triplet had wrong matches handed over
+        assert passed <= 0.05 * bad.sum()
+        passed_all += passed
+        n_bad_all += int(bad.sum())
+    fu0 = np.asarray(out0.feature_used[:, 0, :])
+    print(f"\nclean run: kept {fu0[mask & do[:, None]].mean():.3f}, ATE {ate0:.3f} m; INS {ins:.3f} m; "
+          f"pooled wrong matches passed {passed_all}/{n_bad_all} = {passed_all / n_bad_all:.4f}")  # fmt: skip
+    assert passed_all <= 0.03 * n_bad_all
+
+
+@pytest.mark.xfail(strict=True, reason="a wrong match accepted at the first updates (wide prior) biases the "
+                   "state for good on the EqVIO tracks: 5 of 12 seeds end 7-79 m off (INS only: 3.4 m)")  # fmt: skip
+def test_eqvio_30pct_wrong_matches_recover(eqvio_wrong_matches):
+    """The other half of the issue's fault claim, "... gates the outliers and recovers": with
+    30 % wrong matches the trifocal run should stay near the clean one.  Asserted for every
+    seed: ATE <= 2x clean (0.107 m) and <= INS/3 (3.43 m), clean features kept >= 85 % (clean
+    run: 97 %).  Measured 2026-12-14: 5 of 12 seeds pass (ATE 0.10-0.21 m, <= 2.0x clean,
+    kept 96.7-97.1 %), seeds 8 and 10 stay near (0.25, 0.33 m: 2.3x, 3.0x clean), but seeds
+    3, 4, 6, 7, 9 diverge (ATE 19.5, 46.2, 78.7, 7.1, 50.4 m, i.e. worse than INS only, clean
+    features kept 40-62 %): one or two swapped
+    matches pass the gate at keyframes 3-9, where the prior is still P0 and the gate wide;
+    the biased state then makes the gate reject many clean features and the
+    scale-invariant trifocal residual cannot pull the drift back.  Strict xfail: a fix (e.g.
+    a joint/robust gate or consensus on each triplet before the update) turns this into an
+    XPASS, which fails until the mark is removed."""
+    prep, (out0, ate0), ins, runs = eqvio_wrong_matches
+    mask = np.asarray(prep.inputs.schedule.seq_mask)
+    do = np.asarray(prep.inputs.schedule.do_seq)
+    bad_seeds = []
+    for seed, out, a, bad, _ in runs:
+        fu = np.asarray(out.feature_used[:, 0, :])
+        kept = fu[mask & ~bad & do[:, None]].mean()
+        print(f"\nseed {seed}: ATE {a:.3f} m ({a / ate0:.1f}x clean {ate0:.3f} m), clean kept {kept:.3f}", end="")
+        if not (a <= 2 * ate0 and a <= ins / 3 and kept >= 0.85):
+            bad_seeds.append(seed)
+    print(f"\nnot recovered: seeds {bad_seeds} (INS only {ins:.3f} m)")
+    assert not bad_seeds
