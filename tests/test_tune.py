@@ -60,11 +60,15 @@ def test_loss_gradients_match_finite_differences(tiny):
     filtered sequence (stacked into one vector: one set of compiles) with respect to all six
     log parameters, at a point 2x off the truth.
 
-    check_grads compares the JVP with central finite differences (step 1e-4 in log-sigma) and
-    the VJP with the JVP.  In float64 the central-difference truncation error is about
-    eps^2 |f'''| / 6, 1e-8 relative here, so rtol = 1e-5 leaves room for that and still
-    catches a wrong derivative (a missing chain-rule term is an O(1) relative error).  No χ²
-    gate: gating makes the losses piecewise in the set of features used.
+    check_grads compares the JVP with central finite differences (step 1e-4 in log-sigma).  In
+    float64 the central-difference truncation error is about eps^2 |f'''| / 6, 1e-8 relative
+    here, so rtol = 1e-5 leaves room for that and still catches a wrong derivative (a missing
+    chain-rule term is an O(1) relative error).  Reverse mode is then checked the way
+    check_grads' "rev" mode does it, ``<w, J v>`` (JVP) against ``<Jᵀ w, v>`` (VJP) for random
+    ``v``, ``w``, but with the VJP inside ``jit``: check_grads transposes the jitted function
+    eagerly, and compiling that separate backward program crashed XLA:CPU once in CI
+    (segmentation fault in ``backend_compile``).  No χ² gate: gating makes the losses
+    piecewise in the set of features used.
     """
     _, inputs, truth = tiny
     inp, tr = jax.tree.map(lambda x: x[0], (inputs, truth))
@@ -76,7 +80,19 @@ def test_loss_gradients_match_finite_differences(tiny):
         return jnp.stack([finish_loss(n, jnp.divide(*loss_terms(n, out, tr))) for n in LOSSES])
 
     assert np.all(np.isfinite(np.asarray(losses(p))))
-    check_grads(losses, (p,), order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-5)
+    check_grads(losses, (p,), order=1, modes=("fwd",), eps=1e-4, atol=1e-6, rtol=1e-5)
+    rng = np.random.default_rng(0)
+    jvp = jax.jit(lambda q, v: jax.jvp(losses, (q,), (v,))[1])
+    vjp = jax.jit(lambda q, w: jax.vjp(losses, q)[1](w)[0])
+    for _ in range(2):
+        v = NoiseParams._make(jnp.asarray(x) for x in rng.standard_normal(6))
+        w = jnp.asarray(rng.standard_normal(3))
+        lhs = float(jnp.dot(w, jvp(p, v)))
+        rhs = float(sum(a * b for a, b in zip(vjp(p, w), v, strict=True)))
+        # the two evaluate one derivative through different orders of operations on covariances
+        # spanning 1e-10 to 1e2 (condition ~1e12): rounding reaches ~1e-9 relative (measured
+        # 1.0e-9); 1e-6 is far below the O(1) error of a wrong derivative
+        assert rhs == pytest.approx(lhs, rel=1e-6), (lhs, rhs)
 
 
 def test_nll_is_lowest_near_the_true_pixel_noise(tiny):
