@@ -1,4 +1,5 @@
-"""The notebooks run top to bottom at a small setting (their code cells, in order, in-process)."""
+"""The notebooks run top to bottom at a small setting (their code cells, in order; in-process,
+except the tuning notebook, see its test)."""
 
 from __future__ import annotations
 
@@ -41,23 +42,46 @@ def test_paper_simulation_notebook_runs():
     assert tri["final_position_error_m"] < ins["final_position_error_m"]
 
 
+_TUNING_SUMMARY = """
+import json, numpy as np
+import jax
+jax.config.update("jax_enable_x64", True)
+from tests.test_notebooks import _run
+ns = _run("noise_tuning.ipynb", {"JAXNAV_NB_HELD_OUT": "2", "JAXNAV_NB_EUROC_STEPS": "5"})
+eu = ns["res_euroc"]
+print("RESULT " + json.dumps({
+    "skipped": ns["res"].skipped, "ratio_px": ns["ratio"]["pixel_sigma_px"],
+    "nees_tuned": ns["rows"]["tuned"]["nees_mean"], "nees_initial": ns["rows"]["initial (5x)"]["nees_mean"],
+    "eu_skipped": eu.skipped, "eu_loss": [float(eu.loss[0]), float(eu.loss[-1])],
+    "eu_accel": [float(eu.final.log_accel_noise), float(ns["sheet"].log_accel_noise)],
+    "eu_finite": bool(all(np.isfinite(v["tuned"][0]) for v in ns["euroc_rows"].values())),
+}))
+"""
+
+
 def test_noise_tuning_notebook_runs():
-    """Same data shapes and optimizer settings as tests/test_tune.py's recovery test (so the
-    compiled step is shared); 2 held-out runs; the EuRoC part with 5 steps."""
+    """The tuning notebook at 2 held-out runs and 5 EuRoC steps, in a fresh process: its
+    gradient programs are among the largest XLA:CPU compiles of the suite, and compiling
+    them late in one long pytest process segfaulted XLA in CI (they pass alone)."""
+    import subprocess
+    import sys
+
     from .conftest import require_data
 
     require_data()
-    ns = _run("noise_tuning.ipynb", {"JAXNAV_NB_HELD_OUT": "2", "JAXNAV_NB_EUROC_STEPS": "5"})
-    assert ns["res"].skipped == []
-    assert abs(np.log(ns["ratio"]["pixel_sigma_px"])) < np.log(1.25)
-    rows = ns["rows"]
-    assert rows["tuned"]["nees_mean"] > rows["initial (5x)"]["nees_mean"]  # less conservative than the start
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-c", _TUNING_SUMMARY], cwd=NB.parent, env=env, capture_output=True,
+                       text=True, timeout=900)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(next(ln for ln in r.stdout.splitlines() if ln.startswith("RESULT "))[7:])
+    assert res["skipped"] == []
+    assert abs(np.log(res["ratio_px"])) < np.log(1.25)
+    assert res["nees_tuned"] > res["nees_initial"]  # less conservative than the 5x start
     # real IMU: every step finite, and the NLL raises the datasheet's IMU densities (Adam moves
     # each log-σ by about the learning rate per step, here in the direction of larger noise)
-    eu = ns["res_euroc"]
-    assert eu.skipped == [] and eu.loss[-1] < eu.loss[0]
-    assert float(eu.final.log_accel_noise) > float(ns["sheet"].log_accel_noise)
-    assert all(np.isfinite(v["tuned"][0]) for v in ns["euroc_rows"].values())
+    assert res["eu_skipped"] == [] and res["eu_loss"][1] < res["eu_loss"][0]
+    assert res["eu_accel"][0] > res["eu_accel"][1]
+    assert res["eu_finite"]
 
 
 def test_real_data_notebook_runs():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -55,7 +56,7 @@ def test_noise_params_round_trip():
     assert float(s.log_P0_scale) == float(p.log_P0_scale)
 
 
-def test_loss_gradients_match_finite_differences(tiny):
+def _gradient_check() -> None:
     """``check_grads`` (forward and reverse mode, first order) of the three losses of one
     filtered sequence (stacked into one vector: one set of compiles) with respect to all six
     log parameters, at a point 2x off the truth.
@@ -70,7 +71,7 @@ def test_loss_gradients_match_finite_differences(tiny):
     (segmentation fault in ``backend_compile``).  No χ² gate: gating makes the losses
     piecewise in the set of features used.
     """
-    _, inputs, truth = tiny
+    _, inputs, truth = simulated_batch(MEMS.replace(duration=3.0, max_features=12), [3])
     inp, tr = jax.tree.map(lambda x: x[0], (inputs, truth))
     p = NoiseParams.from_noise(filter_noise(MEMS)).scaled(2.0)
 
@@ -93,6 +94,22 @@ def test_loss_gradients_match_finite_differences(tiny):
         # spanning 1e-10 to 1e2 (condition ~1e12): rounding reaches ~1e-9 relative (measured
         # 1.0e-9); 1e-6 is far below the O(1) error of a wrong derivative
         assert rhs == pytest.approx(lhs, rel=1e-6), (lhs, rhs)
+
+
+def test_loss_gradients_match_finite_differences():
+    """Runs :func:`_gradient_check` in a fresh process: compiling the derivative programs late
+    in one long pytest process segfaulted XLA:CPU in CI twice (``backend_compile``), while the
+    same check passes alone."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import jax; jax.config.update('jax_enable_x64', True)\n"
+            "from tests.test_tune import _gradient_check\n_gradient_check()\nprint('GRADIENTS OK')")  # fmt: skip
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"),
+                       capture_output=True, text=True, timeout=900)  # fmt: skip
+    assert r.returncode == 0 and "GRADIENTS OK" in r.stdout, r.stderr[-3000:]
 
 
 def test_nll_is_lowest_near_the_true_pixel_noise(tiny):
