@@ -2,7 +2,7 @@
 
 Covered (``FilterConfig()`` defaults): ``method="trifocal"``, ``rows=3``, ``mode="clone"``,
 ``updates="sequential"``, χ² gate per feature (default 0.999), Gauss-Newton ``iterations``
-(default 2), ``normalize_scale=True``, ``discretization="closed_form"``.  Anything else
+(default 2), ``consensus=2``, ``normalize_scale=True``, ``discretization="closed_form"``.  Anything else
 raises ``NotImplementedError`` (loop triplets, paper mode, the other residuals are not here).
 
 What it computes, one step at a time in NumPy (float64), nothing traced or compiled:
@@ -23,7 +23,10 @@ What it computes, one step at a time in NumPy (float64), nothing traced or compi
 * The update of ``jaxnav.iekf.structured_update``: per-feature ``S_i`` and NIS gate,
   whitening by ``chol(R_i)``, information sums ``A``, ``b``, the eigen-square-root form
   ``P⁺ = Wᵀ W``; iterated as in ``_triplet_update`` (gate and NIS at the prior, later
-  iterations re-linearize at ``x̂ ⊕ δ_j`` with the gated features).  Only the valid (masked
+  iterations re-linearize at ``x̂ ⊕ δ_j`` with the gated features), then the consensus
+  re-gate (per round, the used feature with the largest leave-one-out NIS of the last
+  Gauss-Newton step's post-fit residuals is dropped if above the gate and the update solved
+  again from the prior).  Only the valid (masked
   in) features are evaluated, which gives the same numbers as JAX's zero-padded slots.
 
 ``run_filter_numpy(inputs, noise)`` takes the same :class:`~jaxnav.filter.FilterInputs` and
@@ -232,6 +235,21 @@ def trifocal_rows3_normalized(
 # ---- structured update (jaxnav.iekf.structured_update) ---------------------------------------------
 
 
+def prior_nis(P: np.ndarray, H: np.ndarray, z: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Per-feature NIS ``zᵢᵀ (Hᵢ P Hᵢᵀ + Rᵢ)⁻¹ zᵢ`` (MATH.md §9.4), ``(N,)``."""
+    S = np.einsum("fri,ij,fsj->frs", H, P, H) + R
+    w = np.linalg.solve(np.linalg.cholesky(0.5 * (S + np.swapaxes(S, 1, 2))), z[..., None])[..., 0]
+    return np.sum(w * w, axis=1)
+
+
+def loo_nis(P_post: np.ndarray, H: np.ndarray, e: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Leave-one-out NIS ``eᵢᵀ (Rᵢ − Hᵢ P⁺ Hᵢᵀ)⁻¹ eᵢ`` of post-fit residuals, ``(N,)``; written
+    directly (``jaxnav.iekf.leave_one_out_nis`` whitens by ``chol(Rᵢ)`` first and floors
+    ``I − G`` at 1e-12, which changes nothing at these magnitudes)."""
+    M = R - np.einsum("fri,ij,fsj->frs", H, P_post, H)
+    return np.einsum("fr,fr->f", e, np.linalg.solve(0.5 * (M + np.swapaxes(M, 1, 2)), e[..., None])[..., 0])
+
+
 def structured_update(P: np.ndarray, H: np.ndarray, z: np.ndarray, R: np.ndarray, gate: float | None) -> tuple:
     """Information-form update over the given (valid) features: ``(dx, P⁺, nis, used, logdet)``."""
     n = P.shape[0]
@@ -263,9 +281,9 @@ def structured_update(P: np.ndarray, H: np.ndarray, z: np.ndarray, R: np.ndarray
 # ---- the whole filter --------------------------------------------------------------------------
 
 
-def _check_config(config: object) -> tuple[float | None, int]:
+def _check_config(config: object) -> tuple[float | None, int, int]:
     if config is None:
-        return 0.999, 2
+        return 0.999, 2, 2
     want = dict(method="trifocal", rows=3, mode="clone", updates="sequential", normalize_scale=True,
                 discretization="closed_form")  # fmt: skip
     for k, v in want.items():
@@ -273,16 +291,17 @@ def _check_config(config: object) -> tuple[float | None, int]:
             raise NotImplementedError(f"numpy_filter covers {k}={v!r} only, got {getattr(config, k)!r}")
     if config.uses_second_order_noise:  # type: ignore[attr-defined]
         raise NotImplementedError("second-order image noise is not in the NumPy reference")
-    return config.gate_probability, config.iterations  # type: ignore[attr-defined]
+    return config.gate_probability, config.iterations, config.consensus  # type: ignore[attr-defined]
 
 
 def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # noqa: ANN001
     """The default-configuration filter on ``FilterInputs`` (see the module docstring).
 
-    ``config``: a :class:`~jaxnav.filter.FilterConfig` (only its gate probability and
-    iterations may differ from the defaults); ``None`` means ``FilterConfig()``.
+    ``config``: a :class:`~jaxnav.filter.FilterConfig` (only its gate probability,
+    iterations and consensus rounds may differ from the defaults); ``None`` means
+    ``FilterConfig()``.
     """
-    gate_p, iterations = _check_config(config)
+    gate_p, iterations, consensus = _check_config(config)
     if gate_p is None:
         gate = None
     else:
@@ -347,11 +366,27 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
             C0 = np.stack([buf_C[i1], buf_C[i2], nav[2]])
             P = np.block([[P_ll, P_lc], [P_lc.T, P_cc]])
             r, H, R = linearize(np.zeros(27), p0, C0, y)
-            dx, P_post, nis, used, logdet = structured_update(P, H, -r, R, gate)
-            for _ in range(1, iterations):
-                rj, Hj, Rj = linearize(dx, p0, C0, y)
-                zj = -rj + np.einsum("frn,n->fr", Hj, dx)
-                dx, P_post, _, _, _ = structured_update(P, Hj[used], zj[used], Rj[used], None)
+
+            def solve(used: np.ndarray, P=P, H=H, r=r, R=R, p0=p0, C0=C0, y=y) -> tuple:  # noqa: ANN001
+                dx, P_post, nis, _, logdet = structured_update(P, H[used], -r[used], R[used], None)
+                Hj, zj, Rj = H, -r, R
+                for _ in range(1, iterations):
+                    rj, Hj, Rj = linearize(dx, p0, C0, y)
+                    zj = -rj + np.einsum("frn,n->fr", Hj, dx)
+                    dx, P_post, _, _, _ = structured_update(P, Hj[used], zj[used], Rj[used], None)
+                e = zj - np.einsum("frn,n->fr", Hj, dx)  # post-fit residuals of the last GN step
+                return dx, P_post, nis, logdet, (Hj, e, Rj)
+
+            used = np.ones(len(r), dtype=bool) if gate is None else prior_nis(P, H, -r, R) <= gate
+            dx, P_post, nis, logdet, (Hl, e, Rl) = solve(used)
+            for _ in range(consensus if gate is not None else 0):  # data snooping, one feature per round
+                loo = np.full(len(r), -1.0)
+                loo[used] = loo_nis(P_post, Hl[used], e[used], Rl[used])
+                worst = int(np.argmax(loo))
+                if loo[worst] > gate:
+                    used = used.copy()
+                    used[worst] = False
+                    dx, P_post, nis, logdet, (Hl, e, Rl) = solve(used)
             nav = inject(nav, dx[:15])
             P_ll = P_post[:15, :15]
             d2, d1 = dx[15:21], dx[21:27]

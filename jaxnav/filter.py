@@ -41,7 +41,7 @@ from jax import Array
 
 from jaxnav.constraints import epipolar_residual, residual_and_jacobians, threeview_residual, trifocal_residual
 from jaxnav.constraints.common import scale_normalized
-from jaxnav.iekf import chi2_gate, effective_noise, structured_update
+from jaxnav.iekf import UpdateResult, chi2_gate, effective_noise, leave_one_out_nis, structured_update
 from jaxnav.ins import DiscretizationMethod, InsCarry, inject, ins_step_with_transition
 from jaxnav.rotations import so3_exp
 from jaxnav.types import ImuNoise, NavState
@@ -74,6 +74,11 @@ class FilterConfig:
             ``jax.checkpoint``: under ``jax.grad`` the backward pass recomputes each interval
             instead of storing every IMU step's intermediates (memory ∝ keyframes, not IMU
             steps); no effect on a forward-only run.
+        consensus: rounds of the consensus re-gate after each gated update (0: off): each
+            round drops the used feature with the largest leave-one-out NIS
+            (:func:`~jaxnav.iekf.leave_one_out_nis`) if it exceeds the χ² gate and solves the
+            update again from the prior (data snooping, MATH.md §9.4).  Catches wrong matches
+            that pass the wide prior gate while ``P`` is still large.
     """
 
     method: str = "trifocal"
@@ -86,6 +91,7 @@ class FilterConfig:
     second_order_noise: bool | None = None
     discretization: str = "closed_form"
     checkpoint: bool = True
+    consensus: int = 2
 
     @property
     def uses_second_order_noise(self) -> bool:
@@ -105,6 +111,8 @@ class FilterConfig:
             raise ValueError(
                 f"discretization must be 'closed_form', 'series' or 'van_loan', got {self.discretization!r}"
             )
+        if not isinstance(self.consensus, int) or isinstance(self.consensus, bool) or self.consensus < 0:
+            raise ValueError(f"consensus must be an int >= 0 (rounds of the re-gate), got {self.consensus!r}")
         if self.iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
         if self.updates not in ("sequential", "loop", "both"):
@@ -357,16 +365,45 @@ def _triplet_update(
     P = jnp.block([[c.P_ll, P3c], [P3c.T, Pcc]])
     r, H, R = linearize(jnp.zeros(27, dtype=P.dtype))
     gate = None if cfg.gate_probability is None else chi2_gate(r.shape[-1], cfg.gate_probability)
-    first = structured_update(P, H, -r, R, mask=mask, gate=gate)
 
-    def iterate(_: int, state: tuple[Array, Array]) -> tuple[Array, Array]:
-        d = state[0]
-        rj, Hj, Rj = linearize(d)
-        res = structured_update(P, Hj, -rj + jnp.einsum("frn,n->fr", Hj, d), Rj, mask=first.used)
-        return res.dx, res.P
+    def solve(first: UpdateResult) -> tuple[UpdateResult, Array, Array, Array, Array, Array]:
+        """Iterate from the prior with ``first.used``; returns ``(first, δx⁺, P⁺, e, H, R)``
+        with ``e (M, rows)`` the post-fit residuals of the last (linear) Gauss-Newton step and
+        that step's ``H``, ``R``: the linear problem ``P⁺`` solves exactly."""
 
-    # covariance from the last linearization point, as in the iterated EKF
-    dx, P_post = jax.lax.fori_loop(1, cfg.iterations, iterate, (first.dx, first.P))
+        def iterate(_: int, state: tuple[Array, ...]) -> tuple[Array, ...]:
+            d = state[0]
+            rj, Hj, Rj = linearize(d)
+            zj = -rj + jnp.einsum("frn,n->fr", Hj, d)
+            res = structured_update(P, Hj, zj, Rj, mask=first.used)
+            return res.dx, res.P, Hj, zj, Rj
+
+        # covariance from the last linearization point, as in the iterated EKF
+        dx, P_post, Hl, zl, Rl = jax.lax.fori_loop(1, cfg.iterations, iterate, (first.dx, first.P, H, -r, R))
+        return first, dx, P_post, zl - jnp.einsum("frn,n->fr", Hl, dx), Hl, Rl
+
+    first, dx, P_post, e, Hl, Rl = solve(structured_update(P, H, -r, R, mask=mask, gate=gate))
+    if cfg.consensus and gate is not None:
+        # consensus re-gate by data snooping (Baarda): a wrong match that passed the wide prior
+        # gate (early, P ≈ P0) disagrees with the estimate the other features make.  Each
+        # round tests the used features by the leave-one-out NIS of their post-fit residuals
+        # in the last Gauss-Newton step (exact for that linear step, so χ²(rows) for a
+        # feature that agrees with the rest), drops the single worst if it exceeds the gate
+        # and solves again from the prior.  One at a time, because one gross error inflates
+        # the others' post-fit residuals; the nonlinear residual at x̂ ⊕ δx⁺ with the
+        # Jacobian there is not used: after a large correction (the first loop update) it is
+        # not consistent with P⁺.
+        def snoop(_: int, state: tuple) -> tuple:
+            first, dx, P_post, e, Hl, Rl = state
+            loo = jnp.where(first.used, leave_one_out_nis(P_post, Hl, e, Rl, first.used), -1.0)
+            worst = jnp.argmax(loo)
+            return jax.lax.cond(
+                loo[worst] > gate,
+                lambda: solve(structured_update(P, H, -r, R, mask=first.used.at[worst].set(False))),
+                lambda: state,
+            )
+
+        first, dx, P_post, *_ = jax.lax.fori_loop(0, cfg.consensus, snoop, (first, dx, P_post, e, Hl, Rl))
     nav = inject(c.nav, dx[:15])
     new = c._replace(nav=nav, P_ll=P_post[:15, :15])
     if cfg.mode == "clone" and not loop:
@@ -450,7 +487,21 @@ def run_filter(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -
     if inputs.P0.shape != (15, 15):
         raise ValueError(f"inputs.P0 must be (15, 15), got {inputs.P0.shape}")
     _check_sequential_triplets(inputs.schedule)
+    _check_loop_triplets(inputs.schedule, config)
     return _run_filter(inputs, config, noise)
+
+
+def _check_loop_triplets(sched: FilterSchedule, cfg: FilterConfig) -> None:
+    """Loop triplets need ``updates="loop"`` or ``"both"``: with ``"sequential"`` only the last
+    three keyframes are kept (ring buffer of 3), so a loop pair's poses would not be there."""
+    if cfg.updates != "sequential" or isinstance(sched.do_loop, jax.core.Tracer):
+        return
+    if np.any(np.asarray(sched.do_loop)):
+        k = int(np.flatnonzero(np.asarray(sched.do_loop).reshape(-1))[0])
+        raise ValueError(
+            f"schedule.do_loop is set (first at flat index {k}) but FilterConfig.updates = 'sequential', which keeps "
+            "no keyframes for loop triplets; use updates='both' (or 'loop'), or clear do_loop"
+        )
 
 
 def _check_sequential_triplets(sched: FilterSchedule) -> None:

@@ -89,6 +89,52 @@ def chi2_gate(rows: int, probability: float = 0.999) -> float:
     return chi2_quantile(probability, rows)
 
 
+def feature_nis(P: ArrayLike, H: ArrayLike, z: ArrayLike, R: ArrayLike, mask: ArrayLike | None = None) -> Array:
+    """Per-feature NIS ``zᵢᵀ Sᵢ⁻¹ zᵢ`` with ``Sᵢ = Hᵢ P Hᵢᵀ + Rᵢ`` (MATH.md §9.4): ``(N,)``, 0 where
+    ``mask`` is False.  Shapes as in :func:`structured_update`."""
+    P, H, z, R = (jnp.asarray(a) for a in (P, H, z, R))
+    valid = jnp.ones(H.shape[0], dtype=bool) if mask is None else jnp.asarray(mask, dtype=bool)
+    R = jnp.where(valid[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
+    H = jnp.where(valid[:, None, None], H, 0.0)
+    z = jnp.where(valid[:, None], z, 0.0)
+    S_i = jnp.einsum("fri,ij,fsj->frs", H, P, H) + R
+    S_i = 0.5 * (S_i + jnp.swapaxes(S_i, -1, -2))
+    w = lower_solve(small_cholesky(S_i), z[..., None])[..., 0]
+    return jnp.where(valid, jnp.sum(w * w, axis=-1), 0.0)
+
+
+def leave_one_out_nis(
+    P_post: ArrayLike, H: ArrayLike, e: ArrayLike, R: ArrayLike, mask: ArrayLike | None = None
+) -> Array:
+    """Per-feature NIS of a feature that *took part* in an update, against the estimate of all
+    the others (MATH.md §9.4, consensus gate): ``(N,)``, 0 where ``mask`` is False.
+
+    For a linear update the post-fit residual ``eᵢ = zᵢ − Hᵢ δx⁺`` has covariance
+    ``Rᵢ − Hᵢ P⁺ Hᵢᵀ``, and ``eᵢᵀ (Rᵢ − Hᵢ P⁺ Hᵢᵀ)⁻¹ eᵢ`` equals the NIS of feature ``i``
+    against the posterior formed *without* it (prior plus the other features), so it is
+    χ²(r) for a feature that agrees with the rest, however much it moved the state itself.
+    Computed whitened, ``ẽ = Lᵣ⁻¹ e``, ``G = H̃ P⁺ H̃ᵀ`` (eigenvalues in [0, 1): the
+    feature's leverage), ``ẽᵀ (I − G)⁻¹ ẽ``; a floor of 1e-12 on ``I − G`` keeps a feature
+    that alone fixes a direction (leverage → 1, residual → 0) finite.
+
+    Args:
+        P_post: ``(n, n)`` posterior covariance.  H: ``(N, r, n)``; e: ``(N, r)`` post-fit
+            residuals (``−h`` at the posterior); R: ``(N, r, r)``.
+    """
+    P_post, H, e, R = (jnp.asarray(a) for a in (P_post, H, e, R))
+    r = H.shape[1]
+    valid = jnp.ones(H.shape[0], dtype=bool) if mask is None else jnp.asarray(mask, dtype=bool)
+    eye = jnp.eye(r, dtype=P_post.dtype)
+    R = jnp.where(valid[:, None, None], R, eye)
+    Lr = small_cholesky(0.5 * (R + jnp.swapaxes(R, -1, -2)))
+    Ht = lower_solve(Lr, jnp.where(valid[:, None, None], H, 0.0))
+    et = lower_solve(Lr, jnp.where(valid[:, None], e, 0.0)[..., None])[..., 0]
+    G = jnp.einsum("fri,ij,fsj->frs", Ht, P_post, Ht)
+    M = eye - 0.5 * (G + jnp.swapaxes(G, -1, -2)) + 1e-12 * eye
+    w = lower_solve(small_cholesky(M), et[..., None])[..., 0]
+    return jnp.where(valid, jnp.sum(w * w, axis=-1), 0.0)
+
+
 def structured_update(
     P: ArrayLike,
     H: ArrayLike,
@@ -125,14 +171,8 @@ def structured_update(
     H = jnp.where(valid[:, None, None], H, 0.0)
     z = jnp.where(valid[:, None], z, 0.0)
 
-    # per-feature innovation covariance and NIS (for gating): S_i = H_i P H_iᵀ + R_i
-    S_i = jnp.einsum("fri,ij,fsj->frs", H, P, H) + R_safe
-    S_i = 0.5 * (S_i + jnp.swapaxes(S_i, -1, -2))
-    Ls = small_cholesky(S_i)
-    w = lower_solve(Ls, z[..., None])[..., 0]
-    nis_i = jnp.sum(w * w, axis=-1)
+    nis_i = feature_nis(P, H, z, R_safe, valid)
     used = valid if gate is None else valid & (nis_i <= gate)
-    nis_i = jnp.where(valid, nis_i, 0.0)
 
     # whiten with each block's own noise factor and accumulate the n × n information
     Lr = small_cholesky(0.5 * (R_safe + jnp.swapaxes(R_safe, -1, -2)))

@@ -12,6 +12,7 @@ from jaxnav.iekf import (
     chi2_gate,
     dense_update,
     effective_noise,
+    leave_one_out_nis,
     lower_solve,
     small_cholesky,
     structured_update,
@@ -59,6 +60,36 @@ def test_structured_equals_dense_reference(r):
     Hs = H.reshape(-1, P.shape[0])
     S = Hs @ P @ Hs.T + np.asarray(jax.scipy.linalg.block_diag(*R))
     assert float(res.logdet) == pytest.approx(np.linalg.slogdet(S)[1], rel=1e-10)
+
+
+def test_leave_one_out_nis_is_the_nis_against_the_other_features():
+    """MATH.md §9.4 consensus gate: for a linear update over all N features, the leave-one-out
+    NIS of feature i's post-fit residual equals feature i's NIS against the update without it
+    (an exact identity; checked to 1e-8 relative for every i), and a corrupted feature that
+    the wide prior gate lets through stands out against it while the others do not."""
+    P, H, z, R = _problem(3, N=12)
+    P = 25.0 * P  # a wide prior, as at the first updates
+    full = UPDATE(P, H, z, R)
+    e = z - np.einsum("fri,i->fr", H, np.asarray(full.dx))
+    loo = np.asarray(leave_one_out_nis(full.P, H, e, R))
+    for i in range(len(z)):
+        others = np.arange(len(z)) != i
+        rest = UPDATE(P, H, z, R, mask=others)
+        zi = z[i] - H[i] @ np.asarray(rest.dx)
+        Si = H[i] @ np.asarray(rest.P) @ H[i].T + R[i]
+        assert loo[i] == pytest.approx(zi @ np.linalg.solve(Si, zi), rel=1e-8)
+    # consistent synthetic features plus one gross error in feature 0
+    rng = np.random.default_rng(4)
+    x = rng.multivariate_normal(np.zeros(P.shape[0]), P)
+    z = np.einsum("fri,i->fr", H, x) + np.stack([rng.multivariate_normal(np.zeros(3), Ri) for Ri in R])
+    z[0] += 6.0 * np.sqrt(np.diag(R[0]))
+    gate = chi2_gate(3)
+    full = UPDATE(P, H, z, R, gate=gate)
+    assert bool(full.used[0])  # the prior gate cannot see it: S_0 is dominated by H P Hᵀ
+    e = z - np.einsum("fri,i->fr", H, np.asarray(full.dx))
+    loo = np.asarray(leave_one_out_nis(full.P, H, e, R, full.used))
+    assert loo[0] > gate
+    assert np.all(loo[1:] < gate)
 
 
 def test_linear_gaussian_problem_equals_kalman_filter():
