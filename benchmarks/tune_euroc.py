@@ -1,18 +1,26 @@
 """Noise tuning on real EuRoC IMU data with synthetic features (issue 6, real-IMU part).
 
-Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/tune_euroc.py [--steps 40]`` (about 5 min
-here).  It tunes the IMU noise densities of the trifocal filter on 20 s segments of V1_02
-and V1_03 (real IMU, a synthetic camera along the real ground truth, ``jaxnav.pipeline``),
-starting from the datasheet values in EuRoC's ``imu0/sensor.yaml``.  Each loss runs once:
-``nll``, which needs no truth, and ``position``.  It then compares the position RMSE (ATE
-without alignment) on those segments and on held-out V1_01 and V2_01 with the datasheet
-and the tuned values.  The pixel σ (1 px, synthetic) and the P0 scale are held fixed.
+Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/tune_euroc.py [--steps 40] [--out DIR]``
+(about 15 min here with the defaults).  It tunes the IMU noise densities of the trifocal
+filter on 20 s segments of the training sequences (real IMU, a synthetic camera along the
+real ground truth, ``jaxnav.pipeline``), starting from the datasheet values in EuRoC's
+``imu0/sensor.yaml``.  Each loss runs once: ``nll``, which needs no truth, and ``position``.
+
+Held out: every segment of the other sequences, each with several feature draws (landmark
+field and pixel noise), so that one unlucky draw does not decide the comparison.  Printed
+(and written to ``DIR/tune_euroc.json``): the tuned densities, and per held-out sequence the
+median position RMSE (ATE without alignment; the filter starts from the truth) with the
+datasheet and the tuned values, plus the fraction of held-out runs each tuned set improves.
+The pixel σ (1 px, synthetic) and the P0 scale are held fixed.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import time
+from pathlib import Path
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
@@ -24,49 +32,99 @@ jax.config.update("jax_enable_x64", True)
 
 from jaxnav.datasets import load_shared_euroc  # noqa: E402
 from jaxnav.filter import FilterConfig, run_filter  # noqa: E402
-from jaxnav.pipeline import prepare  # noqa: E402
+from jaxnav.pipeline import motion_onset, prepare  # noqa: E402
 from jaxnav.tune import NoiseParams, TuneConfig, stack_inputs, tune  # noqa: E402
 from jaxnav.types import NavState  # noqa: E402
 
 K, L, M = 100, 44, 48  # 20 s of 0.2 s keyframes, IMU steps per interval, feature slots
+SEGMENT_S = 20.0
 
 
-def _prep(name: str, seed: int):  # noqa: ANN202
-    return prepare("euroc", load_shared_euroc(name), features="synthetic", start=None, num_keyframes=K, pad_to=L,
-                   max_features=M, seed=seed)  # fmt: skip
+def segments(name: str, count: int, seeds: list[int]) -> list:  # noqa: ANN001
+    """Up to ``count`` consecutive 20 s segments of ``name`` from its motion onset, each with
+    every feature seed in ``seeds``; segments that run past the data are left out."""
+    seq = load_shared_euroc(name)
+    t_begin = max(float(seq.t[0]), float(seq.truth.t[0]))
+    t_end = min(float(seq.t[-1]), float(seq.truth.t[-1]))
+    first = max(0.0, motion_onset(seq.truth) - 0.25 - t_begin)
+    out = []
+    for j in range(count):
+        start = first + j * SEGMENT_S
+        if t_begin + start + SEGMENT_S + 1.0 > t_end:
+            break
+        for s in seeds:
+            p = prepare("euroc", seq, features="synthetic", start=start, num_keyframes=K, pad_to=L, max_features=M,
+                        seed=s)  # fmt: skip
+            out.append((f"{name}[{j}] seed {s}", p))
+    return out
 
 
-def _ate(p, noise) -> float:  # noqa: ANN001
+def position_rmse(p, noise) -> float:  # noqa: ANN001
     out = run_filter(p.inputs, FilterConfig(), noise)
     e = np.linalg.norm(np.asarray(out.nav.p) - p.truth_p, axis=1)[p.truth_valid]
-    return float(np.sqrt(np.mean(e**2)))
+    return float(np.sqrt(np.mean(e**2))) if np.isfinite(e).all() else float("inf")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--train", default="V1_02,V1_03,MH_03")
+    ap.add_argument("--held", default="V1_01,V2_01,V2_02,MH_01,MH_04")
+    ap.add_argument("--segments", type=int, default=2, help="20 s segments per sequence")
+    ap.add_argument("--seeds", type=int, default=2, help="feature draws per held-out segment")
+    ap.add_argument("--batch-size", type=int, default=4, help="training segments per optimizer step")
+    ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args()
-    train = [_prep(n, i) for i, n in enumerate(("V1_02", "V1_03"))]
-    held = [_prep(n, 100 + i) for i, n in enumerate(("V1_01", "V2_01"))]
+    t0 = time.perf_counter()
+    train = [p for n in a.train.split(",") for _, p in segments(n, a.segments, [0])]
+    held = [x for n in a.held.split(",") for x in segments(n, a.segments, list(range(100, 100 + a.seeds)))]
+    print(f"{len(train)} training segments, {len(held)} held-out runs ({time.perf_counter() - t0:.0f} s to prepare)")
     sheet = NoiseParams.from_noise(train[0].noise)
     inputs = stack_inputs([p.inputs for p in train])
     z = jnp.zeros((K, 3))
     truth = stack_inputs([NavState(jnp.asarray(p.truth_p), z, jnp.zeros((K, 3, 3)), z, z) for p in train])
-    tuned = {}
+    tuned = {"datasheet": sheet}
     for loss in ("nll", "position"):
-        tc = TuneConfig(loss=loss, steps=a.steps, learning_rate=0.15, fixed=("log_P0_scale", "log_pixel_sigma"))
-        tuned[loss] = tune(sheet, inputs, FilterConfig(), tc, truth=truth).final
+        tc = TuneConfig(loss=loss, steps=a.steps, learning_rate=0.15, batch_size=min(a.batch_size, len(train)),
+                        fixed=("log_P0_scale", "log_pixel_sigma"))  # fmt: skip
+        t1 = time.perf_counter()
+        res = tune(sheet, inputs, FilterConfig(), tc, truth=truth)
+        tuned[loss] = res.final
+        print(f"tuned {loss}: {time.perf_counter() - t1:.0f} s, skipped steps {list(res.skipped)}", flush=True)
+    names = list(tuned)
     keys = list(sheet.physical())[:4]
-    print("IMU noise densities (datasheet = EuRoC imu0/sensor.yaml)\n")
-    print(f"{'parameter':42s} {'datasheet':>10s} {'nll-tuned':>10s} {'pos-tuned':>10s}")
+    print("\nIMU noise densities (datasheet = EuRoC imu0/sensor.yaml)\n")
+    print(f"{'parameter':42s} " + " ".join(f"{n:>10s}" for n in names))
     for k in keys:
-        print(f"{k:42s} {sheet.physical()[k]:10.3g} {tuned['nll'].physical()[k]:10.3g} "
-              f"{tuned['position'].physical()[k]:10.3g}")  # fmt: skip
-    print(f"\nposition RMSE [m] of the trifocal filter over {K * 0.2:g} s segments\n")
-    print(f"{'sequence':18s} {'datasheet':>10s} {'nll-tuned':>10s} {'pos-tuned':>10s}")
-    for p, role in [(p, "train") for p in train] + [(p, "held out") for p in held]:
-        row = [_ate(p, n.to_noise()) for n in (sheet, tuned["nll"], tuned["position"])]
-        print(f"{p.name + ' (' + role + ')':18s} " + " ".join(f"{x:10.3f}" for x in row))
+        print(f"{k:42s} " + " ".join(f"{tuned[n].physical()[k]:10.3g}" for n in names))
+    rows = {}
+    for label, p in held:
+        rows[label] = {n: position_rmse(p, tuned[n].to_noise()) for n in names}
+        print(f"  {label:22s} " + " ".join(f"{rows[label][n]:8.3f}" for n in names), flush=True)
+    print(f"\nheld-out position RMSE [m], median over segments x feature draws ({K * 0.2:g} s each)\n")
+    print(f"{'sequence':10s} {'runs':>4s} " + " ".join(f"{n:>10s}" for n in names))
+    per_seq = {}
+    for seq in a.held.split(","):
+        r = [v for k, v in rows.items() if k.startswith(seq + "[")]
+        if r:
+            per_seq[seq] = {n: float(np.median([x[n] for x in r])) for n in names}
+            print(f"{seq:10s} {len(r):4d} " + " ".join(f"{per_seq[seq][n]:10.3f}" for n in names))
+    allr = list(rows.values())
+    med = {n: float(np.median([x[n] for x in allr])) for n in names}
+    better = {n: float(np.mean([x[n] < x["datasheet"] for x in allr])) for n in names if n != "datasheet"}
+    print(f"{'all':10s} {len(allr):4d} " + " ".join(f"{med[n]:10.3f}" for n in names))
+    print("\nfraction of held-out runs where the tuned values beat the datasheet: "
+          + ", ".join(f"{n} {v:.2f}" for n, v in better.items()))  # fmt: skip
+    if a.out is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+        report = {
+            "train": [p.name for p in train], "steps": a.steps,
+            "noise": {n: tuned[n].physical() for n in names},
+            "held_out_rmse_m": rows, "median_by_sequence_m": per_seq, "median_all_m": med,
+            "fraction_better_than_datasheet": better,
+        }  # fmt: skip
+        (a.out / "tune_euroc.json").write_text(json.dumps(report, indent=2, default=float))
+        print(f"wrote {a.out / 'tune_euroc.json'}")
 
 
 if __name__ == "__main__":

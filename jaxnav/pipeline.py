@@ -55,6 +55,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -383,8 +384,8 @@ def prepare(
     duration: float | None = None, keyframe_every: int | None = None, max_features: int = 48,
     pixel_sigma: float | None = None, seed: int = 0, updates: str = "sequential", imu_noise_scale: float = 1.0,
     blackout: list[tuple[float, float]] | None = None, pad_to: int | None = None, min_triplets: int = 8,
-    num_keyframes: int | None = None, min_baseline: float = 0.02,
-    cache_dir: str | Path | None = None, progress=None,  # noqa: ANN001
+    num_keyframes: int | None = None, min_baseline: float = 0.02, descriptor: str = "sift",
+    loop_min_age: float = 10.0, cache_dir: str | Path | None = None, progress=None,  # noqa: ANN001
 ) -> Prepared:  # fmt: skip
     """Keyframes, features, schedule and filter inputs of one sequence (see the module docstring).
 
@@ -393,6 +394,11 @@ def prepare(
 
     ``blackout``: windows ``(t0, t1)`` in s after the first keyframe where no features are
     available (fault injection: those updates are skipped).
+
+    ``descriptor``: ``"sift"`` or ``"icimgp"`` for ``features="images"``/``"rendered"``.
+    ``updates``: ``"both"`` also schedules loop triplets: for synthetic features by
+    landmark id, for images by revisit of the true camera centre (:func:`centre_loop_finder`),
+    at least ``loop_min_age`` s apart.
     """
     from jaxnav.filter import FilterNoise
     from jaxnav.sim.along import interpolate_truth
@@ -470,12 +476,18 @@ def prepare(
                 return xy @ K_[:2, :2].T + K_[:2, 2]
 
         elif features == "images":
-            triplet, cam, R_cb, lever = _image_triplets(seq, kf_t, max_features, cache_dir, say)
+            triplet, cam, R_cb, lever = _image_triplets(seq, kf_t, max_features, cache_dir, say, descriptor)
         else:  # rendered
-            triplet, cam, R_cb, lever = _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say)
+            triplet, cam, R_cb, lever = _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say,
+                                                           descriptor)  # fmt: skip
         centres = at.p + np.einsum("kij,j->ki", at.C, np.asarray(lever))
+        loop = None
+        if updates != "sequential":
+            if features == "tracks":
+                raise PipelineError("--updates both needs synthetic, images or rendered features")
+            loop = centre_loop_finder(centres, at.C @ np.asarray(R_cb), kf_t, min_age=loop_min_age)
         arrays, info = build_schedule(K, max_features, triplet, min_triplets=min_triplets, centres=centres,
-                                      min_baseline=min_baseline, blackout=bl)  # fmt: skip
+                                      min_baseline=min_baseline, blackout=bl, loop=loop)  # fmt: skip
         schedule = to_filter_schedule(arrays)
     camera = filter_camera_from(cam, R_cb, lever)
     inputs, iv, imu_notes = filter_inputs_from_sequence(seq, kf_t, schedule, camera, pad_to=pad_to)
@@ -486,7 +498,8 @@ def prepare(
     if seq.imu_noise is None:
         notes.append("IMU noise: no sensor figures in the dataset; jaxnav.pipeline defaults used")
     extra.update({
-        "pixel_sigma_px": float(sigma), "max_features": int(max_features),
+        "pixel_sigma_px": float(sigma), "max_features": int(max_features), "updates": updates,
+        "descriptor": descriptor if features in ("images", "rendered") else None,
         "imu_steps_per_interval_max": int(iv.dts.shape[1]), "imu_steps_per_interval_min": int(iv.counts.min()),
         "scheduled_sequential": int(np.asarray(schedule.do_seq).sum()),
         "scheduled_loop": int(np.asarray(schedule.do_loop).sum()), "skipped_triplets": dict(info.skipped),
@@ -495,9 +508,52 @@ def prepare(
     return Prepared(seq.name, dataset, features, seq, kf_t, inputs, noise, at.p, at.valid, iv, notes, extra)
 
 
-def _image_triplets(seq, kf_t, max_features, cache_dir, say):  # noqa: ANN001, ANN202
+def centre_loop_finder(
+    centres: np.ndarray, R_nc: np.ndarray, kf_t: np.ndarray, *, min_age: float = 10.0, interval: float = 2.0,
+    max_angle_deg: float = 30.0, max_offset: float = 0.35,
+) -> Callable[[int], tuple[int, int] | None]:  # fmt: skip
+    """Loop pairs for image features by revisit of the true camera pose (an oracle for place
+    recognition, as landmark ids are for synthetic features; MATH.md §10): for keyframe ``k``,
+    the consecutive pairs ``(i, i+1)`` at least ``min_age`` s older whose optical axes are
+    within ``max_angle_deg`` of keyframe ``k``'s and whose centres are within ``max_offset``
+    times keyframe ``k``'s height (``|z|``, the depth of a ground scene below a downward
+    camera) of its centre horizontally, so that the three views overlap.  Among those, the
+    pair farthest from keyframe ``k`` (a third view on top of the first two is
+    near-degenerate).  At most one loop every ``interval`` s; call with increasing ``k``.
+
+    Args:
+        centres: ``(K, 3)`` camera centres (n, m).  R_nc: ``(K, 3, 3)`` camera-to-navigation
+            rotations (``C_b^n C_c^b``).  kf_t: ``(K,)`` keyframe times (s).
+    """
+    K = len(kf_t)
+    axis = R_nc[:, :, 2]  # optical axes in n
+    height = np.maximum(np.abs(centres[:, 2]), 0.1)
+    cos_max = math.cos(math.radians(max_angle_deg))
+    state = {"last": -math.inf}
+
+    def find(k: int) -> tuple[int, int] | None:
+        if kf_t[k] - state["last"] < interval - 1e-9:
+            return None
+        best, best_d = None, -1.0
+        for i in range(K - 1):
+            if kf_t[k] - kf_t[i + 1] < min_age:
+                break
+            d = max(np.linalg.norm((centres[j] - centres[k])[:2]) / height[k] for j in (i, i + 1))
+            if d > max_offset or min(axis[j] @ axis[k] for j in (i, i + 1)) < cos_max:
+                continue
+            if d > best_d:
+                best, best_d = i, d
+        if best is None:
+            return None
+        state["last"] = float(kf_t[k])
+        return (best, best + 1)
+
+    return find
+
+
+def _image_triplets(seq, kf_t, max_features, cache_dir, say, descriptor="sift"):  # noqa: ANN001, ANN202
     """Triplet function over an EuRoC ASL folder's cam0 images (:class:`jaxnav.vision.FrontEnd`)."""
-    from jaxnav.vision import Frame, FrontEnd
+    from jaxnav.vision import Frame, FrontEnd, FrontEndConfig
 
     if not seq.image_files or seq.cam_t is None:
         raise PipelineError(f"{seq.name}: --features images needs an ASL folder with cam0/data.csv and images")
@@ -511,7 +567,9 @@ def _image_triplets(seq, kf_t, max_features, cache_dir, say):  # noqa: ANN001, A
         if not path.is_file():
             raise PipelineError(f"{seq.name}: image {path} is missing")
         frames.append(Frame(frame_id=path.stem, path=path, time=float(cam_t[j])))
-    fe = FrontEnd(camera=seq.camera, dataset=seq.name, cache_dir=cache_dir)
+    fe = FrontEnd(
+        config=FrontEndConfig(descriptor=descriptor), camera=seq.camera, dataset=seq.name, cache_dir=cache_dir
+    )
     say(f"front end on {len(frames)} keyframe images (cached in {fe.cache.root if fe.cache else 'memory'})")
     from dataclasses import replace
 
@@ -522,11 +580,11 @@ def _image_triplets(seq, kf_t, max_features, cache_dir, say):  # noqa: ANN001, A
     return triplet, replace(seq.camera, distortion=(0.0, 0.0, 0.0, 0.0)), seq.R_cb, seq.lever_arm
 
 
-def _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say):  # noqa: ANN001, ANN202
+def _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say, descriptor="sift"):  # noqa: ANN001, ANN202
     """Triplet function over rendered downward views of a textured floor along the truth."""
     from jaxnav.camera import PinholeCamera
     from jaxnav.sim.along import downward_R_cb, interpolate_truth
-    from jaxnav.vision import Frame, FrontEnd, grace_hopper_texture, render_view
+    from jaxnav.vision import Frame, FrontEnd, FrontEndConfig, grace_hopper_texture, render_view
 
     if dataset != "sfly":
         raise PipelineError("--features rendered is for sfly (a downward camera over a textured floor)")
@@ -541,7 +599,9 @@ def _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say):  # noq
     for k in range(len(kf_t)):
         img = render_view(tex, m_per_px, cam, at.C[k] @ R_cb, at.p[k], noise_sigma=2.0, rng=np.random.default_rng(k))
         frames.append(Frame(frame_id=f"{seq.name}-{kf_t[k]:.4f}", image=img, time=float(kf_t[k])))
-    fe = FrontEnd(camera=cam, dataset=f"{seq.name}-rendered", cache_dir=cache_dir)
+    fe = FrontEnd(
+        config=FrontEndConfig(descriptor=descriptor), camera=cam, dataset=f"{seq.name}-rendered", cache_dir=cache_dir
+    )
     say(f"rendered {len(frames)} views; front end (cached)")
 
     def triplet(i1: int, i2: int, k: int) -> np.ndarray:
@@ -572,10 +632,10 @@ class MethodResult:
     finite: bool
 
 
-def _config(method: str):  # noqa: ANN202
+def _config(method: str, updates: str = "sequential"):  # noqa: ANN202
     from jaxnav.filter import FilterConfig
 
-    return FilterConfig(method=method, updates="sequential")
+    return FilterConfig(method=method, updates=updates)
 
 
 _UPDATE_FNS: dict = {}
@@ -640,7 +700,7 @@ def run_method(prep: Prepared, method: str, *, timing: bool = True, max_timed: i
 
     from jaxnav.filter import run_filter
 
-    cfg = _config(method)
+    cfg = _config(method, prep.extra.get("updates", "sequential"))
     t0 = time.perf_counter()
     out = jax.block_until_ready(run_filter(prep.inputs, cfg, prep.noise))
     run_s = time.perf_counter() - t0
@@ -914,8 +974,15 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:  # noqa: ANN001
         "--updates",
         default="sequential",
         choices=("sequential", "both"),
-        help="sequential triplets, or also loop triplets (synthetic features)",
+        help="sequential triplets, or also loop triplets where the sequence revisits a place",
     )
+    r.add_argument(
+        "--descriptor",
+        default="sift",
+        choices=("sift", "icimgp"),
+        help="descriptor for --features images/rendered (icimgp: the reconstruction in jaxnav.vision.icimgp)",
+    )
+    r.add_argument("--loop-min-age", type=float, default=10.0, help="a loop pair is at least this many s older")
     r.add_argument("--imu-noise-scale", type=float, default=1.0, help="multiply the IMU noise densities")
     r.add_argument("--groundtruth", default=None, help="ground-truth file overriding the dataset's")
     r.add_argument("--drop-bad-rows", action="store_true", help="drop malformed data rows instead of stopping")
@@ -967,6 +1034,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             args.dataset, seq, features=features, tracks=tracks, start=start, duration=args.duration,
             keyframe_every=args.keyframe_every, max_features=args.max_features, pixel_sigma=args.pixel_sigma,
             seed=args.seed, updates=args.updates, imu_noise_scale=args.imu_noise_scale, progress=say,
+            descriptor=args.descriptor, loop_min_age=args.loop_min_age,
         )  # fmt: skip
     except (ValueError, OSError) as e:  # PipelineError, the readers' DataError, a missing file
         raise SystemExit(f"jaxnav: {e}") from None

@@ -440,21 +440,16 @@ def test_eqvio_30pct_wrong_matches_are_gated_without_nan(eqvio_wrong_matches):
     assert passed_all <= 0.03 * n_bad_all
 
 
-@pytest.mark.xfail(strict=True, reason="a wrong match accepted at the first updates (wide prior) biases the "
-                   "state for good on the EqVIO tracks: 5 of 12 seeds end 7-79 m off (INS only: 3.4 m)")  # fmt: skip
 def test_eqvio_30pct_wrong_matches_recover(eqvio_wrong_matches):
     """The other half of the issue's fault claim, "... gates the outliers and recovers": with
-    30 % wrong matches the trifocal run should stay near the clean one.  Asserted for every
-    seed: ATE <= 2x clean (0.107 m) and <= INS/3 (3.43 m), clean features kept >= 85 % (clean
-    run: 97 %).  Measured 2026-12-14: 5 of 12 seeds pass (ATE 0.10-0.21 m, <= 2.0x clean,
-    kept 96.7-97.1 %), seeds 8 and 10 stay near (0.25, 0.33 m: 2.3x, 3.0x clean), but seeds
-    3, 4, 6, 7, 9 diverge (ATE 19.5, 46.2, 78.7, 7.1, 50.4 m, i.e. worse than INS only, clean
-    features kept 40-62 %): one or two swapped
-    matches pass the gate at keyframes 3-9, where the prior is still P0 and the gate wide;
-    the biased state then makes the gate reject many clean features and the
-    scale-invariant trifocal residual cannot pull the drift back.  Strict xfail: a fix (e.g.
-    a joint/robust gate or consensus on each triplet before the update) turns this into an
-    XPASS, which fails until the mark is removed."""
+    30 % wrong matches the trifocal run stays near the clean one.  Asserted for every seed:
+    ATE <= 2x clean and <= INS/3, clean features kept >= 85 % (clean run: 97 %).
+
+    Before the consensus re-gate (``FilterConfig.consensus``, MATH.md §9.4) 5 of 12 seeds
+    diverged (ATE 7-79 m, worse than INS only): one or two swapped matches passed the prior
+    gate at keyframes 3-9, where P is still P0, and the biased state then gated out the clean
+    features.  Measured 2026-12-14 with it: every seed 0.087-0.145 m (<= 1.36x clean
+    0.107 m; INS only 3.43 m), clean features kept 95.5-97.0 %."""
     prep, (out0, ate0), ins, runs = eqvio_wrong_matches
     mask = np.asarray(prep.inputs.schedule.seq_mask)
     do = np.asarray(prep.inputs.schedule.do_seq)
@@ -467,3 +462,61 @@ def test_eqvio_30pct_wrong_matches_recover(eqvio_wrong_matches):
             bad_seeds.append(seed)
     print(f"\nnot recovered: seeds {bad_seeds} (INS only {ins:.3f} m)")
     assert not bad_seeds
+
+
+# ---- loop triplets for image features --------------------------------------------------------
+
+
+def test_centre_loop_finder_picks_overlapping_older_pairs():
+    """A circle of radius 2 m flown twice at 1.5 m height (downward camera), keyframes every
+    0.5 s: a loop pair is a consecutive pair at least ``min_age`` s older whose centres are
+    within ``max_offset`` x height of keyframe k's horizontally and whose optical axes are
+    within 30°; the farthest qualifying pair is taken; at most one loop per ``interval``."""
+    kf_t = np.arange(0.0, 40.0, 0.5)
+    a = 2 * np.pi * kf_t / 20.0
+    centres = np.stack([2 * np.cos(a), 2 * np.sin(a), np.full_like(a, 1.5)], axis=1)
+    down = np.diag([1.0, -1.0, -1.0])  # camera z along n's -z
+    R_nc = np.repeat(down[None], len(kf_t), axis=0)
+    find = pl.centre_loop_finder(centres, R_nc, kf_t, min_age=10.0, interval=2.0, max_offset=0.35)
+    pairs = {k: find(k) for k in range(2, len(kf_t))}
+    loops = {k: p for k, p in pairs.items() if p is not None}
+    assert all(kf_t[k] >= 20.0 for k in loops)  # first-pass places are revisited after 20 s
+    assert len(loops) >= 8
+    ks = sorted(loops)
+    assert np.all(np.diff(kf_t[ks]) >= 2.0 - 1e-9)
+    for k, (i1, i2) in loops.items():
+        assert i2 == i1 + 1 and kf_t[k] - kf_t[i2] >= 10.0
+        d = np.linalg.norm(centres[[i1, i2], :2] - centres[k, :2], axis=1)
+        assert d.max() <= 0.35 * 1.5 + 1e-12
+        # no qualifying pair is farther (the finder keeps the widest baseline)
+        for i in range(len(kf_t) - 1):
+            if kf_t[k] - kf_t[i + 1] >= 10.0:
+                di = np.linalg.norm(centres[[i, i + 1], :2] - centres[k, :2], axis=1).max()
+                assert di <= d.max() + 1e-12 or di > 0.35 * 1.5
+    # a camera turned away (optical axes 90° apart) never pairs
+    side = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    R_mixed = R_nc.copy()
+    R_mixed[kf_t >= 20.0] = side
+    find = pl.centre_loop_finder(centres, R_mixed, kf_t, min_age=10.0)
+    assert all(find(k) is None for k in range(2, len(kf_t)))
+
+
+def test_loop_triplets_need_a_config_that_keeps_keyframes():
+    """With ``updates="sequential"`` the filter keeps 3 keyframes; a schedule with loop
+    triplets is refused with a message naming the field, before anything is compiled."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxnav.experiments import filter_inputs, filter_noise
+    from jaxnav.filter import FilterConfig, run_filter
+    from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
+
+    cfg = get_preset("paper-loop").replace(duration=2.0, max_features=8)
+    w = build_world(cfg)
+    arrays = world_arrays(w)
+    run = simulate_run(arrays, jax.random.key(0), cfg)
+    inputs = filter_inputs(w, arrays, run, "sequential")
+    sch = inputs.schedule
+    bad = inputs._replace(schedule=sch._replace(do_loop=jnp.asarray(np.arange(sch.do_loop.shape[0]) == 3)))
+    with pytest.raises(ValueError, match="do_loop.*updates = 'sequential'"):
+        run_filter(bad, FilterConfig(), filter_noise(cfg))
