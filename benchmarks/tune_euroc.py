@@ -10,7 +10,9 @@ Held out: every segment of the other sequences, each with several feature draws 
 field and pixel noise), so that one unlucky draw does not decide the comparison.  Printed
 (and written to ``DIR/tune_euroc.json``): the tuned densities, and per held-out sequence the
 median position RMSE (ATE without alignment; the filter starts from the truth) with the
-datasheet and the tuned values, plus the fraction of held-out runs each tuned set improves.
+datasheet and the tuned values, the fraction of held-out runs each tuned set improves and
+the geometric mean of the paired ratios tuned / datasheet.  Segments where fewer than half
+of the triplets can be scheduled (the vehicle stands still) are left out and named.
 The pixel σ (1 px, synthetic) and the P0 scale are held fixed.
 """
 
@@ -55,6 +57,10 @@ def segments(name: str, count: int, seeds: list[int]) -> list:  # noqa: ANN001
         for s in seeds:
             p = prepare("euroc", seq, features="synthetic", start=start, num_keyframes=K, pad_to=L, max_features=M,
                         seed=s)  # fmt: skip
+            n = int(np.asarray(p.inputs.schedule.do_seq).sum())
+            if n < (K - 2) // 2:  # e.g. the vehicle stands still: no baseline, an INS-only segment
+                print(f"{name}[{j}]: left out, only {n} of {K - 2} triplets scheduled ({p.extra['skipped_triplets']})")
+                break
             out.append((f"{name}[{j}] seed {s}", p))
     return out
 
@@ -112,16 +118,20 @@ def main() -> None:
     allr = list(rows.values())
     med = {n: float(np.median([x[n] for x in allr])) for n in names}
     better = {n: float(np.mean([x[n] < x["datasheet"] for x in allr])) for n in names if n != "datasheet"}
+    # paired: geometric mean over held-out runs of tuned / datasheet RMSE
+    ratio = {n: float(np.exp(np.mean([np.log(x[n] / x["datasheet"]) for x in allr]))) for n in better}
     print(f"{'all':10s} {len(allr):4d} " + " ".join(f"{med[n]:10.3f}" for n in names))
     print("\nfraction of held-out runs where the tuned values beat the datasheet: "
           + ", ".join(f"{n} {v:.2f}" for n, v in better.items()))  # fmt: skip
+    print("geometric mean of tuned / datasheet RMSE over the held-out runs: "
+          + ", ".join(f"{n} {v:.3f}" for n, v in ratio.items()))  # fmt: skip
     if a.out is not None:
         a.out.mkdir(parents=True, exist_ok=True)
         report = {
             "train": [p.name for p in train], "steps": a.steps,
             "noise": {n: tuned[n].physical() for n in names},
             "held_out_rmse_m": rows, "median_by_sequence_m": per_seq, "median_all_m": med,
-            "fraction_better_than_datasheet": better,
+            "fraction_better_than_datasheet": better, "geometric_mean_ratio_to_datasheet": ratio,
         }  # fmt: skip
         (a.out / "tune_euroc.json").write_text(json.dumps(report, indent=2, default=float))
         print(f"wrote {a.out / 'tune_euroc.json'}")

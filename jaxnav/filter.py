@@ -317,11 +317,19 @@ def _triplet_update(
     uv: Array,
     mask: Array,
     loop: bool,
+    k: Array | int = 2,
 ) -> tuple[_Carry, Array, Array, Array, Array]:
-    """One triplet update of the current state with past keyframes ``idx = (i1, i2)``;
-    ``uv (M, 3, 2)`` the triplet's pixels, ``mask (M,)`` the valid features.
+    """One triplet update of the current state (keyframe ``k``) with past keyframes
+    ``idx = (i1, i2)``; ``uv (M, 3, 2)`` the triplet's pixels, ``mask (M,)`` the valid features.
 
-    Joint error state ``[δx(t3) (15), pose(t2) (6), pose(t1) (6)]``.  With
+    Joint error state ``[δx(t3) (15), pose(t2) (6), pose(t1) (6)]``.  A loop update in
+    ``clone`` mode also carries the two live clones (keyframes ``k−1``, ``k−2``), which are
+    correlated with ``δx(t3)`` through ``P_lc``: ``[δx(t3), clone k−1, clone k−2, pose(t2),
+    pose(t1)]`` (39), the old poses uncorrelated with the rest (MATH.md §9.3), ``H`` zero in
+    the clone columns.  The update then corrects the clones and keeps ``P_ll``, ``P_lc``,
+    ``P_cc`` a consistent (positive semi-definite) joint covariance; updating ``P_ll`` alone
+    would leave ``P_lc`` from before the update, and the sequential update that follows at
+    the same keyframe would use an indefinite joint prior.  With
     ``cfg.iterations > 1`` this is the iterated (Gauss-Newton) form of the implicit update:
     iterate ``j`` re-linearizes ``h`` at ``x̂ ⊕ δ_j`` and solves with the pseudo-measurement
     ``z_j = −h(x̂ ⊕ δ_j) + H_j δ_j`` against the same prior; the gate and the reported NIS
@@ -336,10 +344,13 @@ def _triplet_update(
     sig = jnp.stack([pixel_sigma / cam.fx, pixel_sigma / cam.fy] * 3)
     res_fn = _residual_fn(cfg)
 
+    with_clones = cfg.mode == "clone" and loop
+    o = 27 if with_clones else 15  # offset of pose(t2) in the joint error state
+
     def linearize(d: Array) -> tuple[Array, Array, Array]:
-        # δ order: live 15-state, pose(t2), pose(t1); residual order: views t1, t2, t3
-        dp = jnp.stack([d[21:24], d[15:18], d[0:3]])
-        dphi = jnp.stack([d[24:27], d[18:21], d[6:9]])
+        # δ order: live 15-state, [clones 12], pose(t2), pose(t1); residual order: views t1, t2, t3
+        dp = jnp.stack([d[o + 6 : o + 9], d[o : o + 3], d[0:3]])
+        dphi = jnp.stack([d[o + 9 : o + 12], d[o + 3 : o + 6], d[6:9]])
         positions = p0 + dp
         rotations = jax.vmap(lambda a, C: so3_exp(a) @ C)(dphi, C0)
         r, H1, H2, H3, D = residual_and_jacobians(
@@ -349,7 +360,8 @@ def _triplet_update(
         if cfg.uses_second_order_noise:
             R = R + _second_order_noise(cfg, cam, positions, rotations, y, sig)
         R = jnp.where(mask[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
-        H = jnp.concatenate([H3, H2[..., POSE], H1[..., POSE]], axis=-1)  # (M, rows, 27)
+        zc = jnp.zeros((*H3.shape[:-1], o - 15), dtype=H3.dtype)  # clone columns (loop in clone mode)
+        H = jnp.concatenate([H3, zc, H2[..., POSE], H1[..., POSE]], axis=-1)  # (M, rows, o + 12)
         return r, H, R
 
     # joint prior of [δx3 (15), pose(t2) (6), pose(t1) (6)]
@@ -363,7 +375,10 @@ def _triplet_update(
         P3c = jnp.zeros((15, 12), dtype=c.P_ll.dtype)
         Pcc = jnp.block([[P22, P21], [P21.T, P11]])
     P = jnp.block([[c.P_ll, P3c], [P3c.T, Pcc]])
-    r, H, R = linearize(jnp.zeros(27, dtype=P.dtype))
+    if with_clones:
+        live = jnp.block([[c.P_ll, c.P_lc], [c.P_lc.T, c.P_cc]])
+        P = jax.scipy.linalg.block_diag(live, Pcc)
+    r, H, R = linearize(jnp.zeros(o + 12, dtype=P.dtype))
     gate = None if cfg.gate_probability is None else chi2_gate(r.shape[-1], cfg.gate_probability)
 
     def solve(first: UpdateResult) -> tuple[UpdateResult, Array, Array, Array, Array, Array]:
@@ -412,6 +427,14 @@ def _triplet_update(
         buf_p = c.buf_p.at[i2].add(d2[:3]).at[i1].add(d1[:3])
         buf_C = c.buf_C.at[i2].set(so3_exp(d2[3:]) @ c.buf_C[i2]).at[i1].set(so3_exp(d1[3:]) @ c.buf_C[i1])
         new = new._replace(P_lc=P_post[:15, 15:], P_cc=P_post[15:, 15:], buf_p=buf_p, buf_C=buf_C)
+    elif with_clones:
+        # the live clones' corrections and joint covariance; the old poses' part is dropped
+        # (their stored records stay as they are, MATH.md §9.3)
+        sa, sb = (k - 1) % slots, (k - 2) % slots
+        da, db = dx[15:21], dx[21:27]
+        buf_p = c.buf_p.at[sa].add(da[:3]).at[sb].add(db[:3])
+        buf_C = c.buf_C.at[sa].set(so3_exp(da[3:]) @ c.buf_C[sa]).at[sb].set(so3_exp(db[3:]) @ c.buf_C[sb])
+        new = new._replace(P_lc=P_post[:15, 15:27], P_cc=P_post[15:27, 15:27], buf_p=buf_p, buf_C=buf_C)
     return new, first.nis, first.dof.astype(first.nis.dtype), first.logdet, first.used
 
 
@@ -569,7 +592,7 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
                 slot = 1 - j  # output column: 0 sequential, 1 loop
 
                 def do(cc: _Carry, idx=idx, uvs=uvs, mask=mask, loop=loop) -> tuple:
-                    return _triplet_update(cfg, cam, noise.pixel_sigma, cc, idx[k], uvs[k], mask[k], loop)
+                    return _triplet_update(cfg, cam, noise.pixel_sigma, cc, idx[k], uvs[k], mask[k], loop, k)
 
                 def skip(cc: _Carry) -> tuple:
                     zero = jnp.zeros((), dtype)
