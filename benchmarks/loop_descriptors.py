@@ -91,10 +91,10 @@ def main() -> None:
         a.out.mkdir(parents=True, exist_ok=True)
         (a.out / "loop_descriptors.json").write_text(json.dumps(rows, indent=2))
         fig, ax = plt.subplots(figsize=(7, 3.5))
-        for desc, style in (("sift", "-"), ("icimgp", "--")):
+        for desc, color in (("sift", "tab:blue"), ("icimgp", "tab:red")):
             t, e_both, e_seq, do_loop = curves[desc]
-            ax.plot(t, e_both, style, label=f"{desc.upper()}, with loop updates")
-            ax.plot(t, e_seq, style, alpha=0.4, label=f"{desc.upper()}, sequential only")
+            ax.plot(t, e_seq, ":", color=color, lw=2, label=f"{desc.upper()}, sequential only")
+            ax.plot(t, e_both, "-", color=color, lw=1, label=f"{desc.upper()}, with loop updates")
             ax.plot(t[do_loop], e_both[do_loop], "k|", ms=8)
         ax.set_xlabel("time since the first keyframe [s]")
         ax.set_ylabel("position error [m]")

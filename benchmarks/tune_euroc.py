@@ -71,7 +71,7 @@ def position_rmse(p, noise) -> float:  # noqa: ANN001
     return float(np.sqrt(np.mean(e**2))) if np.isfinite(e).all() else float("inf")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--train", default="V1_02,V1_03,MH_03")
@@ -79,8 +79,9 @@ def main() -> None:
     ap.add_argument("--segments", type=int, default=2, help="20 s segments per sequence")
     ap.add_argument("--seeds", type=int, default=2, help="feature draws per held-out segment")
     ap.add_argument("--batch-size", type=int, default=4, help="training segments per optimizer step")
+    ap.add_argument("--losses", default="nll,position", help="comma list of nll, position, nees")
     ap.add_argument("--out", type=Path, default=None)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     t0 = time.perf_counter()
     train = [p for n in a.train.split(",") for _, p in segments(n, a.segments, [0])]
     held = [x for n in a.held.split(",") for x in segments(n, a.segments, list(range(100, 100 + a.seeds)))]
@@ -90,7 +91,7 @@ def main() -> None:
     z = jnp.zeros((K, 3))
     truth = stack_inputs([NavState(jnp.asarray(p.truth_p), z, jnp.zeros((K, 3, 3)), z, z) for p in train])
     tuned = {"datasheet": sheet}
-    for loss in ("nll", "position"):
+    for loss in a.losses.split(","):
         tc = TuneConfig(loss=loss, steps=a.steps, learning_rate=0.15, batch_size=min(a.batch_size, len(train)),
                         fixed=("log_P0_scale", "log_pixel_sigma"))  # fmt: skip
         t1 = time.perf_counter()

@@ -16,6 +16,8 @@ from jaxnav.filter import FilterConfig
 from jaxnav.sim import get_preset
 from jaxnav.tune import LOSSES, NoiseParams, TuneConfig, filter_with, finish_loss, loss_terms, nll_loss, tune
 
+from .conftest import require_data
+
 MEMS = get_preset("mems-loop")
 NO_GATE = FilterConfig(gate_probability=None)
 RECOVERY = TuneConfig(steps=60, learning_rate=0.15)
@@ -158,3 +160,34 @@ def test_non_finite_gradient_is_skipped_and_reported(recovery_data):
     res = tune(p, inputs, FilterConfig(), tc)
     assert res.skipped == [0, 1, 2] and not res.finite.any() and len(res.loss) == 3
     assert all(float(a) == float(b) for a, b in zip(res.final, p, strict=True))
+
+
+def test_position_tuning_on_real_euroc_imu_beats_the_datasheet_on_held_out_sequences(tmp_path):
+    """Real IMU (issue 6): ``benchmarks/tune_euroc.py`` in a fresh process (see the gradient
+    check), tuning the four IMU densities with the position loss on 20 s segments of V1_02
+    and V1_03 (real IMU, synthetic features along the real truth; 4 segments, 20 Adam steps)
+    from the ``sensor.yaml`` datasheet values, then filtering 5 held-out 20 s segments of
+    V1_01, V2_02 and MH_01.  Asserted: the tuned values give a lower position RMSE than the
+    datasheet in aggregate (geometric mean of the paired ratios < 1) and in most runs.
+    Measured 2026-12-14: ratio 0.862, 4 of 5 runs better (datasheet 0.344 / 0.204 / 0.330 /
+    0.350 / 0.124 m, tuned 0.482 / 0.134 / 0.301 / 0.253 / 0.097 m).  The full benchmark
+    (5 training segments of V1_02, V1_03, MH_03; 16 held-out runs over 5 sequences): 0.872,
+    12 of 16, lower median on every held-out sequence."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    require_data("euroc_imu_groundtruth")
+    root = Path(__file__).resolve().parents[1]
+    args = ["--train", "V1_02,V1_03", "--held", "V1_01,V2_02,MH_01", "--seeds", "1", "--steps", "20",
+            "--losses", "position", "--out", str(tmp_path)]  # fmt: skip
+    r = subprocess.run([sys.executable, str(root / "benchmarks" / "tune_euroc.py"), *args], cwd=root,
+                       env=dict(os.environ, OPENBLAS_NUM_THREADS="1"), capture_output=True, text=True,
+                       timeout=900)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    print(r.stdout[-1500:])
+    rep = json.loads((tmp_path / "tune_euroc.json").read_text())
+    assert len(rep["held_out_rmse_m"]) >= 4
+    assert rep["geometric_mean_ratio_to_datasheet"]["position"] < 1.0
+    assert rep["fraction_better_than_datasheet"]["position"] > 0.5
