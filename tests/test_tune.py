@@ -31,12 +31,43 @@ def tiny():
     return cfg, inputs, truth
 
 
-@pytest.fixture(scope="module")
-def recovery_data():
-    """4 runs of 20 s of mems-loop, independent image noise per update."""
+def _fresh_process(code: str, timeout: float = 900):  # noqa: ANN202
+    """Run ``code`` in a new Python process at the repository root (``subprocess.run``
+    result): compiling the big derivative programs late in one long pytest process
+    segfaulted XLA:CPU in CI (``backend_compile``) although each passes alone, so the tests
+    that compile ``jax.grad`` of the whole filter do it in a process of their own."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.run([sys.executable, "-c", code], cwd=root, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"),
+                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+
+
+def _recovery_checks() -> None:
+    """Both checks on the recovery data (4 runs of 20 s of mems-loop, independent image noise
+    per update), sharing one compiled optimizer step; prints ``<NAME> OK`` or the failure."""
+    import traceback
+
+    jax.config.update("jax_enable_x64", True)
     cfg = MEMS.replace(duration=20.0)
     _, inputs, _ = simulated_batch(cfg, range(4))
-    return inputs, NoiseParams.from_noise(filter_noise(cfg))
+    true = NoiseParams.from_noise(filter_noise(cfg))
+    for name, check in (("RECOVERY", _check_recovery), ("NONFINITE", _check_non_finite)):
+        try:
+            check(inputs, true)
+            print(f"{name} OK", flush=True)
+        except Exception:  # reported to the test in the parent process
+            print(f"{name} FAILED\n{traceback.format_exc()}", flush=True)
+
+
+@pytest.fixture(scope="module")
+def recovery_run():
+    """:func:`_recovery_checks` in a fresh process (see :func:`_fresh_process`)."""
+    r = _fresh_process("from tests.test_tune import _recovery_checks\n_recovery_checks()")
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r.stdout
 
 
 def test_noise_params_round_trip():
@@ -102,15 +133,10 @@ def test_loss_gradients_match_finite_differences():
     """Runs :func:`_gradient_check` in a fresh process: compiling the derivative programs late
     in one long pytest process segfaulted XLA:CPU in CI twice (``backend_compile``), while the
     same check passes alone."""
-    import subprocess
-    import sys
-    from pathlib import Path
 
     code = ("import jax; jax.config.update('jax_enable_x64', True)\n"
             "from tests.test_tune import _gradient_check\n_gradient_check()\nprint('GRADIENTS OK')")  # fmt: skip
-    root = Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, "-c", code], cwd=root, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"),
-                       capture_output=True, text=True, timeout=900)  # fmt: skip
+    r = _fresh_process(code)
     assert r.returncode == 0 and "GRADIENTS OK" in r.stdout, r.stderr[-3000:]
 
 
@@ -125,18 +151,7 @@ def test_nll_is_lowest_near_the_true_pixel_noise(tiny):
         assert float(f(p.scaled(k, names=("log_pixel_sigma",)))) > at
 
 
-def test_nll_tuning_recovers_the_true_noise(recovery_data):
-    """Recovery (issue 6): 4 runs of 20 s of mems-loop (truth: the filter's own models,
-    independent image noise per update), every sigma started 5x too large, 60 Adam steps.
-
-    Tolerances from the Cramér-Rao bound of these data, ``sd(ln σ) = diag(F⁻¹)^½`` with ``F``
-    the Hessian of the total NLL at the truth (``benchmarks/bench_tune.py --crb``; measured
-    per 20 s run: σ_a 0.47, σ_g 0.12, σ_ba 0.13, σ_bg 0.48, σ_px 0.007, so for 4 runs 0.23,
-    0.06, 0.06, 0.24, 0.004).  Pixel σ, σ_g and σ_ba must come within 25 % (>= 3.5 CRB σ);
-    σ_a and σ_bg, which these data determine only to ±23 %, within 3 CRB σ (a factor 2.0),
-    i.e. well inside the 5x start.  Measured: 1.19, 0.96, 1.01, 1.16, 0.99 (all within 25 %).
-    """
-    inputs, true = recovery_data
+def _check_recovery(inputs, true) -> None:  # noqa: ANN001
     res = tune(true.scaled(5.0), inputs, FilterConfig(), RECOVERY)
     ratio = dict(zip(NoiseParams._fields, np.exp(np.asarray(res.final) - np.asarray(true)), strict=True))
     print("tuned / true:", {k: round(float(v), 3) for k, v in ratio.items()})
@@ -149,17 +164,35 @@ def test_nll_tuning_recovers_the_true_noise(recovery_data):
     assert res.loss[-1] < res.loss[0]
 
 
-def test_non_finite_gradient_is_skipped_and_reported(recovery_data):
-    """A step whose loss is not finite changes nothing: a P0 scale of e^400 overflows the
-    covariance to inf, so every step is non-finite; the parameters stay at the start, the
-    steps are reported, and the loop stops after ``max_consecutive_errors`` (same shapes and
-    optimizer settings as the recovery test, so the compiled step is reused)."""
-    inputs, true = recovery_data
+def _check_non_finite(inputs, true) -> None:  # noqa: ANN001
     p = true.scaled(5.0)._replace(log_P0_scale=jnp.asarray(400.0))
     tc = TuneConfig(steps=RECOVERY.steps, learning_rate=RECOVERY.learning_rate, fixed=(), max_consecutive_errors=3)
     res = tune(p, inputs, FilterConfig(), tc)
     assert res.skipped == [0, 1, 2] and not res.finite.any() and len(res.loss) == 3
     assert all(float(a) == float(b) for a, b in zip(res.final, p, strict=True))
+
+
+def test_nll_tuning_recovers_the_true_noise(recovery_run):
+    """Recovery (issue 6): 4 runs of 20 s of mems-loop (truth: the filter's own models,
+    independent image noise per update), every sigma started 5x too large, 60 Adam steps.
+
+    Tolerances from the Cramér-Rao bound of these data, ``sd(ln σ) = diag(F⁻¹)^½`` with ``F``
+    the Hessian of the total NLL at the truth (``benchmarks/bench_tune.py --crb``; measured
+    per 20 s run: σ_a 0.47, σ_g 0.12, σ_ba 0.13, σ_bg 0.48, σ_px 0.007, so for 4 runs 0.23,
+    0.06, 0.06, 0.24, 0.004).  Pixel σ, σ_g and σ_ba must come within 25 % (>= 3.5 CRB σ);
+    σ_a and σ_bg, which these data determine only to ±23 %, within 3 CRB σ (a factor 2.0),
+    i.e. well inside the 5x start.  Measured: 1.19, 0.96, 1.01, 1.16, 0.99 (all within 25 %).
+    """
+    print(recovery_run)
+    assert "RECOVERY OK" in recovery_run, recovery_run[-3000:]
+
+
+def test_non_finite_gradient_is_skipped_and_reported(recovery_run):
+    """A step whose loss is not finite changes nothing: a P0 scale of e^400 overflows the
+    covariance to inf, so every step is non-finite; the parameters stay at the start, the
+    steps are reported, and the loop stops after ``max_consecutive_errors`` (same shapes and
+    optimizer settings as the recovery test, so the compiled step is reused)."""
+    assert "NONFINITE OK" in recovery_run, recovery_run[-3000:]
 
 
 def test_position_tuning_on_real_euroc_imu_beats_the_datasheet_on_held_out_sequences(tmp_path):
