@@ -407,11 +407,12 @@ def test_eqvio_30pct_wrong_matches_are_gated_without_nan(eqvio_wrong_matches):
     pixel of another feature of the same image (a swapped match, typically hundreds of px
     off: median 330 px).  For every one of 12 corruption seeds the filter emits no NaN or Inf
     (state, covariance, NIS), reports what it skipped (``used`` = the gate's survivors, fewer
-    than handed over wherever a wrong match was handed over), and gates the wrong matches:
-    measured 2026-12-14, 1-4 of 544 corrupted slots pass per seed (pooled 0.44 %), mostly at
-    the first update (keyframe 3, prior = P0, where the innovation covariance is dominated
-    by H P0 Hᵀ and the 0.999 χ² gate is wide).  Asserted: <= 5 % per seed (worst measured
-    0.74 %) and <= 3 % pooled (7x the measured rate).  Without a working gate every corrupted
+    than handed over wherever a wrong match was handed over), and gates the wrong matches.
+    With the prior gate alone, 1-4 of 544 corrupted slots passed per seed (pooled 0.44 %),
+    mostly at the first update (keyframe 3, prior = P0, where the innovation covariance is
+    dominated by H P0 Hᵀ and the 0.999 χ² gate is wide); with the consensus re-gate (default,
+    2 rounds) 0-3 per seed (20 of 6528 pooled, 0.31 %; measured 2026-12-14).  Asserted:
+    <= 5 % per seed and <= 3 % pooled.  Without a working gate every corrupted
     slot would be used (the gate is the only thing that drops a valid slot; the clean run
     keeps 97 % of its features), so the bound separates a gate from none with wide margin."""
     prep, (out0, ate0), ins, runs = eqvio_wrong_matches
@@ -448,8 +449,8 @@ def test_eqvio_30pct_wrong_matches_recover(eqvio_wrong_matches):
     Before the consensus re-gate (``FilterConfig.consensus``, MATH.md §9.4) 5 of 12 seeds
     diverged (ATE 7-79 m, worse than INS only): one or two swapped matches passed the prior
     gate at keyframes 3-9, where P is still P0, and the biased state then gated out the clean
-    features.  Measured 2026-12-14 with it: every seed 0.087-0.145 m (<= 1.36x clean
-    0.107 m; INS only 3.43 m), clean features kept 95.5-97.0 %."""
+    features.  Measured 2026-12-14 with it (2 rounds): every seed 0.091-0.181 m (<= 1.7x
+    clean 0.107 m; INS only 3.43 m), clean features kept 96.2-97.2 %."""
     prep, (out0, ate0), ins, runs = eqvio_wrong_matches
     mask = np.asarray(prep.inputs.schedule.seq_mask)
     do = np.asarray(prep.inputs.schedule.do_seq)
