@@ -17,6 +17,8 @@ Prints four tables (nothing is asserted; the goals are printed next to the numbe
 4. one triplet update (``jaxnav.filter.triplet_update``, jitted, 2 Gauss-Newton iterations,
    gate) for ``--sizes`` features of a synthetic triplet on the paper-loop geometry, against
    the NumPy reference's update; µs per feature and the incremental slope (linearity).
+   JAX's update includes the consensus rounds' leave-one-out test, the NumPy one here does
+   not; on this clean triplet no feature is dropped, so both give the same correction.
    ``bench_update.py`` times the bare ``structured_update`` (random H, R) against the dense
    form; this one adds the residual and analytic/forward-mode Jacobians and the iteration.
 """

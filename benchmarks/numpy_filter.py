@@ -253,12 +253,7 @@ def loo_nis(P_post: np.ndarray, H: np.ndarray, e: np.ndarray, R: np.ndarray) -> 
 def structured_update(P: np.ndarray, H: np.ndarray, z: np.ndarray, R: np.ndarray, gate: float | None) -> tuple:
     """Information-form update over the given (valid) features: ``(dx, P⁺, nis, used, logdet)``."""
     n = P.shape[0]
-    S = np.einsum("fri,ij,fsj->frs", H, P, H) + R
-    S = 0.5 * (S + np.swapaxes(S, 1, 2))
-    Ls = np.linalg.cholesky(S)
-    w = np.linalg.solve(Ls, z[..., None])[..., 0]
-    nis_i = np.sum(w * w, axis=1)
-    used = np.ones(len(z), dtype=bool) if gate is None else nis_i <= gate
+    used = np.ones(len(z), dtype=bool) if gate is None else prior_nis(P, H, z, R) <= gate
     Lr = np.linalg.cholesky(0.5 * (R + np.swapaxes(R, 1, 2)))
     Ht = np.linalg.solve(Lr[used], H[used])
     zt = np.linalg.solve(Lr[used], z[used][..., None])[..., 0]

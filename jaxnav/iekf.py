@@ -118,8 +118,9 @@ def leave_one_out_nis(
     that alone fixes a direction (leverage → 1, residual → 0) finite.
 
     Args:
-        P_post: ``(n, n)`` posterior covariance.  H: ``(N, r, n)``; e: ``(N, r)`` post-fit
-            residuals (``−h`` at the posterior); R: ``(N, r, r)``.
+        P_post: ``(n, n)`` posterior covariance.  H: ``(N, r, n)``, R: ``(N, r, r)`` and
+            e: ``(N, r)`` post-fit residuals ``zᵢ − Hᵢ δx⁺`` of the linear problem ``P_post``
+            solves (in the filter: the last Gauss-Newton step's).
     """
     P_post, H, e, R = (jnp.asarray(a) for a in (P_post, H, e, R))
     r = H.shape[1]
