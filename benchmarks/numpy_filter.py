@@ -41,6 +41,7 @@ import math
 
 import numpy as np
 from scipy.linalg import solve_triangular
+from scipy.stats import chi2
 
 POSE = np.array([0, 1, 2, 6, 7, 8])
 _OTHER3 = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
@@ -276,17 +277,37 @@ def structured_update(P: np.ndarray, H: np.ndarray, z: np.ndarray, R: np.ndarray
 # ---- the whole filter --------------------------------------------------------------------------
 
 
-def _check_config(config: object) -> tuple[float | None, int, int]:
+def _check_config(config: object) -> object:
     if config is None:
-        return 0.999, 2, 2
+        from jaxnav.filter import FilterConfig
+
+        config = FilterConfig()
     want = dict(method="trifocal", rows=3, mode="clone", updates="sequential", normalize_scale=True,
-                discretization="closed_form")  # fmt: skip
+                discretization="closed_form", jacobians_at="estimate")  # fmt: skip
     for k, v in want.items():
         if getattr(config, k) != v:
             raise NotImplementedError(f"numpy_filter covers {k}={v!r} only, got {getattr(config, k)!r}")
     if config.uses_second_order_noise:  # type: ignore[attr-defined]
         raise NotImplementedError("second-order image noise is not in the NumPy reference")
-    return config.gate_probability, config.iterations, config.consensus  # type: ignore[attr-defined]
+    return config
+
+
+def sampson_points(r: np.ndarray, D: np.ndarray, y: np.ndarray, sig: np.ndarray) -> np.ndarray:
+    """``ŷ = ỹ − R_y Dᵀ (D R_y Dᵀ)⁻¹ r`` per feature (MATH.md §9.7), ``y (N, 3, 2)``."""
+    S = np.einsum("fqi,fsi->fqs", D * sig**2, D)
+    w = np.linalg.solve(S, r[..., None])[..., 0]
+    return y - (sig**2 * np.einsum("fqi,fq->fi", D, w)).reshape(y.shape)
+
+
+def invariant_map(p_live: np.ndarray, v_live: np.ndarray, p2: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """``N (27, 27)`` of the right-invariant coordinates (MATH.md §9.6) for the joint state
+    ``[δx(t3), pose(t2), pose(t1)]``: ``[p]×`` in each ``(δp, φ)`` block, ``[v]×`` in ``(δv, φ)``."""
+    N = np.zeros((27, 27))
+    N[0:3, 6:9] = skew(p_live)
+    N[3:6, 6:9] = skew(v_live)
+    N[15:18, 18:21] = skew(p2)
+    N[21:24, 24:27] = skew(p1)
+    return N
 
 
 def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # noqa: ANN001
@@ -296,16 +317,14 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
     iterations and consensus rounds may differ from the defaults); ``None`` means
     ``FilterConfig()``.
     """
-    gate_p, iterations, consensus = _check_config(config)
-    if gate_p is None:
-        gate = None
-    else:
-        from statistics import NormalDist
-
-        # jaxnav.metrics.chi2_quantile (Wilson-Hilferty), 3 rows per feature
-        z = NormalDist().inv_cdf(gate_p)
-        hh = 2.0 / 27.0
-        gate = float(3 * (1.0 - hh + z * math.sqrt(hh)) ** 3)
+    config = _check_config(config)
+    gate_p, iterations, consensus = config.gate_probability, config.iterations, config.consensus  # type: ignore[attr-defined]
+    sampson = config.image_points == "sampson"  # type: ignore[attr-defined]
+    invariant = config.coordinates == "invariant"  # type: ignore[attr-defined]
+    joint_p = config.joint_gate_probability  # type: ignore[attr-defined]
+    inflate = config.on_inconsistent == "inflate"  # type: ignore[attr-defined]
+    chord = config.mean_jacobian == "prior"  # type: ignore[attr-defined]
+    gate = None if gate_p is None else float(chi2.ppf(gate_p, 3))
     a = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
     nav = [a(inputs.nav0.p).copy(), a(inputs.nav0.v).copy(), a(inputs.nav0.C).copy(), a(inputs.nav0.ba).copy(),
            a(inputs.nav0.bg).copy()]  # fmt: skip
@@ -335,12 +354,24 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
     def linearize(d: np.ndarray, p0: np.ndarray, C0: np.ndarray, y: np.ndarray) -> tuple:
         dp = np.stack([d[21:24], d[15:18], d[0:3]])
         dphi = np.stack([d[24:27], d[18:21], d[6:9]])
-        pos = p0 + dp
-        rot = np.stack([so3_exp(dphi[i]) @ C0[i] for i in range(3)])
-        r, H1, H2, H3, D = trifocal_rows3_normalized(pos, rot, y, R_cb, lever)
+        Rs = [so3_exp(dphi[i]) for i in range(3)]
+        pos = np.stack([Rs[i] @ p0[i] if invariant else p0[i] for i in range(3)]) + dp
+        rot = np.stack([Rs[i] @ C0[i] for i in range(3)])
+        y_lin = y
+        if sampson:
+            r0, _, _, _, D0 = trifocal_rows3_normalized(pos, rot, y, R_cb, lever)
+            y_lin = sampson_points(r0, D0, y, sig)
+        r, H1, H2, H3, D = trifocal_rows3_normalized(pos, rot, y_lin, R_cb, lever)
+        if sampson:
+            r = r + np.einsum("fri,fi->fr", D, (y - y_lin).reshape(len(y), 6))
+        Hs = [H1, H2, H3]
+        if invariant:  # H′_φ = H_φ − H_p [p]× (MATH.md §9.6)
+            for i in range(3):
+                Hs[i] = Hs[i].copy()
+                Hs[i][..., 6:9] -= Hs[i][..., 0:3] @ skew(pos[i])
         Ds = D * sig
         R = np.einsum("fri,fsi->frs", Ds, Ds)
-        H = np.concatenate([H3, H2[..., POSE], H1[..., POSE]], axis=-1)
+        H = np.concatenate([Hs[2], Hs[1][..., POSE], Hs[0][..., POSE]], axis=-1)
         return r, H, R
 
     for k in range(K):
@@ -360,35 +391,66 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
             p0 = np.stack([buf_p[i1], buf_p[i2], nav[0]])
             C0 = np.stack([buf_C[i1], buf_C[i2], nav[2]])
             P = np.block([[P_ll, P_lc], [P_lc.T, P_cc]])
+            if invariant:
+                T = np.eye(27) + invariant_map(nav[0], nav[1], buf_p[i2], buf_p[i1])
+                P = T @ P @ T.T
             r, H, R = linearize(np.zeros(27), p0, C0, y)
 
             def solve(used: np.ndarray, P=P, H=H, r=r, R=R, p0=p0, C0=C0, y=y) -> tuple:  # noqa: ANN001
                 dx, P_post, nis, _, logdet = structured_update(P, H[used], -r[used], R[used], None)
-                Hj, zj, Rj = H, -r, R
+                P_first = P_post
+                Hj, zj, Rj, zm = H, -r, R, -r
                 for _ in range(1, iterations):
                     rj, Hj, Rj = linearize(dx, p0, C0, y)
                     zj = -rj + np.einsum("frn,n->fr", Hj, dx)
-                    dx, P_post, _, _, _ = structured_update(P, Hj[used], zj[used], Rj[used], None)
-                e = zj - np.einsum("frn,n->fr", Hj, dx)  # post-fit residuals of the last GN step
-                return dx, P_post, nis, logdet, (Hj, e, Rj)
+                    dxj, P_post, _, _, _ = structured_update(P, Hj[used], zj[used], Rj[used], None)
+                    if chord:  # the mean keeps the prior's H and R (MATH.md §9.8)
+                        zm = -rj + np.einsum("frn,n->fr", H, dx)
+                        dx = structured_update(P, H[used], zm[used], R[used], None)[0]
+                    else:
+                        dx, zm = dxj, zj
+                Pm, Hm, Rm, Hc, Rc = (P_first, H, R, Hj, Rj) if chord else (P_post, Hj, Rj, Hj, Rj)
+                e = zm - np.einsum("frn,n->fr", Hm, dx)  # post-fit residuals of the mean's last step
+                return dx, P_post, nis, logdet, (Pm, Hm, e, Rm, Hc, Rc)
+
+            def inject_pose(p: np.ndarray, C: np.ndarray, dpose: np.ndarray) -> tuple:
+                Rd = so3_exp(dpose[3:])
+                return (Rd @ p if invariant else p) + dpose[:3], Rd @ C
 
             used = np.ones(len(r), dtype=bool) if gate is None else prior_nis(P, H, -r, R) <= gate
-            dx, P_post, nis, logdet, (Hl, e, Rl) = solve(used)
+            dx, P_post, nis, logdet, (Pm, Hm, e, Rm, Hc, Rc) = solve(used)
             for _ in range(consensus if gate is not None else 0):  # data snooping, one feature per round
                 loo = np.full(len(r), -1.0)
-                loo[used] = loo_nis(P_post, Hl[used], e[used], Rl[used])
+                loo[used] = loo_nis(Pm, Hm[used], e[used], Rm[used])
                 worst = int(np.argmax(loo))
                 if loo[worst] > gate:
                     used = used.copy()
                     used[worst] = False
-                    dx, P_post, nis, logdet, (Hl, e, Rl) = solve(used)
-            nav = inject(nav, dx[:15])
+                    dx, P_post, nis, logdet, (Pm, Hm, e, Rm, Hc, Rc) = solve(used)
+            if joint_p is not None and used.any():  # joint NIS test of the accepted features
+                n_dof = 3 * int(used.sum())
+                if nis > chi2.ppf(joint_p, n_dof):
+                    if inflate:
+                        lam = nis / n_dof
+                        zl = e + np.einsum("frn,n->fr", Hm, dx)
+                        dx, P_post, _, _, _ = structured_update(P, Hm[used], zl[used], lam * Rm[used], None)
+                        if chord:
+                            P_post = structured_update(P, Hc[used], zl[used], lam * Rc[used], None)[1]
+                    else:
+                        raise NotImplementedError("on_inconsistent='skip' is not in the NumPy reference")
+            if invariant:
+                Rl_ = so3_exp(dx[6:9])
+                nav = [Rl_ @ nav[0] + dx[0:3], Rl_ @ nav[1] + dx[3:6], Rl_ @ nav[2], nav[3] + dx[9:12],
+                       nav[4] + dx[12:15]]  # fmt: skip
+            else:
+                nav = inject(nav, dx[:15])
+            buf_p[i2], buf_C[i2] = inject_pose(buf_p[i2], buf_C[i2], dx[15:21])
+            buf_p[i1], buf_C[i1] = inject_pose(buf_p[i1], buf_C[i1], dx[21:27])
+            if invariant:  # back to the coordinates of MATH.md §2.2 at the posterior estimates
+                Ti = np.eye(27) - invariant_map(nav[0], nav[1], buf_p[i2], buf_p[i1])
+                P_post = Ti @ P_post @ Ti.T
+            P_post = 0.5 * (P_post + P_post.T)
             P_ll = P_post[:15, :15]
-            d2, d1 = dx[15:21], dx[21:27]
-            buf_p[i2] += d2[:3]
-            buf_p[i1] += d1[:3]
-            buf_C[i2] = so3_exp(d2[3:]) @ buf_C[i2]
-            buf_C[i1] = so3_exp(d1[3:]) @ buf_C[i1]
             P_lc, P_cc = P_post[:15, 15:].copy(), P_post[15:, 15:].copy()
             n_used = int(used.sum())
             dof = 3.0 * n_used

@@ -72,16 +72,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     """Simulate a preset and navigate it (INS only), write report, CSV and figures."""
     _configure_jax()
     from jaxnav import plots
-    from jaxnav.experiments import FILTER_METHODS, monte_carlo_ins
+    from jaxnav.experiments import FILTER_METHODS, IDEAL, check_methods, monte_carlo_ins
     from jaxnav.sim import world_arrays
 
     cfg = _preset(args.preset, args.duration)
     if args.runs < 1:
         raise SystemExit("jaxnav: --runs must be at least 1")
     methods = FILTER_METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
-    for m in methods:
-        if m not in FILTER_METHODS:
-            raise SystemExit(f"jaxnav: --method {m!r}: choose 'all' or a comma list of {', '.join(FILTER_METHODS)}")
+    try:
+        check_methods(methods)
+    except ValueError as e:
+        raise SystemExit(f"jaxnav: --method: {e} ('all' runs {', '.join(FILTER_METHODS)})") from None
+    if args.reference:
+        methods = methods + tuple(m + IDEAL for m in methods if m != "ins" and not m.endswith(IDEAL))
     modes = ("sequential", "loop") if args.mode == "both" else (args.mode,)
     if args.workers < 1:
         raise SystemExit("jaxnav: --workers must be at least 1")
@@ -195,8 +198,12 @@ def _simulate_filter(args: argparse.Namespace, cfg, methods: tuple[str, ...], mo
                 _write_trajectory_csv(out / name, f["t"], f["true_p"], f["est_p"], f["sigma_p"])
                 files.append(name)
         fig = f"monte_carlo_{mode}.png"
-        title = f"{cfg.name}, {mode} updates, {args.runs} runs: RMS (solid), σ (dashed)"
-        plots.plot_monte_carlo(out / fig, t_kf, curves, title=title)
+        title = f"{cfg.name}, {mode} updates, {args.runs} runs: RMS (solid), σ (dashed, 95 % band of the RMS)"
+        plots.plot_monte_carlo(out / fig, t_kf, curves, title=title, runs=args.runs)
+        files.append(fig)
+        fig = f"nees_{mode}.png"
+        nees = {m: stats[(mode, m)].nees_blocks for m in methods if stats[(mode, m)].nees_blocks}
+        plots.plot_nees(out / fig, t_kf, nees, args.runs, title=f"{cfg.name}, {mode} updates: run-averaged NEES")
         files.append(fig)
     report = {
         "preset": cfg.name,
@@ -214,15 +221,16 @@ def _simulate_filter(args: argparse.Namespace, cfg, methods: tuple[str, ...], mo
     }
     (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
     rows: list[tuple[str, ...]] = [
-        ("mode", "method", "runs", "final pos err [m]", "pos RMSE [m]", "NEES (15)", "NIS/dof")
-    ]
+        ("mode", "method", "runs", "final pos err [m]", "pos RMSE [m]", "NEES (15)", "yaw NEES (1)",
+         "att. err [deg]", "NIS/dof")
+    ]  # fmt: skip
     for mode in modes:
         for meth in methods:
             r = results[mode][meth]
             nis = r["nis_per_dof_mean"]
             rows.append((mode, meth, str(r["runs"]), f"{r['final_position_error_m']:.3f}",
-                         f"{r['position_rmse_m']:.3f}", f"{r['nees_mean']:.1f}",
-                         "-" if nis is None else f"{nis:.2f}"))  # fmt: skip
+                         f"{r['position_rmse_m']:.3f}", f"{r['nees_mean']:.1f}", f"{r['nees_yaw_mean']:.2f}",
+                         f"{r['attitude_error_final_deg']:.2f}", "-" if nis is None else f"{nis:.2f}"))  # fmt: skip
     print()
     _print_table(rows)
     print(f"\n[jaxnav] wrote {out}/report.json and {len(files) - 1} more files ({time.perf_counter() - t0:.1f} s)")
@@ -344,12 +352,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxnav", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("simulate", help="simulate a preset scenario and navigate it")
-    s.add_argument("--preset", default="paper-loop", help="paper-loop (default) or indelman")
+    from jaxnav.sim.presets import PRESETS
+
+    s.add_argument("--preset", default="paper-loop", help=f"one of {', '.join(PRESETS)} (default paper-loop)")
     s.add_argument("--seed", type=int, default=0, help="seed of the first run (default 0)")
     s.add_argument("--runs", type=int, default=8, help="Monte Carlo runs (default 8)")
     s.add_argument("--duration", type=float, default=None, help="override the preset's duration, s")
     s.add_argument(
-        "--method", default="all", help="all (default) or a comma list of ins, epipolar, threeview, trifocal"
+        "--method",
+        default="all",
+        help="all (default) or a comma list of ins, epipolar, threeview, trifocal (a '-ideal' suffix: the "
+        "truth-Jacobian reference)",
     )
     s.add_argument(
         "--mode",
@@ -358,6 +371,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="update mode: sequential triplets, loop triplets (sequential in the first pass), or both",
     )
     s.add_argument("--workers", type=int, default=2, help="worker processes for the filter runs (default 2)")
+    s.add_argument(
+        "--reference",
+        action="store_true",
+        help="also run each constraint's truth-Jacobian reference ('<method>-ideal': H and D at the true states)",
+    )
     s.add_argument("--batch-size", type=int, default=8, help="runs per compiled batch (default 8)")
     s.add_argument("--out", default=None, help="output folder (default runs/simulate-<preset>-<time>)")
     s.add_argument("--force", action="store_true", help="write into a non-empty output folder")

@@ -24,6 +24,7 @@ from jaxnav.filter import (
     FilterInputs,
     FilterNoise,
     FilterOutput,
+    FilterReference,
     make_schedule,
     run_filter,
     with_independent_noise,
@@ -168,7 +169,13 @@ def filter_noise(cfg: SimConfig) -> FilterNoise:
 
 
 def filter_inputs(
-    world: World, arrays: WorldArrays, run: SimRun, updates: str, *, fresh_noise_key: Array | None = None
+    world: World,
+    arrays: WorldArrays,
+    run: SimRun,
+    updates: str,
+    *,
+    fresh_noise_key: Array | None = None,
+    reference: bool = False,
 ) -> FilterInputs:
     """:class:`~jaxnav.filter.FilterInputs` of one simulated run (pure JAX in ``run``).
 
@@ -176,16 +183,22 @@ def filter_inputs(
     update gets its own pixel noise (:func:`~jaxnav.filter.with_independent_noise`), so that
     the truth follows the filter's model exactly (MATH.md §13 item 15); otherwise each image
     has one noisy pixel per feature, shared by the triplets that use that image.
+    ``reference``: attach the true keyframe poses and noise-free pixels
+    (:class:`~jaxnav.types.FilterReference`) for ``FilterConfig(jacobians_at="truth")``.
     """
     cfg = world.cfg
+    clean = make_schedule(world.schedule, arrays.kf_uv, updates)
     if fresh_noise_key is None:
         sched = make_schedule(world.schedule, run.kf_uv, updates)
     else:
-        sched = with_independent_noise(make_schedule(world.schedule, arrays.kf_uv, updates), fresh_noise_key,
-                                       cfg.pixel_sigma)  # fmt: skip
+        sched = with_independent_noise(clean, fresh_noise_key, cfg.pixel_sigma)
+    ref = None
+    if reference:
+        kf = jnp.asarray(world.schedule.kf_imu)
+        ref = FilterReference(arrays.p[kf], arrays.C[kf], clean.seq_uv, clean.loop_uv)
     P0 = jnp.asarray(initial_covariance(cfg))
     return FilterInputs(run.nav0, P0, jnp.diff(arrays.t), run.gyro[:-1], run.accel[:-1],
-                        jnp.array([0.0, 0.0, -cfg.gravity]), filter_camera(world), sched)  # fmt: skip
+                        jnp.array([0.0, 0.0, -cfg.gravity]), filter_camera(world), sched, ref)  # fmt: skip
 
 
 def keyframe_truth(world: World, arrays: WorldArrays, run: SimRun) -> NavState:
@@ -194,9 +207,40 @@ def keyframe_truth(world: World, arrays: WorldArrays, run: SimRun) -> NavState:
     return NavState(arrays.p[kf], arrays.v[kf], arrays.C[kf], run.ba[kf], run.bg[kf])
 
 
+#: suffix of a method name that asks for the truth-Jacobian reference ("ideal EKF") of that
+#: method: ``"trifocal-ideal"`` is trifocal with ``H`` and ``D`` at the true states and pixels
+IDEAL = "-ideal"
+
+
 def filter_config(method: str, updates: str, **kw: object) -> FilterConfig:
-    """:class:`FilterConfig` for a method and update mode (``ins`` ignores the mode)."""
+    """:class:`FilterConfig` for a method and update mode (``ins`` ignores the mode).
+
+    ``"<method>-ideal"`` (:data:`IDEAL`) gives the truth-Jacobian reference of ``<method>``
+    (``jacobians_at="truth"``, standard coordinates), which needs ``FilterInputs.reference``.
+    """
+    if method.endswith(IDEAL):
+        kw = {"coordinates": "standard", **kw, "jacobians_at": "truth"}
+        method = method[: -len(IDEAL)]
     return FilterConfig(method=method, updates="sequential" if method == "ins" else updates, **kw)  # type: ignore[arg-type]
+
+
+def check_methods(methods: tuple[str, ...]) -> None:
+    """Raise ``ValueError`` for a method name that is neither one of :data:`FILTER_METHODS`
+    nor ``"<constraint>-ideal"``."""
+    for m in methods:
+        base = m[: -len(IDEAL)] if m.endswith(IDEAL) else m
+        if base not in FILTER_METHODS or (base == "ins" and m != base):
+            raise ValueError(
+                f"unknown method {m!r}; choose from {FILTER_METHODS} or a constraint with the suffix {IDEAL!r} "
+                "(its truth-Jacobian reference)"
+            )
+
+
+#: the blocks of the error state whose NEES :class:`FilterStats` accumulates (MATH.md §2.2)
+NEES_BLOCKS = {
+    "15-state": slice(0, 15), "position": slice(0, 3), "velocity": slice(3, 6), "attitude": slice(6, 9),
+    "yaw (φ_z)": slice(8, 9), "accel. bias": slice(9, 12), "gyro bias": slice(12, 15),
+}  # fmt: skip
 
 
 @dataclass
@@ -204,8 +248,10 @@ class FilterStats:
     """Accumulated Monte Carlo statistics of one method in one update mode.
 
     Sums run over runs; ``K`` keyframes.  ``err_sq`` ``(K, 15)`` squared errors; ``var``
-    ``(K, 15)`` filter variances; ``nees``/``nees_pos`` ``(K,)``; ``final_pos`` and
-    ``pos_rms`` one entry per run; ``nis``/``dof`` summed over every update of every run,
+    ``(K, 15)`` filter variances; ``nees``/``nees_pos``/``nees_att``/``nees_yaw`` ``(K,)`` (15,
+    3, 3 and 1 dof; yaw is φ_z, the vertical axis of n); ``final_pos``, ``final_att`` (deg),
+    ``final_bg`` (deg/h) and ``pos_rms`` one entry per run; ``responses`` counts the joint-test
+    responses (``"inflated"``, ``"skipped"``); ``nis``/``dof`` summed over every update of every run,
     ``updates`` the number of updates; ``loop`` one ``(t, |δp| before, |δp| after)`` row per
     loop update (error vectors per axis in ``loop_axes``).
     """
@@ -215,7 +261,13 @@ class FilterStats:
     var: np.ndarray | None = None
     nees: np.ndarray | None = None
     nees_pos: np.ndarray | None = None
+    nees_att: np.ndarray | None = None
+    nees_yaw: np.ndarray | None = None
     final_pos: list = dataclasses.field(default_factory=list)
+    final_att: list = dataclasses.field(default_factory=list)
+    final_bg: list = dataclasses.field(default_factory=list)
+    responses: dict = dataclasses.field(default_factory=dict)
+    nees_blocks: dict = dataclasses.field(default_factory=dict)
     pos_rms: list = dataclasses.field(default_factory=list)
     nis: float = 0.0
     dof: float = 0.0
@@ -228,17 +280,29 @@ class FilterStats:
     def add(self, err: np.ndarray, P: np.ndarray, out: FilterOutput) -> None:
         """Add one run: ``err (K, 15)`` (truth ⊖ estimate after updates), ``P (K, 15, 15)``."""
         Pd = np.diagonal(P, axis1=1, axis2=2)
-        nees = np.einsum("ki,ki->k", err, np.linalg.solve(P, err[..., None])[..., 0])
-        Pp = P[:, 0:3, 0:3]
-        nees_pos = np.einsum("ki,ki->k", err[:, :3], np.linalg.solve(Pp, err[:, :3, None])[..., 0])
-        for name, x in (("err_sq", err**2), ("var", Pd), ("nees", nees), ("nees_pos", nees_pos)):
-            cur = getattr(self, name)
-            setattr(self, name, x if cur is None else cur + x)
-        pos = np.linalg.norm(err[:, :3], axis=1)
-        self.final_pos.append(float(pos[-1]))
-        self.pos_rms.append(float(np.sqrt(np.mean(pos**2))))
         dof = np.asarray(out.dof)
         ran = dof > 0
+        nees = np.einsum("ki,ki->k", err, np.linalg.solve(P, err[..., None])[..., 0])
+
+        def block(a: int, b: int) -> np.ndarray:
+            e = err[:, a:b]
+            return np.einsum("ki,ki->k", e, np.linalg.solve(P[:, a:b, a:b], e[..., None])[..., 0])
+
+        for name, x in (("err_sq", err**2), ("var", Pd), ("nees", nees), ("nees_pos", block(0, 3)),
+                        ("nees_att", block(6, 9)), ("nees_yaw", block(8, 9))):  # fmt: skip
+            cur = getattr(self, name)
+            setattr(self, name, x if cur is None else cur + x)
+        for name, sl in NEES_BLOCKS.items():
+            x = block(sl.start, sl.stop)
+            self.nees_blocks[name] = x if name not in self.nees_blocks else self.nees_blocks[name] + x
+        pos = np.linalg.norm(err[:, :3], axis=1)
+        self.final_pos.append(float(pos[-1]))
+        self.final_att.append(float(np.degrees(np.linalg.norm(err[-1, 6:9]))))
+        self.final_bg.append(float(np.degrees(np.linalg.norm(err[-1, 12:15])) * 3600.0))
+        resp = np.asarray(out.response)[ran] if hasattr(out, "response") else np.zeros(0)
+        for code, name in ((1, "inflated"), (2, "skipped")):
+            self.responses[name] = self.responses.get(name, 0) + int(np.sum(resp == code))
+        self.pos_rms.append(float(np.sqrt(np.mean(pos**2))))
         self.nis += float(np.asarray(out.nis)[ran].sum())
         self.dof += float(dof[ran].sum())
         self.updates += int(ran.sum())
@@ -247,10 +311,16 @@ class FilterStats:
 
     def merge(self, other: FilterStats) -> None:
         """Fold another accumulator (from a worker) into this one."""
-        for name in ("err_sq", "var", "nees", "nees_pos"):
+        for name in ("err_sq", "var", "nees", "nees_pos", "nees_att", "nees_yaw"):
             a, b = getattr(self, name), getattr(other, name)
             setattr(self, name, b if a is None else (a if b is None else a + b))
         self.final_pos += other.final_pos
+        self.final_att += other.final_att
+        self.final_bg += other.final_bg
+        for key, v in other.responses.items():
+            self.responses[key] = self.responses.get(key, 0) + v
+        for key, x in other.nees_blocks.items():
+            self.nees_blocks[key] = x if key not in self.nees_blocks else self.nees_blocks[key] + x
         self.pos_rms += other.pos_rms
         self.loop += other.loop
         self.nis += other.nis
@@ -276,12 +346,23 @@ class FilterStats:
                 "position_error_before_rms_m": np.sqrt(np.mean(a[:, 1:4] ** 2, axis=0)).round(5).tolist(),
                 "position_error_after_rms_m": np.sqrt(np.mean(a[:, 4:7] ** 2, axis=0)).round(5).tolist(),
             })  # fmt: skip
+
+        def mean_over_time(x: np.ndarray | None) -> float:
+            """Run-averaged NEES, averaged over the keyframes after the first."""
+            return float(np.mean(x[1:]) / r) if x is not None else float("nan")
+
         return {
             "runs": self.runs,
             "final_position_error_m": float(np.mean(self.final_pos)) if self.final_pos else float("nan"),
             "position_rmse_m": float(np.sqrt(np.mean(np.square(self.pos_rms)))) if self.pos_rms else float("nan"),
-            "nees_mean": float(np.mean(self.nees[1:]) / r) if self.nees is not None else float("nan"),
-            "nees_position_mean": float(np.mean(self.nees_pos[1:]) / r) if self.nees_pos is not None else float("nan"),
+            "nees_mean": mean_over_time(self.nees),
+            "nees_position_mean": mean_over_time(self.nees_pos),
+            "nees_attitude_mean": mean_over_time(self.nees_att),
+            "nees_yaw_mean": mean_over_time(self.nees_yaw),
+            "nees_final": float(self.nees[-1] / r) if self.nees is not None else float("nan"),
+            "attitude_error_final_deg": float(np.mean(self.final_att)) if self.final_att else float("nan"),
+            "gyro_bias_error_final_deg_h": float(np.mean(self.final_bg)) if self.final_bg else float("nan"),
+            "joint_test_responses": dict(self.responses),
             "nis_mean": self.nis / self.updates if self.updates else None,
             "nis_per_dof_mean": self.nis / self.dof if self.dof else None,
             "updates": self.updates / r,
@@ -304,13 +385,19 @@ def run_filter_seeds(
     *,
     independent_noise: bool = False,
     noise: FilterNoise | None = None,
+    filter_kw: dict | None = None,
 ) -> dict[tuple[str, str], FilterStats]:
     """Run every ``(mode, method)`` on every seed of one world in this process.
 
     One compile per configuration (reused across seeds: the shapes do not change).  Returns
     one :class:`FilterStats` per ``(mode, method)``.  ``noise``: the filter's noise model
-    (default: the simulation's true noise, :func:`filter_noise`).
+    (default: the simulation's true noise, :func:`filter_noise`); ``filter_kw``: further
+    :class:`FilterConfig` fields for every method; ``"<method>-ideal"`` runs the truth-Jacobian
+    reference of a method (:func:`filter_config`).
     """
+    check_methods(tuple(methods))
+    filter_kw = filter_kw or {}
+    need_ref = any(m.endswith(IDEAL) for m in methods) or filter_kw.get("jacobians_at") == "truth"
     world, arrays = _world(cfg)
     sim = _SIM
     noise = filter_noise(cfg) if noise is None else noise
@@ -322,13 +409,13 @@ def run_filter_seeds(
         key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
         cache: dict[str, FilterOutput] = {}
         for mode in modes:
-            inputs = filter_inputs(world, arrays, run, mode, fresh_noise_key=key)
+            inputs = filter_inputs(world, arrays, run, mode, fresh_noise_key=key, reference=need_ref)
             for meth in methods:
                 # INS only does not depend on the update mode: filter it once per seed
                 if meth == "ins" and "ins" in cache:
                     out = cache["ins"]
                 else:
-                    out = run_filter(inputs, filter_config(meth, mode), noise)
+                    out = run_filter(inputs, filter_config(meth, mode, **filter_kw), noise)
                     cache[meth] = out
                 err = np.asarray(nav_error(truth, out.nav))
                 st = stats[(mode, meth)]
@@ -401,9 +488,7 @@ def monte_carlo_filter(
     seeds = np.asarray(seeds, dtype=np.int64)
     if len(seeds) < 1:
         raise ValueError("need at least one run")
-    for m in methods:
-        if m not in FILTER_METHODS:
-            raise ValueError(f"unknown method {m!r}; choose from {FILTER_METHODS}")
+    check_methods(tuple(methods))
     chunks = [seeds[i : i + chunk] for i in range(0, len(seeds), chunk)]
     total: dict[tuple[str, str], FilterStats] = {(m, meth): FilterStats() for m in modes for meth in methods}
     done = 0

@@ -32,6 +32,8 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from jaxnav.stats import chi2_quantile
+
 
 class UpdateResult(NamedTuple):
     """Outcome of one structured update.
@@ -83,9 +85,7 @@ def lower_solve(L: Array, B: Array) -> Array:
 
 
 def chi2_gate(rows: int, probability: float = 0.999) -> float:
-    """χ² threshold for per-feature gating with ``rows`` degrees of freedom."""
-    from jaxnav.metrics import chi2_quantile
-
+    """χ² threshold for per-feature gating with ``rows`` degrees of freedom (exact quantile)."""
     return chi2_quantile(probability, rows)
 
 
@@ -134,6 +134,19 @@ def leave_one_out_nis(
     M = eye - 0.5 * (G + jnp.swapaxes(G, -1, -2)) + 1e-12 * eye
     w = lower_solve(small_cholesky(M), et[..., None])[..., 0]
     return jnp.where(valid, jnp.sum(w * w, axis=-1), 0.0)
+
+
+def information_vector(H: ArrayLike, z: ArrayLike, R: ArrayLike, used: ArrayLike) -> Array:
+    """``b = Σ_i H_iᵀ R_i⁻¹ z_i`` over the ``used`` blocks, ``(n,)`` (whitened as in
+    :func:`structured_update`): with the posterior ``P⁺`` of the same ``H``, ``R`` and features,
+    ``P⁺ b`` is the update's correction."""
+    H, z, R = jnp.asarray(H), jnp.asarray(z), jnp.asarray(R)
+    u = jnp.asarray(used)
+    eye = jnp.eye(H.shape[1], dtype=H.dtype)
+    Lr = small_cholesky(jnp.where(u[:, None, None], 0.5 * (R + jnp.swapaxes(R, -1, -2)), eye))
+    Ht = lower_solve(Lr, jnp.where(u[:, None, None], H, 0.0))
+    zt = lower_solve(Lr, jnp.where(u[:, None], z, 0.0)[..., None])[..., 0]
+    return jnp.einsum("fri,fr->i", Ht, zt)
 
 
 def structured_update(

@@ -115,20 +115,33 @@ def plot_monte_carlo(
     t: np.ndarray,
     curves: dict[str, tuple[np.ndarray, np.ndarray]],
     title: str = "Monte Carlo RMS error (solid) and filter σ (dashed)",
+    runs: int | None = None,
 ) -> Path:
     """The paper's Figure 3 layout: for position, velocity, attitude, accelerometer and gyro
     bias, the Monte Carlo RMS of the error norm (solid) and the filter's ``√(mean tr P)``
-    (dashed) against time, one colour per method.
+    (dashed) against time, one colour per method.  With ``runs``, each σ curve carries the
+    shaded band in which the RMS of ``runs`` runs lies with 95 % probability when the filter
+    is consistent (``σ √(χ²_{3R}(q)/3R)``, q = 2.5 %, 97.5 %, treating the block's 3 axes as
+    equally uncertain).
 
     ``curves[method] = (err_sq_mean (K, 15), var_mean (K, 15))`` in MATH.md §2.2 units.
     """
+    from jaxnav.stats import chi2_quantile
+
     path = Path(path)
+    band = None
+    if runs:
+        k = 3 * runs
+        band = (np.sqrt(chi2_quantile(0.025, k) / k), np.sqrt(chi2_quantile(0.975, k) / k))
     fig, axes = plt.subplots(len(_GROUPS), 1, figsize=(8.5, 12), sharex=True)
     for (name, sl, scale), ax in zip(_GROUPS, axes, strict=True):
         for k, (method, (e2, var)) in enumerate(curves.items()):
             col = f"C{k}"
+            sig = scale * np.sqrt(var[:, sl].sum(1))
             ax.plot(t, scale * np.sqrt(e2[:, sl].sum(1)), color=col, lw=1.2, label=f"{method} RMS")
-            ax.plot(t, scale * np.sqrt(var[:, sl].sum(1)), color=col, lw=1.0, ls="--", label=f"{method} σ")
+            ax.plot(t, sig, color=col, lw=1.0, ls="--", label=f"{method} σ")
+            if band is not None:
+                ax.fill_between(t, band[0] * sig, band[1] * sig, color=col, alpha=0.15, lw=0)
         ax.set_ylabel(name)
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
@@ -167,6 +180,54 @@ def plot_tuning(
     axes[1].grid(alpha=0.3, which="both")
     axes[1].legend(fontsize=7)
     fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+_NEES_BLOCKS = (
+    ("15-state", slice(0, 15)),
+    ("position", slice(0, 3)),
+    ("velocity", slice(3, 6)),
+    ("attitude", slice(6, 9)),
+    ("yaw (φ_z)", slice(8, 9)),
+    ("accel. bias", slice(9, 12)),
+    ("gyro bias", slice(12, 15)),
+)
+
+
+def plot_nees(
+    path: str | Path,
+    t: np.ndarray,
+    nees: dict[str, dict[str, np.ndarray]],
+    runs: int,
+    title: str = "Run-averaged NEES per block",
+) -> Path:
+    """Run-averaged NEES against time for each block of the error state (15-state, position,
+    velocity, attitude, yaw, biases), one colour per method, with the two-sided 95 % band of
+    ``χ²_{d·R}/R`` shaded for the block's ``d`` degrees of freedom (MATH.md §13 item 15).
+
+    ``nees[method][block]`` is ``(K,)`` (sum over the ``runs`` runs); blocks as named in
+    :data:`_NEES_BLOCKS`.
+    """
+    from jaxnav.stats import nees_band
+
+    path = Path(path)
+    fig, axes = plt.subplots(len(_NEES_BLOCKS), 1, figsize=(8.5, 14), sharex=True)
+    for (name, sl), ax in zip(_NEES_BLOCKS, axes, strict=True):
+        d = sl.stop - sl.start
+        lo, hi = nees_band(d, runs)
+        ax.axhspan(lo, hi, color="0.85", lw=0, label=f"95 % band ({d} dof)")
+        for k, (method, blocks) in enumerate(nees.items()):
+            if name in blocks:
+                ax.plot(t, blocks[name] / runs, color=f"C{k}", lw=1.0, label=method)
+        ax.set_ylabel(f"{name}")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_title(title)
+    axes[0].legend(fontsize=7, ncol=3, loc="upper left")
+    axes[-1].set_xlabel("time [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

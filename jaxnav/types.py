@@ -188,3 +188,225 @@ class Sequence:
     def duration(self) -> float:
         """IMU time span in seconds."""
         return float(self.t[-1] - self.t[0])
+
+
+# ---- the estimator's types (jaxnav.filter, jaxnav.update) -------------------------------------------
+
+METHODS = ("ins", "epipolar", "threeview", "trifocal")
+
+
+def _choice(name: str, value: object, options: tuple) -> None:
+    if value not in options:
+        raise ValueError(f"{name} must be one of {options}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Static configuration of :func:`jaxnav.filter.run_filter` (hashable; it selects the
+    compiled program).
+
+    Attributes:
+        method: ``"ins"``, ``"epipolar"`` (rows r_13), ``"threeview"`` or ``"trifocal"``.
+        rows: trifocal rows per feature, 3 (default, MATH.md §6.6) or 4.
+        mode: cross-covariance bookkeeping, ``"clone"`` (default) or ``"paper"`` (MATH.md §9.3).
+        updates: ``"sequential"``, ``"loop"`` (sequential in the first pass, loop triplets
+            after) or ``"both"``.
+        gate_probability: χ² gate per feature (``None``: no gating), MATH.md §9.4.
+        iterations: Gauss-Newton iterations of each update (1: the plain implicit EKF).
+        normalize_scale: divide each residual by the size of its camera-centre baselines,
+            which makes it exactly invariant to the overall scale
+            (:func:`jaxnav.constraints.common.scale_normalized`).
+        second_order_noise: add the second-order image-noise term to ``D R Dᵀ``
+            (:func:`jaxnav.update.second_order_noise`); ``None``: only for ``rows=4``, whose
+            fourth row has nearly no first-order noise.
+        discretization: ``Φ``/``Q_d`` per IMU step (:func:`jaxnav.ins.step_transition`):
+            ``"closed_form"`` (exact for random-walk biases, the default), ``"series"`` or
+            ``"van_loan"`` (Gauss-Markov biases).  Static, because the noise pytree is traced.
+        checkpoint: wrap the camera-interval body in ``jax.checkpoint`` (memory of
+            ``jax.grad`` ∝ keyframes, not IMU steps); no effect on a forward-only run.
+        consensus: rounds of the consensus re-gate after each gated update (0: off): each
+            round drops the used feature with the largest leave-one-out NIS if it exceeds
+            the χ² gate and solves the update again from the prior (data snooping).
+        image_points: the image points' linearization point (MATH.md §9.7): ``"sampson"``
+            (default: ``H``, ``D`` and ``R`` at the Sampson-corrected points, the
+            Gauss-Helmert linearization) or ``"measured"`` (at the measured pixels, §9.1).
+        coordinates: error coordinates of the update (MATH.md §9.6): ``"invariant"``
+            (default: right-invariant, ``δp′ = δp + [p̂]×φ``, ``δv′ = δv + [v̂]×φ`` inside
+            the update) or ``"standard"`` (those of §2.2).
+        jacobians_at: ``"estimate"`` (default) or ``"truth"``: ``H`` and ``D`` at the true
+            states and noise-free pixels of ``FilterInputs.reference`` (the "ideal EKF"
+            reference of a simulation; needs ``coordinates="standard"``).
+        joint_gate_probability: joint NIS test of each update against ``χ²(dof)`` at this
+            probability (``None``: off); what fails gets ``on_inconsistent``.
+        on_inconsistent: ``"inflate"`` (default: the image noise of that update is scaled
+            by ``NIS/dof``) or ``"skip"`` (the update is not applied).  Reported per update
+            in ``FilterOutput.response``.
+        mean_jacobian: the Jacobian of the iterated mean (MATH.md §9.8): ``"prior"`` (default:
+            chord iterations with ``H`` and ``R`` of the prior estimate, which do not depend on
+            the update's own noise; the covariance still comes from the last iterate) or
+            ``"iterate"`` (Gauss-Newton, the classic iterated EKF).
+        state_second_order: add the Gaussian second-order filter's state term
+            ``½ tr(A P A P)`` to each feature's noise (:func:`jaxnav.update.state_second_order_noise`;
+            off by default: measured to change little, MATH.md §9.8).
+    """
+
+    method: str = "trifocal"
+    rows: int = 3
+    mode: str = "clone"
+    updates: str = "sequential"
+    gate_probability: float | None = 0.999
+    iterations: int = 2
+    normalize_scale: bool = True
+    second_order_noise: bool | None = None
+    discretization: str = "closed_form"
+    checkpoint: bool = True
+    consensus: int = 2
+    image_points: str = "sampson"
+    coordinates: str = "invariant"
+    jacobians_at: str = "estimate"
+    joint_gate_probability: float | None = 0.9999
+    on_inconsistent: str = "inflate"
+    mean_jacobian: str = "prior"
+    state_second_order: bool = False
+
+    @property
+    def uses_second_order_noise(self) -> bool:
+        """Whether the update adds the second-order noise term (``None``: only trifocal rows=4)."""
+        if self.second_order_noise is not None:
+            return self.second_order_noise
+        return self.method == "trifocal" and self.rows == 4
+
+    def __post_init__(self) -> None:
+        _choice("method", self.method, METHODS)
+        _choice("rows", self.rows, (3, 4))
+        _choice("mode", self.mode, ("clone", "paper"))
+        _choice("updates", self.updates, ("sequential", "loop", "both"))
+        _choice("discretization", self.discretization, ("closed_form", "series", "van_loan"))
+        _choice("image_points", self.image_points, ("sampson", "measured"))
+        _choice("coordinates", self.coordinates, ("invariant", "standard"))
+        _choice("jacobians_at", self.jacobians_at, ("estimate", "truth"))
+        _choice("on_inconsistent", self.on_inconsistent, ("inflate", "skip"))
+        _choice("mean_jacobian", self.mean_jacobian, ("prior", "iterate"))
+        if not isinstance(self.consensus, int) or isinstance(self.consensus, bool) or self.consensus < 0:
+            raise ValueError(f"consensus must be an int >= 0 (rounds of the re-gate), got {self.consensus!r}")
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+        for name in ("gate_probability", "joint_gate_probability"):
+            p = getattr(self, name)
+            if p is not None and not 0.0 < p < 1.0:
+                raise ValueError(f"{name} must be in (0, 1) or None, got {p!r}")
+
+    def replace(self, **changes: object) -> FilterConfig:
+        """A copy with some fields changed (validated again)."""
+        import dataclasses
+
+        return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+
+
+class Camera(NamedTuple):
+    """Camera pytree for the filter: intrinsics ``fx, fy, cx, cy`` (px), ``R_cb`` = ``C_c^b``
+    ``(3, 3)`` and the lever arm ``(3,)`` (optical centre in b, m)."""
+
+    fx: Array
+    fy: Array
+    cx: Array
+    cy: Array
+    R_cb: Array
+    lever_arm: Array
+
+
+class FilterNoise(NamedTuple):
+    """The noise parameters of :func:`jaxnav.filter.run_filter`, a pytree (differentiable):
+    the IMU's continuous-time densities (:class:`ImuNoise`, MATH.md §4.3 units) and the
+    image noise ``pixel_sigma`` (px, 1σ per coordinate)."""
+
+    imu: ImuNoise
+    pixel_sigma: Array
+
+
+class FilterSchedule(NamedTuple):
+    """Static-shape inputs of :func:`jaxnav.filter.run_filter` (``K`` keyframes, ``M`` slots).
+
+    ``do_seq``/``do_loop`` ``(K,)`` say which triplet updates run at each keyframe;
+    ``*_idx (K, 2)`` are the keyframes ``(i1, i2)`` of the triplet ending at keyframe ``k``;
+    ``*_uv (K, M, 3, 2)`` the pixels of each matched feature in the three images (order
+    ``t1, t2, t3``), ``*_mask (K, M)`` the valid ones.  Holding the triplets' pixels (not
+    slots into per-keyframe arrays) lets a front end hand over chained matches directly and
+    lets a simulation give every update its own image noise.
+    """
+
+    do_seq: Array
+    seq_idx: Array
+    seq_uv: Array
+    seq_mask: Array
+    do_loop: Array
+    loop_idx: Array
+    loop_uv: Array
+    loop_mask: Array
+
+
+class FilterReference(NamedTuple):
+    """What a simulation knows and the filter does not, for ``jacobians_at="truth"``: true
+    IMU positions ``p (K, 3)`` and ``C_b^n`` ``C (K, 3, 3)`` at the keyframes and the
+    noise-free pixels of every triplet, ``seq_uv``/``loop_uv`` ``(K, M, 3, 2)``."""
+
+    p: Array
+    C: Array
+    seq_uv: Array
+    loop_uv: Array
+
+
+class FilterInputs(NamedTuple):
+    """One sequence for :func:`jaxnav.filter.run_filter` (``K`` keyframes, ``L`` IMU steps
+    between them).
+
+    Attributes:
+        nav0: initial estimate at keyframe 0.
+        P0: ``(15, 15)`` initial error covariance (MATH.md §2.2 order).
+        dts: ``((K−1) L,)`` IMU step lengths, s; a step with ``dt = 0`` changes nothing, so
+            unequal gaps between keyframes are padded with zero steps.
+        gyro, accel: ``((K−1) L, 3)`` the IMU samples integrated over those steps (rad/s, m/s²).
+        g_n: ``(3,)`` gravity in n, m/s².
+        camera: :class:`Camera`.
+        schedule: :class:`FilterSchedule`.
+        reference: :class:`FilterReference` (simulation only; needed by ``jacobians_at="truth"``).
+    """
+
+    nav0: NavState
+    P0: Array
+    dts: Array
+    gyro: Array
+    accel: Array
+    g_n: Array
+    camera: Camera
+    schedule: FilterSchedule
+    reference: FilterReference | None = None
+
+
+class FilterOutput(NamedTuple):
+    """Per-keyframe outputs of :func:`jaxnav.filter.run_filter` (leading axis ``K``).
+
+    ``nav_prior``/``nav`` are the states at each keyframe before and after its updates;
+    ``P_diag`` the posterior covariance diagonal ``(K, 15)``; ``P`` the full posterior
+    ``(K, 15, 15)``; ``nis``, ``dof``, ``used`` ``(K, 2)`` for the (sequential, loop) updates
+    (zero where none ran): NIS of the update at the prior, its scalar rows, the features that
+    entered it; ``logdet`` ``(K, 2)`` the log-determinant of that update's innovation
+    covariance (so ``−½ (nis + logdet + dof log 2π)`` is its log-likelihood);
+    ``feature_used`` ``(K, 2, M)`` which features passed the gate; ``finite`` ``(K,)`` every
+    state and covariance entry finite; ``response`` ``(K, 2)`` int the joint NIS test's
+    response (:data:`jaxnav.update.RESPONSES`: 0 accepted, 1 inflated, 2 skipped) and
+    ``inflation`` ``(K, 2)`` the image-noise factor applied (1 when none).
+    """
+
+    nav_prior: NavState
+    nav: NavState
+    P: Array
+    P_diag: Array
+    nis: Array
+    dof: Array
+    used: Array
+    logdet: Array
+    feature_used: Array
+    finite: Array
+    response: Array
+    inflation: Array

@@ -57,6 +57,37 @@ def residual_and_jacobians(
     return r, H1, H2, H3, D
 
 
+def residual_and_point_jacobian(
+    residual: Callable[..., Array],
+    positions: ArrayLike,
+    rotations: ArrayLike,
+    points: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+    **kw: Any,
+) -> tuple[Array, Array]:
+    """``(r, D)``: residuals ``(N, rows)`` and image Jacobians ``(N, rows, 6)`` only (six
+    forward-mode columns instead of 24), e.g. for the Sampson point (MATH.md §9.7).  Arguments
+    as in :func:`measurement_jacobians`."""
+    p = jnp.asarray(positions)
+    C = jnp.asarray(rotations)
+
+    def one(y: Array) -> tuple[Array, Array]:
+        def f(yy: Array) -> tuple[Array, Array]:
+            r = residual(p, C, yy[None], **kw)[0]
+            return r, r
+
+        Jy, r = jax.jacfwd(f, has_aux=True)(y)
+        return r, Jy.reshape(r.shape[0], 6)
+
+    r, D = jax.vmap(one)(jnp.asarray(points))
+    if mask is not None:
+        m = jnp.asarray(mask)
+        r = jnp.where(m[:, None], r, 0.0)
+        D = jnp.where(m[:, None, None], D, 0.0)
+    return r, D
+
+
 def measurement_jacobians(
     residual: Callable[..., Array],
     positions: ArrayLike,

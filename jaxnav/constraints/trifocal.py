@@ -220,6 +220,14 @@ def _complement_basis(u: Array) -> Array:
     return Hh[:, jnp.asarray(_OTHER3)[m]]
 
 
+def row_basis(D: Array) -> Array:
+    """``Q (4, 3)``, an orthonormal basis of the row space of one feature's rank-3 image
+    Jacobian ``D (4, 6)`` (MATH.md §6.6): the complement of its left null vector
+    (:func:`_left_null_vector`, :func:`_complement_basis`), held constant (``stop_gradient``).
+    Any positive multiple of ``D`` gives the same ``Q``."""
+    return jax.lax.stop_gradient(_complement_basis(_left_null_vector(jax.lax.stop_gradient(D))))
+
+
 def project_rows(h: Array, D: Array, rows: int) -> tuple[Array, Array]:
     """The ``rows=3`` projection of MATH.md §6.6 onto the row space of ``D (4, 6)``.
 
@@ -236,7 +244,7 @@ def project_rows(h: Array, D: Array, rows: int) -> tuple[Array, Array]:
         return h, jnp.eye(4, dtype=h.dtype)
     if rows != 3:
         raise ValueError(f"rows must be 3 or 4, got {rows}")
-    Q = jax.lax.stop_gradient(_complement_basis(_left_null_vector(jax.lax.stop_gradient(D))))
+    Q = row_basis(D)
     return Q.T @ h, Q
 
 

@@ -1,0 +1,557 @@
+"""One triplet update of the filter, in named steps (MATH.md §9).
+
+A triplet ``(t1, t2, t3)`` with ``t3`` the current keyframe is fused in six steps:
+
+1. **joint prior** (:func:`joint_prior`): the covariance of the joint error state
+   ``[δx(t3) (15), (live clones 12), pose(t2) (6), pose(t1) (6)]`` from the carry (clone
+   cross terms, or stored records with ``P31 = P32 = 0``, MATH.md §9.3);
+2. **coordinates** (:func:`invariant_map`): with ``FilterConfig.coordinates="invariant"`` the
+   joint prior is moved to right-invariant error coordinates ``δx′ = T δx``, ``T = I + N``
+   (MATH.md §9.6), in which the unobservable global translation and yaw are constant
+   directions;
+3. **linearize** (:func:`linearize_features`): residual ``r``, Jacobians and effective noise
+   ``D R_y Dᵀ`` of every feature at the image points' linearization point: the measured
+   pixels, their Sampson correction (Gauss-Helmert, MATH.md §9.7; default) or, for the
+   simulation reference, the true states and pixels;
+4. **solve**: the structured information-form update (:func:`jaxnav.iekf.structured_update`)
+   with the per-feature χ² gate, iterated Gauss-Newton from the prior;
+5. **consensus and joint test**: data snooping (one worst feature per round, leave-one-out
+   NIS), then a joint NIS test of the whole update against ``χ²(dof)`` with a defined,
+   reported response (:data:`RESPONSES`): inflate the image noise or skip the update;
+6. **inject** (:func:`inject_joint`): apply the correction to the live state and the poses
+   (the invariant retraction ``p ← Exp(φ) p + δp′`` in invariant coordinates), and bring the
+   posterior back to the coordinates of MATH.md §2.2 with ``T`` at the posterior estimates.
+
+Everything is a pure function of arrays; :func:`triplet_update_carry` is what
+:func:`jaxnav.filter.run_filter` calls under ``lax.cond``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jaxnav.constraints import epipolar_residual, residual_and_jacobians, threeview_residual, trifocal_residual
+from jaxnav.constraints.autodiff import residual_and_point_jacobian
+from jaxnav.constraints.common import scale_normalized
+from jaxnav.constraints.trifocal import row_basis
+from jaxnav.iekf import (
+    UpdateResult,
+    effective_noise,
+    information_vector,
+    leave_one_out_nis,
+    lower_solve,
+    small_cholesky,
+    structured_update,
+)
+from jaxnav.rotations import skew, so3_exp
+from jaxnav.stats import chi2_quantile, chi2_quantile_table
+from jaxnav.types import Camera, FilterConfig, NavState
+
+POSE = np.array([0, 1, 2, 6, 7, 8])  # δp and φ columns of the 15-state
+
+#: response codes of the joint NIS test, as reported in ``FilterOutput.response``
+RESPONSE_NONE, RESPONSE_INFLATED, RESPONSE_SKIPPED = 0, 1, 2
+RESPONSES = {RESPONSE_NONE: "accepted", RESPONSE_INFLATED: "inflated", RESPONSE_SKIPPED: "skipped"}
+
+
+class Carry(NamedTuple):
+    """The filter's state between keyframes (the ``lax.scan`` carry).
+
+    Keyframe records live in ``R`` ring slots, keyframe ``k`` in slot ``k % R`` (``R = K``
+    with loop updates, else 3: sequential triplets ``(k−2, k−1, k)`` need only the last two;
+    a small carry also keeps the memory of ``jax.grad``, which saves the carry of every
+    checkpointed interval).
+    """
+
+    nav: NavState
+    P_ll: Array  # (15, 15) live error covariance
+    P_lc: Array  # (15, 12): live × [clone A (k-1), clone B (k-2)]
+    P_cc: Array  # (12, 12)
+    Phi: Array  # (15, 15) transition since the previous keyframe (paper mode)
+    buf_p: Array  # (R, 3) keyframe positions (clone corrections applied in clone mode)
+    buf_C: Array  # (R, 3, 3)
+    buf_P21: Array  # (R, 6, 6) pose cross-covariance of keyframe k with k-1
+    buf_Pf: Array  # (R, 15, 6) pose columns P[:, pose] of each keyframe's covariance
+
+
+class TruthPoints(NamedTuple):
+    """The reference linearization point of one triplet (``jacobians_at="truth"``): true IMU
+    positions ``(3, 3)`` and ``C_b^n`` ``(3, 3, 3)`` at ``(t1, t2, t3)`` and the noise-free
+    pixels ``(M, 3, 2)``."""
+
+    p: Array
+    C: Array
+    uv: Array
+
+
+class UpdateInfo(NamedTuple):
+    """What one triplet update reports: the NIS of the update at the prior over the accepted
+    features, its scalar rows, ``log det S``, the accepted features ``(M,)``, the joint-test
+    response code (:data:`RESPONSES`) and the image-noise inflation factor applied (1 when none)."""
+
+    nis: Array
+    dof: Array
+    logdet: Array
+    used: Array
+    response: Array
+    inflation: Array
+
+
+class _Solution(NamedTuple):
+    """An iterated solve: the update at the prior with the accepted features (gate, NIS),
+    the correction and posterior covariance, the mean's last linear problem (``P_mean``,
+    ``H_mean``, post-fit residuals ``e``, ``R_mean``: what the leave-one-out test needs) and
+    the covariance's last Jacobian and noise."""
+
+    first: UpdateResult
+    dx: Array
+    P: Array
+    P_mean: Array
+    H_mean: Array
+    e: Array
+    R_mean: Array
+    H_cov: Array
+    R_cov: Array
+
+
+# ---- residuals ---------------------------------------------------------------------------------
+
+
+def raw_residual_fn(cfg: FilterConfig) -> Callable[..., Array]:
+    """The residual of ``cfg.method`` before any row projection: trifocal with its four rows
+    (MATH.md §6.2), three-view (§7), epipolar ``r_13`` (§8); scale-normalized on request
+    (:func:`~jaxnav.constraints.common.scale_normalized`)."""
+    f: Callable[..., Array]
+    views: tuple[int, ...]
+    if cfg.method == "trifocal":
+        f, views = partial(trifocal_residual, rows=4), (0, 1, 2)
+    elif cfg.method == "threeview":
+        f, views = threeview_residual, (0, 1, 2)
+    else:
+        f, views = partial(epipolar_residual, views=(1, 3)), (0, 2)
+    return scale_normalized(f, views) if cfg.normalize_scale else f
+
+
+def _projects(cfg: FilterConfig) -> bool:
+    """Whether each feature's rows are projected on a 3-dimensional row space (trifocal rows=3)."""
+    return cfg.method == "trifocal" and cfg.rows == 3
+
+
+def _project(Q: Array | None, *xs: Array) -> tuple[Array, ...]:
+    """``Qᵀ x`` for every ``x (M, 4, ...)`` with ``Q (M, 4, 3)``; unchanged for ``Q = None``."""
+    if Q is None:
+        return xs
+    return tuple(jnp.einsum("fab,fa...->fb...", Q, x) for x in xs)
+
+
+def sampson_points(r: Array, D: Array, y: Array, sig: Array, mask: Array) -> Array:
+    """First-order (Sampson) estimate of the noise-free image points (MATH.md §9.7, step 2):
+    ``ŷ = ỹ − R_y Dᵀ (D R_y Dᵀ)⁻¹ r`` per feature.
+
+    Args:
+        r: ``(M, q)`` residuals at ``ỹ`` (``q`` independent rows: projected trifocal rows).
+        D: ``(M, q, 6)`` their image Jacobians at ``ỹ``.
+        y: ``(M, 3, 2)`` measured normalized coordinates ``ỹ``.
+        sig: ``(6,)`` standard deviations of the six coordinates (normalized units).
+        mask: ``(M,)`` valid features (the others are returned unchanged).
+    """
+    q = r.shape[-1]
+    S = jnp.einsum("fqi,fsi->fqs", D * (sig * sig), D)  # D R_y Dᵀ, R_y diagonal
+    S = jnp.where(mask[:, None, None], 0.5 * (S + jnp.swapaxes(S, -1, -2)), jnp.eye(q, dtype=S.dtype))
+    L = small_cholesky(S)  # S = L Lᵀ, so R_y Dᵀ S⁻¹ r = R_y (L⁻¹ D)ᵀ (L⁻¹ r)
+    Dt = lower_solve(L, jnp.where(mask[:, None, None], D, 0.0))
+    u = lower_solve(L, jnp.where(mask[:, None], r, 0.0)[..., None])[..., 0]
+    dy = (sig * sig) * jnp.einsum("fqi,fq->fi", Dt, u)
+    return jnp.where(mask[:, None, None], y - dy.reshape(y.shape), y)
+
+
+class Features(NamedTuple):
+    """Linearized features: ``r (M, rows)``, ``H1..H3 (M, rows, 15)`` (standard coordinates,
+    MATH.md §2.2), ``D (M, rows, 6)``, and the image points ``y_lin (M, 3, 2)`` and IMU
+    positions ``p_lin (3, 3)`` they were evaluated at."""
+
+    r: Array
+    H1: Array
+    H2: Array
+    H3: Array
+    D: Array
+    y_lin: Array
+    p_lin: Array
+
+
+def linearize_features(
+    cfg: FilterConfig,
+    cam: Camera,
+    sig: Array,
+    positions: Array,
+    rotations: Array,
+    y: Array,
+    mask: Array,
+    truth: TruthPoints | None = None,
+) -> Features:
+    """Residuals and Jacobians of every feature of one triplet at the poses
+    ``positions (3, 3)``, ``rotations (3, 3, 3)`` (views t1, t2, t3), at the image points'
+    linearization point of ``cfg.image_points`` (MATH.md §9.1, §9.7):
+
+    * ``"measured"``: ``h``, ``H``, ``D`` at the measured points ``ỹ`` (MATH.md §9.1);
+    * ``"sampson"``: at the Sampson-corrected points ``ŷ`` (:func:`sampson_points`), with the
+      pseudo-residual ``r′ = h(ŷ) + D(ŷ)(ỹ − ŷ)``; the rows=3 projection is taken at ``ŷ``;
+    * with ``truth`` (``cfg.jacobians_at="truth"``): ``H`` and ``D`` at the true poses and
+      noise-free points, the residual ``h(x, ỹ)`` at the estimate, projected with the truth's
+      row basis (the "ideal EKF" reference of Huang, Mourikis and Roumeliotis).
+
+    ``y (M, 3, 2)`` normalized coordinates; ``sig (6,)`` their standard deviations.
+    """
+    fn = raw_residual_fn(cfg)
+    kw = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
+    proj = _projects(cfg)
+
+    def basis(D: Array) -> Array | None:
+        return jax.vmap(row_basis)(D) if proj else None
+
+    if truth is not None:
+        yt = jnp.stack([(truth.uv[..., 0] - cam.cx) / cam.fx, (truth.uv[..., 1] - cam.cy) / cam.fy], axis=-1)
+        yt = jnp.where(mask[:, None, None], yt, 0.0)
+        _, H1, H2, H3, D = residual_and_jacobians(fn, truth.p, truth.C, yt, mask=mask, **kw)
+        Q = basis(D)
+        r = jnp.where(mask[:, None], fn(positions, rotations, y, **kw), 0.0)
+        r, H1, H2, H3, D = _project(Q, r, H1, H2, H3, D)
+        return Features(r, H1, H2, H3, D, yt, truth.p)
+    y_lin = y
+    if cfg.image_points == "sampson":
+        r0, D0 = residual_and_point_jacobian(fn, positions, rotations, y, mask=mask, **kw)
+        # the Sampson step needs independent rows: the trifocal rows are projected for it
+        # whatever cfg.rows is (four rows have a near-singular D R_y Dᵀ, MATH.md §6.6)
+        r0, D0 = _project(jax.vmap(row_basis)(D0) if cfg.method == "trifocal" else None, r0, D0)
+        y_lin = sampson_points(r0, D0, y, sig, mask)
+    r, H1, H2, H3, D = residual_and_jacobians(fn, positions, rotations, y_lin, mask=mask, **kw)
+    if cfg.image_points == "sampson":
+        r = r + jnp.einsum("fri,fi->fr", D, (y - y_lin).reshape(y.shape[0], 6))
+    r, H1, H2, H3, D = _project(basis(D), r, H1, H2, H3, D)
+    return Features(r, H1, H2, H3, D, y_lin, positions)
+
+
+def second_order_noise(
+    cfg: FilterConfig, cam: Camera, positions: Array, rotations: Array, feats: Features, sig: Array
+) -> Array:
+    """Second-order image-noise term of the effective noise at ``feats.y_lin``, ``(M, rows, rows)``.
+
+    ``h(y + v) ≈ h + D v + ½ vᵀ ∇²h v``; for Gaussian ``v ~ N(0, R_y)`` the quadratic part adds
+    ``Cov(½ vᵀ A_a v, ½ vᵀ A_b v) = ½ tr(A_a R_y A_b R_y)`` to ``D R_y Dᵀ`` (``A_a`` the Hessian
+    of row ``a``).  The trifocal rows are bilinear in the line pencils, and the row pairing two
+    near-epipolar lines is second-order small (MATH.md §6.6): without this term its first-order
+    noise ``D R_y Dᵀ`` nearly vanishes and the filter over-trusts it and diverges.  With rows=3
+    the Hessians are projected with the same (constant) basis as the rows.
+    """
+    fn = raw_residual_fn(cfg)
+
+    def hess(yy: Array) -> Array:
+        f = lambda z: fn(positions, rotations, z.reshape(1, 3, 2), R_cb=cam.R_cb, lever_arm=cam.lever_arm)[0]  # noqa: E731
+        return jax.hessian(f)(yy.reshape(6))  # (raw rows, 6, 6)
+
+    A = jax.vmap(hess)(feats.y_lin)
+    if _projects(cfg):
+        kw = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
+        D4 = residual_and_point_jacobian(fn, positions, rotations, feats.y_lin, **kw)[1]
+        A = _project(jax.vmap(row_basis)(D4), A)[0]
+    AR = A * (sig * sig)[None, None, None, :]  # A_a R_y (R_y diagonal)
+    return 0.5 * jnp.einsum("faij,fbji->fab", AR, AR)
+
+
+def state_second_order_noise(
+    cfg: FilterConfig,
+    cam: Camera,
+    positions: Array,
+    rotations: Array,
+    y_lin: Array,
+    P_pose: Array,
+    invariant: bool,
+) -> Array:
+    """Second-order *state* term of the innovation covariance, ``(M, rows, rows)``: the
+    Gaussian second-order filter's ``½ tr(A_a P A_b P)`` with ``A_a`` the Hessian of row ``a``
+    with respect to the 18 pose errors ``(δp, φ)`` of views t1, t2, t3 (in the update's error
+    coordinates) and ``P_pose (18, 18)`` their prior covariance (same order)."""
+    fn = raw_residual_fn(cfg)
+    kw = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
+
+    def one(yy: Array) -> Array:
+        def f(delta: Array) -> Array:
+            d = delta.reshape(3, 6)
+            pos, rot = jax.vmap(partial(_retract_pose, invariant=invariant))(positions, rotations, d[:, :3], d[:, 3:])
+            return fn(pos, rot, yy[None], **kw)[0]
+
+        z = jnp.zeros(18, dtype=positions.dtype)
+        A = jax.jacfwd(jax.jacfwd(f))(z)  # (raw rows, 18, 18)
+        if _projects(cfg):
+            D4 = jax.jacfwd(lambda q: fn(positions, rotations, q.reshape(1, 3, 2), **kw)[0])(yy.reshape(6))
+            A = jnp.einsum("ab,aij->bij", row_basis(D4), A)
+        AP = A @ P_pose
+        return 0.5 * jnp.einsum("aij,bji->ab", AP, AP)
+
+    return jax.vmap(one)(y_lin)
+
+
+# ---- joint state, coordinates and injection --------------------------------------------------------
+
+
+def joint_prior(cfg: FilterConfig, c: Carry, i1: Array, i2: Array, loop: bool) -> Array:
+    """Covariance of the joint error state (MATH.md §9.2-9.3), in the coordinates of §2.2.
+
+    Sequential updates in clone mode: ``[δx(t3), clone k−1 = pose(t2), clone k−2 = pose(t1)]``
+    (27) from the clone cross terms.  Otherwise the stored records of ``(t1, t2)`` with
+    ``P31 = P32 = 0``; a loop update in clone mode also carries the live clones,
+    ``[δx(t3), clone k−1, clone k−2, pose(t2), pose(t1)]`` (39), the old poses uncorrelated
+    with the rest.  ``i1``, ``i2`` are ring slots.
+    """
+    if cfg.mode == "clone" and not loop:
+        return jnp.block([[c.P_ll, c.P_lc], [c.P_lc.T, c.P_cc]])
+    P22 = c.buf_Pf[i2][POSE]
+    P11 = c.buf_Pf[i1][POSE]
+    P21 = c.buf_P21[i2]
+    Pold = jnp.block([[P22, P21], [P21.T, P11]])
+    if cfg.mode == "clone" and loop:
+        live = jnp.block([[c.P_ll, c.P_lc], [c.P_lc.T, c.P_cc]])
+        return jax.scipy.linalg.block_diag(live, Pold)
+    return jax.scipy.linalg.block_diag(c.P_ll, Pold)
+
+
+def invariant_map(n: int, pose_positions: list[tuple[int, Array]], v: Array) -> Array:
+    """``N (n, n)`` of the right-invariant coordinates ``δx′ = (I + N) δx`` (MATH.md §9.6).
+
+    ``pose_positions``: ``(offset, p̂)`` of each pose block ``(δp, φ)`` in the joint state
+    (the live 15-state has its ``δp`` at 0 and ``φ`` at 6, a pose block ``(δp, φ)`` at
+    ``offset, offset + 3``); ``v`` the live velocity estimate.  ``N`` holds ``[p̂]×`` in each
+    ``(δp, φ)`` block and ``[v̂]×`` in ``(δv, φ)``; ``N² = 0``, so ``(I + N)⁻¹ = I − N``.
+    """
+    N = jnp.zeros((n, n), dtype=v.dtype)
+    for off, p in pose_positions:
+        phi = 6 if off == 0 else off + 3
+        N = N.at[off : off + 3, phi : phi + 3].set(skew(p))
+    return N.at[3:6, 6:9].set(skew(v))
+
+
+def _pose_offsets(o: int, with_clones: bool) -> list[int]:
+    """Offsets of the pose blocks in the joint state: live, [clone k−1, clone k−2], t2, t1."""
+    return [0, *([15, 21] if with_clones else []), o, o + 6]
+
+
+def _retract_pose(p: Array, C: Array, dp: Array, dphi: Array, invariant: bool) -> tuple[Array, Array]:
+    """``(p, C) ⊕ (δp, φ)``: ``C ← Exp(φ) C``; ``p ← Exp(φ) p + δp′`` (invariant, MATH.md §9.6)
+    or ``p ← p + δp`` (MATH.md §2.3)."""
+    R = so3_exp(dphi)
+    return (R @ p if invariant else p) + dp, R @ C
+
+
+def inject_live(nav: NavState, dx: Array, invariant: bool) -> NavState:
+    """Apply the live 15-state correction (MATH.md §2.3, or the invariant retraction of §9.6:
+    ``p ← Exp(φ) p + δp′``, ``v ← Exp(φ) v + δv′``); biases are additive in both."""
+    R = so3_exp(dx[6:9])
+    if invariant:
+        return NavState(R @ nav.p + dx[0:3], R @ nav.v + dx[3:6], R @ nav.C, nav.ba + dx[9:12], nav.bg + dx[12:15])
+    return NavState(nav.p + dx[0:3], nav.v + dx[3:6], R @ nav.C, nav.ba + dx[9:12], nav.bg + dx[12:15])
+
+
+# ---- the update --------------------------------------------------------------------------------------
+
+
+def joint_jacobian(feats: Features, o: int, invariant: bool) -> Array:
+    """``H (M, rows, o + 12)`` of the joint error state ``[δx(t3) (15), (live clones, o − 15),
+    pose(t2) (6), pose(t1) (6)]`` from one triplet's :class:`Features` (zero in the live
+    clones' columns).  In invariant coordinates ``H′ = H T⁻¹``, i.e. ``H′_φ = H_φ − H_p [p]×``
+    per pose at the positions ``H`` was evaluated at (MATH.md §9.6, step 2): it annihilates
+    the constant directions of a global translation and a global rotation."""
+    Hs = [feats.H1, feats.H2, feats.H3]
+    if invariant:
+        Hs = [Hk.at[..., 6:9].add(-Hk[..., 0:3] @ skew(feats.p_lin[j])) for j, Hk in enumerate(Hs)]
+    zc = jnp.zeros((*feats.H3.shape[:-1], o - 15), dtype=feats.H3.dtype)  # live clones' columns
+    return jnp.concatenate([Hs[2], zc, Hs[1][..., POSE], Hs[0][..., POSE]], axis=-1)
+
+
+def joint_gate_table(cfg: FilterConfig, rows: int, M: int) -> Array | None:
+    """χ² quantiles of the joint NIS test for ``0 … M`` accepted features (``None``: no test)."""
+    if cfg.joint_gate_probability is None:
+        return None
+    return jnp.asarray(chi2_quantile_table(cfg.joint_gate_probability, rows, M))
+
+
+def triplet_update_carry(
+    cfg: FilterConfig,
+    cam: Camera,
+    pixel_sigma: Array,
+    c: Carry,
+    idx: Array,
+    uv: Array,
+    mask: Array,
+    loop: bool,
+    k: Array | int = 2,
+    truth: TruthPoints | None = None,
+) -> tuple[Carry, UpdateInfo]:
+    """One triplet update of the current state (keyframe ``k``) with past keyframes
+    ``idx = (i1, i2)``; ``uv (M, 3, 2)`` the triplet's pixels, ``mask (M,)`` the valid features.
+
+    See the module docstring for the steps.  With ``cfg.iterations > 1`` this is the
+    iterated (Gauss-Newton) form of the implicit update: iterate ``j`` re-linearizes ``h``
+    at ``x̂ ⊕ δ_j`` and solves with the pseudo-measurement ``z_j = −h(x̂ ⊕ δ_j) + H_j δ_j``
+    against the same prior; the gate and the reported NIS are those of the first
+    linearization (at the prior), the covariance that of the last.  The NIS, the gate and
+    ``log det S`` do not depend on the error coordinates (``T`` has unit determinant and
+    ``H T⁻¹ · T P Tᵀ · T⁻ᵀ Hᵀ = H P Hᵀ``).
+    """
+    slots = c.buf_p.shape[0]  # keyframe k is stored in slot k % slots
+    i1, i2 = idx[0] % slots, idx[1] % slots
+    y = jnp.stack([(uv[..., 0] - cam.cx) / cam.fx, (uv[..., 1] - cam.cy) / cam.fy], axis=-1)
+    y = jnp.where(mask[:, None, None], y, 0.0)
+    p0 = jnp.stack([c.buf_p[i1], c.buf_p[i2], c.nav.p])
+    C0 = jnp.stack([c.buf_C[i1], c.buf_C[i2], c.nav.C])
+    sig = jnp.stack([pixel_sigma / cam.fx, pixel_sigma / cam.fy] * 3)
+    invariant = cfg.coordinates == "invariant"
+
+    with_clones = cfg.mode == "clone" and loop
+    o = 27 if with_clones else 15  # offset of pose(t2) in the joint error state
+    n = o + 12
+    sa, sb = (k - 1) % slots, (k - 2) % slots  # live clones' slots (loop update in clone mode)
+    offsets = _pose_offsets(o, with_clones)
+    prior_positions = [c.nav.p, *([c.buf_p[sa], c.buf_p[sb]] if with_clones else []), c.buf_p[i2], c.buf_p[i1]]
+
+    # 1-2. joint prior, in invariant coordinates on request
+    P = joint_prior(cfg, c, i1, i2, loop)
+    if invariant:
+        T = jnp.eye(n, dtype=P.dtype) + invariant_map(n, list(zip(offsets, prior_positions, strict=True)), c.nav.v)
+        P = T @ P @ T.T
+
+    # 3. linearization at a joint correction d (views t1, t2, t3 <- blocks t1, t2, live)
+    def linearize(d: Array) -> tuple[Array, Array, Array]:
+        dp = jnp.stack([d[o + 6 : o + 9], d[o : o + 3], d[0:3]])
+        dphi = jnp.stack([d[o + 9 : o + 12], d[o + 3 : o + 6], d[6:9]])
+        positions, rotations = jax.vmap(partial(_retract_pose, invariant=invariant))(p0, C0, dp, dphi)
+        feats = linearize_features(cfg, cam, sig, positions, rotations, y, mask, truth)
+        R = effective_noise(feats.D, sig)
+        if cfg.uses_second_order_noise:
+            R = R + second_order_noise(cfg, cam, positions, rotations, feats, sig)
+        if cfg.state_second_order:
+            sel = jnp.concatenate([jnp.arange(o + 6, o + 12), jnp.arange(o, o + 6), jnp.asarray(POSE)])
+            R = R + state_second_order_noise(cfg, cam, positions, rotations, feats.y_lin, P[sel][:, sel], invariant)
+        R = jnp.where(mask[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
+        return feats.r, joint_jacobian(feats, o, invariant), R
+
+    one = jnp.ones((), dtype=P.dtype)
+    r, H, R = linearize(jnp.zeros(n, dtype=P.dtype))
+    rows = r.shape[-1]
+    gate = None if cfg.gate_probability is None else chi2_quantile(cfg.gate_probability, rows)
+
+    # 4. iterated solve from the prior with a fixed set of features
+    chord = cfg.mean_jacobian == "prior"
+
+    def solve(first: UpdateResult) -> _Solution:
+        """Iterate from the prior with the features ``first.used`` (MATH.md §9.8).
+
+        Every iterate re-linearizes the residual at ``x̂ ⊕ δ_j``.  The covariance is that of the
+        last linearization (``H_j``, ``R_j``), as in the iterated EKF.  The mean takes either
+        the same Gauss-Newton step (``mean_jacobian="iterate"``) or keeps the Jacobian and noise
+        of the prior, ``δ_{j+1} = P⁺₀ H₀ᵀ R₀⁻¹ (−h(x̂ ⊕ δ_j) + H₀ δ_j)`` (``"prior"``, a chord
+        iteration): ``H_j`` depends on this update's own image noise through ``δ_j`` and
+        would bias the mean; ``H₀`` does not.
+        """
+
+        def iterate(_: int, st: tuple[Array, ...]) -> tuple[Array, ...]:
+            d = st[0]
+            rj, Hj, Rj = linearize(d)
+            zj = -rj + jnp.einsum("frn,n->fr", Hj, d)
+            cov = structured_update(P, Hj, zj, Rj, mask=first.used)
+            if not chord:
+                return cov.dx, cov.P, Hj, Rj, zj
+            zm = -rj + jnp.einsum("frn,n->fr", H, d)
+            return first.P @ information_vector(H, zm, R, first.used), cov.P, Hj, Rj, zm
+
+        dx, P_post, Hc, Rc, zm = jax.lax.fori_loop(1, cfg.iterations, iterate, (first.dx, first.P, H, R, -r))
+        Pm, Hm, Rm = (first.P, H, R) if chord else (P_post, Hc, Rc)
+        return _Solution(first, dx, P_post, Pm, Hm, zm - jnp.einsum("frn,n->fr", Hm, dx), Rm, Hc, Rc)
+
+    state = solve(structured_update(P, H, -r, R, mask=mask, gate=gate))
+    # 5a. consensus re-gate by data snooping (Baarda): a wrong match that passed the wide prior
+    # gate (early, P ≈ P0) disagrees with the estimate the other features make.  Each round
+    # tests the used features by the leave-one-out NIS of their post-fit residuals in the
+    # mean's last linear problem (exact for it, so χ²(rows) for a feature that agrees with the
+    # rest), drops the single worst if it exceeds the gate and solves again from the prior.
+    # One at a time, because one gross error inflates the others' post-fit residuals.
+    if cfg.consensus and gate is not None:
+
+        def snoop(_: int, st: _Solution) -> _Solution:
+            used = st.first.used
+            loo = jnp.where(used, leave_one_out_nis(st.P_mean, st.H_mean, st.e, st.R_mean, used), -1.0)
+            worst = jnp.argmax(loo)
+            return jax.lax.cond(
+                loo[worst] > gate,
+                lambda: solve(structured_update(P, H, -r, R, mask=used.at[worst].set(False))),
+                lambda: st,
+            )
+
+        state = jax.lax.fori_loop(0, cfg.consensus, snoop, state)
+
+    # 5b. joint NIS test of the accepted features, with a defined response
+    first, dx, P_post = state.first, state.dx, state.P
+    response = jnp.asarray(RESPONSE_NONE, dtype=jnp.int32)
+    inflation = one
+    apply = jnp.asarray(True)
+    table = joint_gate_table(cfg, rows, mask.shape[0])
+    if table is not None:
+        n_used = jnp.sum(first.used)
+        fails = (n_used > 0) & (first.nis > table[n_used])
+        if cfg.on_inconsistent == "inflate":
+            # covariance matching: the image noise that explains the observed NIS, λ = NIS/dof,
+            # applied to the last linear problems of the mean (z = e + H δx⁺) and the covariance
+            lam = jnp.where(fails, first.nis / jnp.maximum(first.dof, 1), 1.0)
+            zm = state.e + jnp.einsum("frn,n->fr", state.H_mean, dx)
+
+            def inflate() -> tuple[Array, Array]:
+                scaled = lambda Rx: jnp.where(mask[:, None, None], lam * Rx, Rx)  # noqa: E731
+                mean = structured_update(P, state.H_mean, zm, scaled(state.R_mean), mask=first.used)
+                if not chord:
+                    return mean.dx, mean.P
+                zero = jnp.zeros_like(zm)
+                return mean.dx, structured_update(P, state.H_cov, zero, scaled(state.R_cov), mask=first.used).P
+
+            dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))
+            response = jnp.where(fails, RESPONSE_INFLATED, RESPONSE_NONE).astype(jnp.int32)
+            inflation = lam
+        else:  # skip
+            response = jnp.where(fails, RESPONSE_SKIPPED, RESPONSE_NONE).astype(jnp.int32)
+            apply = ~fails
+
+    # 6. inject into the live state and the poses, and return to the coordinates of §2.2
+    nav = inject_live(c.nav, dx[:15], invariant)
+    pose_p = []
+    for off, slot in ((o, i2), (o + 6, i1), *(((15, sa), (21, sb)) if with_clones else ())):
+        pose_p.append(_retract_pose(c.buf_p[slot], c.buf_C[slot], dx[off : off + 3], dx[off + 3 : off + 6], invariant))
+    if invariant:
+        post_positions = [nav.p, *([pose_p[2][0], pose_p[3][0]] if with_clones else []), pose_p[0][0], pose_p[1][0]]
+        Ti = jnp.eye(n, dtype=P.dtype) - invariant_map(n, list(zip(offsets, post_positions, strict=True)), nav.v)
+        P_post = Ti @ P_post @ Ti.T
+    P_post = 0.5 * (P_post + P_post.T)
+    new = c._replace(nav=nav, P_ll=P_post[:15, :15])
+    if cfg.mode == "clone" and not loop:
+        # apply the clones' corrections to the stored poses and keep the joint covariance
+        (p2, C2), (p1, C1) = pose_p[0], pose_p[1]
+        new = new._replace(
+            P_lc=P_post[:15, 15:], P_cc=P_post[15:, 15:],
+            buf_p=c.buf_p.at[i2].set(p2).at[i1].set(p1), buf_C=c.buf_C.at[i2].set(C2).at[i1].set(C1),
+        )  # fmt: skip
+    elif with_clones:
+        # the live clones' corrections and joint covariance; the old poses' part is dropped
+        # (their stored records stay as they are, MATH.md §9.3)
+        (pa, Ca), (pb, Cb) = pose_p[2], pose_p[3]
+        new = new._replace(
+            P_lc=P_post[:15, 15:27], P_cc=P_post[15:27, 15:27],
+            buf_p=c.buf_p.at[sa].set(pa).at[sb].set(pb), buf_C=c.buf_C.at[sa].set(Ca).at[sb].set(Cb),
+        )  # fmt: skip
+    if table is not None and cfg.on_inconsistent == "skip":
+        new = jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, c)
+    info = UpdateInfo(first.nis, first.dof.astype(first.nis.dtype), first.logdet, first.used, response, inflation)
+    return new, info
