@@ -251,6 +251,16 @@ def loo_nis(P_post: np.ndarray, H: np.ndarray, e: np.ndarray, R: np.ndarray) -> 
     return np.einsum("fr,fr->f", e, np.linalg.solve(0.5 * (M + np.swapaxes(M, 1, 2)), e[..., None])[..., 0])
 
 
+def loo_corrections(P_post: np.ndarray, H: np.ndarray, e: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``P⁺ H̃ᵢᵀ (I − Gᵢ)⁻¹ ẽᵢ`` per feature ``(N, n)``: its own influence on the correction."""
+    Lr = np.linalg.cholesky(0.5 * (R + np.swapaxes(R, 1, 2)))
+    Ht = np.linalg.solve(Lr, H)
+    et = np.linalg.solve(Lr, e[..., None])[..., 0]
+    G = np.einsum("fri,ij,fsj->frs", Ht, P_post, Ht)
+    w = np.linalg.solve(np.eye(H.shape[1]) - G, et[..., None])[..., 0]
+    return np.einsum("ij,frj,fr->fi", P_post, Ht, w)
+
+
 def structured_update(P: np.ndarray, H: np.ndarray, z: np.ndarray, R: np.ndarray, gate: float | None) -> tuple:
     """Information-form update over the given (valid) features: ``(dx, P⁺, nis, used, logdet)``."""
     n = P.shape[0]
@@ -324,6 +334,7 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
     joint_p = config.joint_gate_probability  # type: ignore[attr-defined]
     inflate = config.on_inconsistent == "inflate"  # type: ignore[attr-defined]
     chord = config.mean_jacobian == "prior"  # type: ignore[attr-defined]
+    loo_points = config.mean_jacobian == "leave_one_out"  # type: ignore[attr-defined]
     gate = None if gate_p is None else float(chi2.ppf(gate_p, 3))
     a = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
     nav = [a(inputs.nav0.p).copy(), a(inputs.nav0.v).copy(), a(inputs.nav0.C).copy(), a(inputs.nav0.ba).copy(),
@@ -400,15 +411,26 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
                 dx, P_post, nis, _, logdet = structured_update(P, H[used], -r[used], R[used], None)
                 P_first = P_post
                 Hj, zj, Rj, zm = H, -r, R, -r
+                dd = np.tile(dx, (len(r), 1))
+                if loo_points:
+                    dd[used] -= loo_corrections(P_post, H[used], (-r - H @ dx)[used], R[used])
                 for _ in range(1, iterations):
-                    rj, Hj, Rj = linearize(dx, p0, C0, y)
-                    zj = -rj + np.einsum("frn,n->fr", Hj, dx)
+                    if loo_points:  # feature i at the iterate without its own influence (MATH.md §9.8)
+                        parts = [linearize(dd[i], p0, C0, y[i : i + 1]) for i in range(len(r))]
+                        rj, Hj, Rj = (np.concatenate([p[j] for p in parts]) for j in range(3))
+                        zj = -rj + np.einsum("frn,fn->fr", Hj, dd)
+                    else:
+                        rj, Hj, Rj = linearize(dx, p0, C0, y)
+                        zj = -rj + np.einsum("frn,n->fr", Hj, dx)
                     dxj, P_post, _, _, _ = structured_update(P, Hj[used], zj[used], Rj[used], None)
-                    if chord:  # the mean keeps the prior's H and R (MATH.md §9.8)
+                    if chord:  # the mean keeps the prior's H and R
                         zm = -rj + np.einsum("frn,n->fr", H, dx)
                         dx = structured_update(P, H[used], zm[used], R[used], None)[0]
                     else:
                         dx, zm = dxj, zj
+                    if loo_points:
+                        dd = np.tile(dx, (len(r), 1))
+                        dd[used] -= loo_corrections(P_post, Hj[used], (zj - Hj @ dx)[used], Rj[used])
                 Pm, Hm, Rm, Hc, Rc = (P_first, H, R, Hj, Rj) if chord else (P_post, Hj, Rj, Hj, Rj)
                 e = zm - np.einsum("frn,n->fr", Hm, dx)  # post-fit residuals of the mean's last step
                 return dx, P_post, nis, logdet, (Pm, Hm, e, Rm, Hc, Rc)

@@ -3,21 +3,26 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 
-def configure_jax() -> None:
-    """float64 on; and, unless the user set it, single-threaded Eigen in XLA:CPU, whose
-    multi-threaded pool can deadlock on large vmapped scans (seen here with 200 vmapped INS
-    runs on 2 cores).  Must run before JAX creates its CPU client."""
-    if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
-    import jax
+def configure_jax(args: object | None = None) -> str | None:
+    """:func:`jaxnav.jax_setup.configure_jax` with the command's ``--no-compile-cache``
+    switch; returns the compilation-cache folder in use (reported in ``report.json``)."""
+    from jaxnav.jax_setup import configure_jax as setup
 
-    jax.config.update("jax_enable_x64", True)
+    return setup(compile_cache=not getattr(args, "no_compile_cache", False))
+
+
+def add_cache_argument(parser) -> None:  # noqa: ANN001
+    """``--no-compile-cache`` (every command)."""
+    parser.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not use the persistent XLA compilation cache ($JAXNAV_CACHE_DIR, default ~/.cache/jaxnav/xla)",
+    )
 
 
 def prepare_out(out: Path, force: bool) -> None:

@@ -296,7 +296,9 @@ def _worker_init() -> None:
         flags += " --xla_cpu_multi_thread_eigen=false"
     os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=1").strip()
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
-    jax.config.update("jax_enable_x64", True)
+    from jaxnav.jax_setup import configure_jax
+
+    configure_jax()  # the parent's JAXNAV_CACHE_DIR (or "off") is inherited
 
 
 def _worker_run(args: tuple) -> FilterOutput:
@@ -817,6 +819,9 @@ def add_batch_parser(subparsers: Any) -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, default=None,
                    help="N worker processes of one device each (0: devices; default: one per core on a "
                         "CPU-only machine, where workers measured ~10%% faster, else devices)")  # fmt: skip
+    from jaxnav._cli_util import add_cache_argument
+
+    add_cache_argument(b)
     b.set_defaults(func=cmd_batch)
     return b
 
@@ -824,7 +829,9 @@ def add_batch_parser(subparsers: Any) -> argparse.ArgumentParser:
 def cmd_batch(args: argparse.Namespace) -> int:
     """Run ``jaxnav batch``; returns the exit code."""
     configure_host_devices(getattr(args, "devices", None))
-    jax.config.update("jax_enable_x64", True)
+    from jaxnav._cli_util import configure_jax
+
+    configure_jax(args)
     if args.batch_size is not None and args.batch_size < 1:
         raise SystemExit("jaxnav: --batch-size must be at least 1")
     workers = getattr(args, "workers", None)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxnav._cli_util import add_cache_argument as _add_cache_argument
 from jaxnav._cli_util import configure_jax as _configure_jax
 from jaxnav._cli_util import json_default as _json_default
 from jaxnav._cli_util import prepare_out as _prepare_out
@@ -70,7 +71,7 @@ def _write_trajectory_csv(
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """Simulate a preset and navigate it (INS only), write report, CSV and figures."""
-    _configure_jax()
+    cache = _configure_jax(args)
     from jaxnav import plots
     from jaxnav.experiments import FILTER_METHODS, IDEAL, check_methods, monte_carlo_ins
     from jaxnav.sim import world_arrays
@@ -79,17 +80,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.runs < 1:
         raise SystemExit("jaxnav: --runs must be at least 1")
     methods = FILTER_METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
-    try:
-        check_methods(methods)
-    except ValueError as e:
-        raise SystemExit(f"jaxnav: --method: {e} ('all' runs {', '.join(FILTER_METHODS)})") from None
+    for m in methods:
+        try:
+            check_methods((m,))
+        except ValueError:
+            raise SystemExit(
+                f"jaxnav: --method {m!r}: choose 'all' or a comma list of {', '.join(FILTER_METHODS)} "
+                f"(a constraint with the suffix {IDEAL!r} is its truth-Jacobian reference)"
+            ) from None
     if args.reference:
         methods = methods + tuple(m + IDEAL for m in methods if m != "ins" and not m.endswith(IDEAL))
     modes = ("sequential", "loop") if args.mode == "both" else (args.mode,)
     if args.workers < 1:
         raise SystemExit("jaxnav: --workers must be at least 1")
     if methods != ("ins",):
-        return _simulate_filter(args, cfg, methods, modes)
+        return _simulate_filter(args, cfg, methods, modes, cache)
     out = _out_folder(args, cfg.name)
 
     t0 = time.perf_counter()
@@ -126,6 +131,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "landmarks": int(len(world.landmarks)),
         "methods": {"ins": {**summary, "all_finite": mc.all_finite}},
         "config": dataclasses.asdict(cfg),
+        "compile_cache_dir": cache,
         "files": [
             "report.json",
             "trajectory_ins.csv",
@@ -161,7 +167,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _simulate_filter(args: argparse.Namespace, cfg, methods: tuple[str, ...], modes: tuple[str, ...]) -> int:  # noqa: ANN001
+def _simulate_filter(  # noqa: ANN001
+    args: argparse.Namespace, cfg, methods: tuple[str, ...], modes: tuple[str, ...], cache: str | None
+) -> int:
     """The filter Monte Carlo of ``jaxnav simulate`` (issue 4): report, CSV and figures."""
     from jaxnav import plots
     from jaxnav.experiments import monte_carlo_filter
@@ -216,6 +224,7 @@ def _simulate_filter(args: argparse.Namespace, cfg, methods: tuple[str, ...], mo
         "nees_dof": 15,
         "modes": results,
         "config": dataclasses.asdict(cfg),
+        "compile_cache_dir": cache,
         "files": files,
         "wall_time_s": round(time.perf_counter() - t0, 3),
     }
@@ -239,7 +248,7 @@ def _simulate_filter(args: argparse.Namespace, cfg, methods: tuple[str, ...], mo
 
 def cmd_tune(args: argparse.Namespace) -> int:
     """Tune the noise parameters on simulated runs of a preset; report before/after on held-out runs."""
-    _configure_jax()
+    cache = _configure_jax(args)
     from jaxnav import plots
     from jaxnav.experiments import filter_config, filter_noise, run_filter_seeds, simulated_batch
     from jaxnav.tune import LOSSES, PHYSICAL_KEYS, NoiseParams, TuneConfig, tune
@@ -327,6 +336,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         "skipped_steps": res.skipped,
         "held_out": metrics,
         "tune_config": dataclasses.asdict(tc),
+        "compile_cache_dir": cache,
         "files": ["report.json", "loss.csv", "loss.png"],
         "wall_time_s": round(time.perf_counter() - t0, 3),
     }
@@ -379,6 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--batch-size", type=int, default=8, help="runs per compiled batch (default 8)")
     s.add_argument("--out", default=None, help="output folder (default runs/simulate-<preset>-<time>)")
     s.add_argument("--force", action="store_true", help="write into a non-empty output folder")
+    _add_cache_argument(s)
     s.set_defaults(func=cmd_simulate)
 
     t = sub.add_parser("tune", help="tune the noise model by gradient descent through the whole filter")
@@ -398,6 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0, help="first training seed (held-out seeds start at seed+10000)")
     t.add_argument("--out", default=None, help="output folder (default runs/tune-<preset>-<time>)")
     t.add_argument("--force", action="store_true", help="write into a non-empty output folder")
+    _add_cache_argument(t)
     t.set_defaults(func=cmd_tune)
 
     from jaxnav.batch import add_batch_parser

@@ -463,7 +463,9 @@ def _worker(args: tuple) -> dict:
     import os
 
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    jax.config.update("jax_enable_x64", True)
+    from jaxnav.jax_setup import configure_jax
+
+    configure_jax()  # float64 and the parent's compilation cache (JAXNAV_CACHE_DIR is inherited)
     cfg, seeds, methods, modes, indep = args
     return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep)
 

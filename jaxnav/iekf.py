@@ -136,6 +136,28 @@ def leave_one_out_nis(
     return jnp.where(valid, jnp.sum(w * w, axis=-1), 0.0)
 
 
+def leave_one_out_corrections(P_post: ArrayLike, H: ArrayLike, e: ArrayLike, R: ArrayLike, used: ArrayLike) -> Array:
+    """``(N, n)``: how much each used feature moved a linear update's correction,
+    ``δx⁺ − δx⁺₋ᵢ = P⁺ H̃_iᵀ (I − G_i)⁻¹ ẽ_i`` (rows of unused features are 0).
+
+    ``δx⁺₋ᵢ`` is the correction without feature ``i`` (Woodbury on the information form:
+    ``P₋ᵢ = P⁺ + P⁺H̃ᵢᵀ(I − Gᵢ)⁻¹H̃ᵢP⁺``), with ``H̃_i``, ``ẽ_i`` whitened by ``chol(R_i)`` and
+    ``G_i = H̃_i P⁺ H̃_iᵀ`` (floored as in :func:`leave_one_out_nis`).  Arguments as there.
+    """
+    P_post, H, e, R = (jnp.asarray(a) for a in (P_post, H, e, R))
+    r = H.shape[1]
+    valid = jnp.asarray(used, dtype=bool)
+    eye = jnp.eye(r, dtype=P_post.dtype)
+    Lr = small_cholesky(jnp.where(valid[:, None, None], 0.5 * (R + jnp.swapaxes(R, -1, -2)), eye))
+    Ht = lower_solve(Lr, jnp.where(valid[:, None, None], H, 0.0))
+    et = lower_solve(Lr, jnp.where(valid[:, None], e, 0.0)[..., None])[..., 0]
+    G = jnp.einsum("fri,ij,fsj->frs", Ht, P_post, Ht)
+    Lm = small_cholesky(eye - 0.5 * (G + jnp.swapaxes(G, -1, -2)) + 1e-12 * eye)
+    u = lower_solve(Lm, et[..., None])  # (N, r, 1): L⁻¹ ẽ
+    w = lower_solve(jnp.swapaxes(Lm, -1, -2)[..., ::-1, ::-1], u[..., ::-1, :])[..., ::-1, 0]  # (I − G)⁻¹ ẽ
+    return jnp.where(valid[:, None], jnp.einsum("ij,frj,fr->fi", P_post, Ht, w), 0.0)
+
+
 def information_vector(H: ArrayLike, z: ArrayLike, R: ArrayLike, used: ArrayLike) -> Array:
     """``b = Σ_i H_iᵀ R_i⁻¹ z_i`` over the ``used`` blocks, ``(n,)`` (whitened as in
     :func:`structured_update`): with the posterior ``P⁺`` of the same ``H``, ``R`` and features,

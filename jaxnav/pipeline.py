@@ -62,7 +62,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jaxnav._cli_util import configure_jax, prepare_out
+from jaxnav._cli_util import add_cache_argument, configure_jax, prepare_out
 from jaxnav._cli_util import json_default as _json_default
 
 if TYPE_CHECKING:
@@ -632,10 +632,10 @@ class MethodResult:
     finite: bool
 
 
-def _config(method: str, updates: str = "sequential"):  # noqa: ANN202
+def _config(method: str, updates: str = "sequential", **kw: object):  # noqa: ANN202
     from jaxnav.filter import FilterConfig
 
-    return FilterConfig(method=method, updates=updates)
+    return FilterConfig(method=method, updates=updates, **kw)  # type: ignore[arg-type]
 
 
 _UPDATE_FNS: dict = {}
@@ -694,13 +694,16 @@ def time_updates(prep: Prepared, cfg, out, *, max_updates: int | None = None) ->
     return np.asarray(ms), ks
 
 
-def run_method(prep: Prepared, method: str, *, timing: bool = True, max_timed: int | None = None) -> MethodResult:
-    """Run one method on prepared inputs (and time its updates, see :func:`time_updates`)."""
+def run_method(
+    prep: Prepared, method: str, *, timing: bool = True, max_timed: int | None = None, config: dict | None = None
+) -> MethodResult:
+    """Run one method on prepared inputs (and time its updates, see :func:`time_updates`);
+    ``config``: further :class:`~jaxnav.filter.FilterConfig` fields (e.g. the linearization)."""
     import jax
 
     from jaxnav.filter import run_filter
 
-    cfg = _config(method, prep.extra.get("updates", "sequential"))
+    cfg = _config(method, prep.extra.get("updates", "sequential"), **(config or {}))
     t0 = time.perf_counter()
     out = jax.block_until_ready(run_filter(prep.inputs, cfg, prep.noise))
     run_s = time.perf_counter() - t0
@@ -744,6 +747,8 @@ def summarize(prep: Prepared, r: MethodResult) -> dict:
     else:
         entry["update_time_ms_median"] = entry["update_time_ms_max"] = None
     entry["filter_run_s"] = r.run_s
+    resp = np.asarray(r.out.response)[np.asarray(r.out.dof) > 0]
+    entry["joint_test_responses"] = {"inflated": int(np.sum(resp == 1)), "skipped": int(np.sum(resp == 2))}
     return entry
 
 
@@ -990,6 +995,7 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:  # noqa: ANN001
     r.add_argument("--seed", type=int, default=0, help="seed of the synthetic landmarks and pixel noise")
     r.add_argument("--out", default=None, help="output folder (default runs/run-<dataset>-<time>)")
     r.add_argument("--force", action="store_true", help="write into a non-empty output folder")
+    add_cache_argument(r)
     r.set_defaults(func=cmd_run)
     return r
 
@@ -998,7 +1004,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``jaxnav run``: load, prepare, run every method, write report, trajectories, figures."""
     from datetime import datetime
 
-    configure_jax()
+    cache = configure_jax(args)
     methods = METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
     for m in methods:
         if m not in METHODS:
@@ -1044,9 +1050,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     sk = prep.extra.get("skipped_triplets", {})
     if sk:
         print(f"[jaxnav] triplets not scheduled: {sk}", flush=True)
+    prep.extra["compile_cache_dir"] = cache
     results = run_pipeline(prep, methods, timing=not args.no_timing, progress=say)
     bad = [m for m, r in results.items() if not r.finite]
     rep = write_outputs(out, prep, results)
+    for m, entry in rep["methods"].items():
+        resp = entry.get("joint_test_responses", {})
+        if any(resp.values()):
+            n_inf, n_skip = resp.get("inflated", 0), resp.get("skipped", 0)
+            print(f"[jaxnav] {m}: {n_inf} update(s) failed the joint NIS test and had their image noise inflated, "
+                  f"{n_skip} were skipped (FilterConfig.on_inconsistent)", flush=True)  # fmt: skip
     rows = [("method", "ATE [m]", "ATE SE3 [m]", "final [m]", "features", "update ms")]
     for m, entry in rep["methods"].items():
         f = lambda x, d=3: "-" if x is None else f"{x:.{d}f}"  # noqa: E731

@@ -241,10 +241,12 @@ class FilterConfig:
         on_inconsistent: ``"inflate"`` (default: the image noise of that update is scaled
             by ``NIS/dof``) or ``"skip"`` (the update is not applied).  Reported per update
             in ``FilterOutput.response``.
-        mean_jacobian: the Jacobian of the iterated mean (MATH.md §9.8): ``"prior"`` (default:
-            chord iterations with ``H`` and ``R`` of the prior estimate, which do not depend on
-            the update's own noise; the covariance still comes from the last iterate) or
-            ``"iterate"`` (Gauss-Newton, the classic iterated EKF).
+        mean_jacobian: where each feature is re-linearized in the Gauss-Newton iterations
+            (MATH.md §9.8): ``"leave_one_out"`` (default: at the iterate without that feature's
+            own influence, so that its Jacobian is independent of its own image noise),
+            ``"iterate"`` (every feature at the iterate, the classic iterated EKF) or
+            ``"prior"`` (the mean keeps the prior's ``H``, chord iterations; the covariance
+            still comes from the last iterate).
         state_second_order: add the Gaussian second-order filter's state term
             ``½ tr(A P A P)`` to each feature's noise (:func:`jaxnav.update.state_second_order_noise`;
             off by default: measured to change little, MATH.md §9.8).
@@ -266,7 +268,7 @@ class FilterConfig:
     jacobians_at: str = "estimate"
     joint_gate_probability: float | None = 0.9999
     on_inconsistent: str = "inflate"
-    mean_jacobian: str = "prior"
+    mean_jacobian: str = "leave_one_out"
     state_second_order: bool = False
 
     @property
@@ -286,7 +288,7 @@ class FilterConfig:
         _choice("coordinates", self.coordinates, ("invariant", "standard"))
         _choice("jacobians_at", self.jacobians_at, ("estimate", "truth"))
         _choice("on_inconsistent", self.on_inconsistent, ("inflate", "skip"))
-        _choice("mean_jacobian", self.mean_jacobian, ("prior", "iterate"))
+        _choice("mean_jacobian", self.mean_jacobian, ("leave_one_out", "iterate", "prior"))
         if not isinstance(self.consensus, int) or isinstance(self.consensus, bool) or self.consensus < 0:
             raise ValueError(f"consensus must be an int >= 0 (rounds of the re-gate), got {self.consensus!r}")
         if self.iterations < 1:

@@ -45,6 +45,7 @@ from jaxnav.iekf import (
     UpdateResult,
     effective_noise,
     information_vector,
+    leave_one_out_corrections,
     leave_one_out_nis,
     lower_solve,
     small_cholesky,
@@ -368,8 +369,9 @@ def joint_jacobian(feats: Features, o: int, invariant: bool) -> Array:
     per pose at the positions ``H`` was evaluated at (MATH.md §9.6, step 2): it annihilates
     the constant directions of a global translation and a global rotation."""
     Hs = [feats.H1, feats.H2, feats.H3]
-    if invariant:
-        Hs = [Hk.at[..., 6:9].add(-Hk[..., 0:3] @ skew(feats.p_lin[j])) for j, Hk in enumerate(Hs)]
+    if invariant:  # p_lin (3, 3) shared, or (M, 3, 3) one linearization point per feature
+        pl = feats.p_lin if feats.p_lin.ndim == 3 else jnp.broadcast_to(feats.p_lin, (Hs[0].shape[0], 3, 3))
+        Hs = [Hk.at[..., 6:9].add(-jnp.einsum("fri,fij->frj", Hk[..., 0:3], skew(pl[:, j]))) for j, Hk in enumerate(Hs)]
     zc = jnp.zeros((*feats.H3.shape[:-1], o - 15), dtype=feats.H3.dtype)  # live clones' columns
     return jnp.concatenate([Hs[2], zc, Hs[1][..., POSE], Hs[0][..., POSE]], axis=-1)
 
@@ -426,18 +428,33 @@ def triplet_update_carry(
         T = jnp.eye(n, dtype=P.dtype) + invariant_map(n, list(zip(offsets, prior_positions, strict=True)), c.nav.v)
         P = T @ P @ T.T
 
-    # 3. linearization at a joint correction d (views t1, t2, t3 <- blocks t1, t2, live)
-    def linearize(d: Array) -> tuple[Array, Array, Array]:
+    # 3. linearization at a joint correction d (n,), shared by all features, or at one
+    # correction per feature dd (M, n) (views t1, t2, t3 <- blocks t1, t2, live)
+    def poses(d: Array) -> tuple[Array, Array]:
         dp = jnp.stack([d[o + 6 : o + 9], d[o : o + 3], d[0:3]])
         dphi = jnp.stack([d[o + 9 : o + 12], d[o + 3 : o + 6], d[6:9]])
-        positions, rotations = jax.vmap(partial(_retract_pose, invariant=invariant))(p0, C0, dp, dphi)
-        feats = linearize_features(cfg, cam, sig, positions, rotations, y, mask, truth)
+        return jax.vmap(partial(_retract_pose, invariant=invariant))(p0, C0, dp, dphi)
+
+    def features_at(d: Array) -> Features:
+        if d.ndim == 1:
+            return linearize_features(cfg, cam, sig, *poses(d), y, mask, truth)
+
+        def one(dd: Array, yy: Array, m: Array) -> Features:
+            return linearize_features(cfg, cam, sig, *poses(dd), yy[None], m[None], None)
+
+        f = jax.vmap(one)(d, y, mask)  # (M, 1, ...) per-feature linearization points
+        return Features(*(a[:, 0] for a in f[:6]), f.p_lin)
+
+    def linearize(d: Array) -> tuple[Array, Array, Array]:
+        feats = features_at(d)
         R = effective_noise(feats.D, sig)
-        if cfg.uses_second_order_noise:
-            R = R + second_order_noise(cfg, cam, positions, rotations, feats, sig)
-        if cfg.state_second_order:
-            sel = jnp.concatenate([jnp.arange(o + 6, o + 12), jnp.arange(o, o + 6), jnp.asarray(POSE)])
-            R = R + state_second_order_noise(cfg, cam, positions, rotations, feats.y_lin, P[sel][:, sel], invariant)
+        if cfg.uses_second_order_noise or cfg.state_second_order:
+            positions, rotations = poses(d if d.ndim == 1 else jnp.zeros(n, d.dtype))
+            if cfg.uses_second_order_noise:
+                R = R + second_order_noise(cfg, cam, positions, rotations, feats, sig)
+            if cfg.state_second_order:
+                sel = jnp.concatenate([jnp.arange(o + 6, o + 12), jnp.arange(o, o + 6), jnp.asarray(POSE)])
+                R = R + state_second_order_noise(cfg, cam, positions, rotations, feats.y_lin, P[sel][:, sel], invariant)
         R = jnp.where(mask[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
         return feats.r, joint_jacobian(feats, o, invariant), R
 
@@ -448,52 +465,70 @@ def triplet_update_carry(
 
     # 4. iterated solve from the prior with a fixed set of features
     chord = cfg.mean_jacobian == "prior"
+    loo_points = cfg.mean_jacobian == "leave_one_out" and truth is None
 
     def solve(first: UpdateResult) -> _Solution:
         """Iterate from the prior with the features ``first.used`` (MATH.md §9.8).
 
-        Every iterate re-linearizes the residual at ``x̂ ⊕ δ_j``.  The covariance is that of the
-        last linearization (``H_j``, ``R_j``), as in the iterated EKF.  The mean takes either
-        the same Gauss-Newton step (``mean_jacobian="iterate"``) or keeps the Jacobian and noise
-        of the prior, ``δ_{j+1} = P⁺₀ H₀ᵀ R₀⁻¹ (−h(x̂ ⊕ δ_j) + H₀ δ_j)`` (``"prior"``, a chord
-        iteration): ``H_j`` depends on this update's own image noise through ``δ_j`` and
-        would bias the mean; ``H₀`` does not.
+        Every iterate re-linearizes the residuals; the covariance is that of the last
+        linearization, as in the iterated EKF.  ``mean_jacobian`` chooses where:
+
+        * ``"iterate"``: every feature at the Gauss-Newton iterate ``x̂ ⊕ δ_j`` (classic);
+        * ``"leave_one_out"`` (default): feature ``i`` at the iterate *without its own
+          influence*, ``δ_j − P⁺ H̃_iᵀ (I − G_i)⁻¹ ẽ_i`` (:func:`~jaxnav.iekf.leave_one_out_corrections`),
+          so that its Jacobian does not depend on its own image noise (which would bias the
+          mean, an errors-in-variables effect in the state), while every feature still follows
+          the nonlinearity of the state;
+        * ``"prior"``: the mean keeps the Jacobian and noise of the prior (chord iterations),
+          ``δ_{j+1} = P⁺₀ H₀ᵀ R₀⁻¹ (−h(x̂ ⊕ δ_j) + H₀ δ_j)``.
         """
 
         def iterate(_: int, st: tuple[Array, ...]) -> tuple[Array, ...]:
-            d = st[0]
-            rj, Hj, Rj = linearize(d)
-            zj = -rj + jnp.einsum("frn,n->fr", Hj, d)
+            d, _, _, _, _, dd = st
+            rj, Hj, Rj = linearize(dd if loo_points else d)
+            if loo_points:  # feature i expanded about its own point: r_i + H_i (δ − δ_{−i})
+                zj = -rj + jnp.einsum("frn,fn->fr", Hj, dd)
+            else:
+                zj = -rj + jnp.einsum("frn,n->fr", Hj, d)
             cov = structured_update(P, Hj, zj, Rj, mask=first.used)
-            if not chord:
-                return cov.dx, cov.P, Hj, Rj, zj
-            zm = -rj + jnp.einsum("frn,n->fr", H, d)
-            return first.P @ information_vector(H, zm, R, first.used), cov.P, Hj, Rj, zm
+            if chord:
+                zm = -rj + jnp.einsum("frn,n->fr", H, d)
+                return first.P @ information_vector(H, zm, R, first.used), cov.P, Hj, Rj, zm, dd
+            if loo_points:
+                e = zj - jnp.einsum("frn,n->fr", Hj, cov.dx)
+                dd = cov.dx[None, :] - leave_one_out_corrections(cov.P, Hj, e, Rj, first.used)
+            return cov.dx, cov.P, Hj, Rj, zj, dd
 
-        dx, P_post, Hc, Rc, zm = jax.lax.fori_loop(1, cfg.iterations, iterate, (first.dx, first.P, H, R, -r))
+        dd0 = jnp.zeros((0, n), P.dtype)
+        if loo_points:
+            dd0 = first.dx[None, :] - leave_one_out_corrections(first.P, H, -r - H @ first.dx, R, first.used)
+        init = (first.dx, first.P, H, R, -r, dd0)
+        dx, P_post, Hc, Rc, zm, _ = jax.lax.fori_loop(1, cfg.iterations, iterate, init)
         Pm, Hm, Rm = (first.P, H, R) if chord else (P_post, Hc, Rc)
         return _Solution(first, dx, P_post, Pm, Hm, zm - jnp.einsum("frn,n->fr", Hm, dx), Rm, Hc, Rc)
 
-    state = solve(structured_update(P, H, -r, R, mask=mask, gate=gate))
+    gated = structured_update(P, H, -r, R, mask=mask, gate=gate)
     # 5a. consensus re-gate by data snooping (Baarda): a wrong match that passed the wide prior
     # gate (early, P ≈ P0) disagrees with the estimate the other features make.  Each round
     # tests the used features by the leave-one-out NIS of their post-fit residuals in the
     # mean's last linear problem (exact for it, so χ²(rows) for a feature that agrees with the
     # rest), drops the single worst if it exceeds the gate and solves again from the prior.
-    # One at a time, because one gross error inflates the others' post-fit residuals.
+    # One at a time, because one gross error inflates the others' post-fit residuals.  The
+    # rounds are one loop around one traced copy of the solve (issue 15: program size).
     if cfg.consensus and gate is not None:
 
-        def snoop(_: int, st: _Solution) -> _Solution:
-            used = st.first.used
+        def round_(i: Array, carry: tuple) -> tuple:
+            used, st, todo = carry
+            st = jax.lax.cond(todo, lambda: solve(structured_update(P, H, -r, R, mask=used)), lambda: st)
             loo = jnp.where(used, leave_one_out_nis(st.P_mean, st.H_mean, st.e, st.R_mean, used), -1.0)
             worst = jnp.argmax(loo)
-            return jax.lax.cond(
-                loo[worst] > gate,
-                lambda: solve(structured_update(P, H, -r, R, mask=used.at[worst].set(False))),
-                lambda: st,
-            )
+            drop = (loo[worst] > gate) & (i < cfg.consensus)
+            return used.at[worst].set(used[worst] & ~drop), st, drop
 
-        state = jax.lax.fori_loop(0, cfg.consensus, snoop, state)
+        blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(solve, gated))
+        _, state, _ = jax.lax.fori_loop(0, cfg.consensus + 1, round_, (gated.used, blank, jnp.asarray(True)))
+    else:
+        state = solve(gated)
 
     # 5b. joint NIS test of the accepted features, with a defined response
     first, dx, P_post = state.first, state.dx, state.P

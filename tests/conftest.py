@@ -9,21 +9,20 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-# XLA's multi-threaded Eigen pool on CPU can wedge on large vmapped scans (seen here with
-# 200 vmapped INS runs on 2 cores; also reported upstream).  Must be set before JAX starts.
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+import pytest
+from hypothesis import settings
 
-import jax  # noqa: E402
-import pytest  # noqa: E402
-from hypothesis import settings  # noqa: E402
+# float64, single-threaded XLA:CPU Eigen (its pool can wedge on large vmapped scans) and the
+# persistent compilation cache shared by the pytest-xdist workers and every subprocess the
+# tests start ($JAXNAV_CACHE_DIR, default ~/.cache/jaxnav/xla; "off" disables it)
+from jaxnav.jax_setup import configure_jax
+
+configure_jax()
 
 # CI replays the same examples every run; local runs keep exploring new ones
 settings.register_profile("ci", derandomize=True, print_blob=True)
 if os.environ.get("CI", "").lower() == "true":
     settings.load_profile("ci")
-
-jax.config.update("jax_enable_x64", True)
 
 from jaxnav.datasets import DataError, data_root  # noqa: E402
 from jaxnav.sim import build_world, get_preset, world_arrays  # noqa: E402

@@ -1,10 +1,10 @@
-"""Statistical checks of the whole filter (MATH.md §13 items 14-16; issue 4).
+"""Statistical checks of the whole filter (MATH.md §13 items 14-16; issues 4 and 13).
 
-The consistency world is ``paper-loop`` over 25 s with an accelerometer of 3 mg turn-on bias
-and 1.5 cm/s initial velocity error, and every update gets its own image noise
-(:func:`jaxnav.filter.with_independent_noise`): its truth follows the filter's own models.
-At the preset's 10 mg and 5 cm/s the velocity error reaches a large fraction of the 1 m/s
-speed and the filter is over-confident (measured and reported in the README, not asserted).
+The consistency tests run 100 s (a 25 s horizon hid an attitude drift to 3x INS only at
+215 s, MATH.md §9.6), in two worlds: ``paper-loop`` itself (10 mg accelerometer, one noisy
+pixel per image shared by consecutive triplets) and a world whose truth follows the filter's
+own models (3 mg, 1.5 cm/s initial velocity error, every update with its own image noise,
+:func:`jaxnav.filter.with_independent_noise`).  The short gating tests use the latter at 25 s.
 """
 
 from __future__ import annotations
@@ -17,12 +17,16 @@ import pytest
 from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth, run_filter_seeds
 from jaxnav.filter import FilterConfig, run_filter
 from jaxnav.ins import nav_error
-from jaxnav.metrics import chi2_quantile, nees_band
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
+from jaxnav.stats import chi2_quantile, nees_band
 
 SIM = jax.jit(simulate_run, static_argnames="cfg")
 CONSISTENT = get_preset("paper-loop").replace(duration=25.0, accel_bias_mg=3.0, init_vel_sigma=0.015)
-RUNS = 50
+LONG = {
+    "paper-loop": (get_preset("paper-loop").replace(duration=100.0), False),
+    "own-models": (CONSISTENT.replace(duration=100.0), True),
+}
+RUNS = 24
 
 
 @pytest.fixture(scope="module")
@@ -32,30 +36,60 @@ def consistent_world():
 
 
 @pytest.fixture(scope="module")
-def nees_runs():
-    """50 runs of trifocal clone-mode rows=3 (one compile, reused)."""
-    stats = run_filter_seeds(CONSISTENT, range(RUNS), ("trifocal",), ("sequential",), independent_noise=True)
-    return stats[("sequential", "trifocal")]
+def long_runs():
+    """24 runs of 100 s of INS only and trifocal (defaults) in both worlds of :data:`LONG`
+    (the two worlds have the same shapes: one compile per method), and in ``paper-loop`` the
+    truth-Jacobian reference ``trifocal-ideal`` (``H``, ``D`` at the true states and pixels)."""
+    methods = {"paper-loop": ("ins", "trifocal", "trifocal-ideal"), "own-models": ("ins", "trifocal")}
+    return {name: run_filter_seeds(cfg, range(RUNS), methods[name], ("sequential",), independent_noise=ind)
+            for name, (cfg, ind) in LONG.items()}  # fmt: skip
 
 
-def test_filter_nees_inside_chi2_band(nees_runs):
-    """MATH §13 item 15: run-averaged 15-state NEES inside the 99 % band of χ²_{15·50}/50 at
-    three times (Bonferroni over the three), and the position NEES inside its dof-3 band."""
-    st = nees_runs
+@pytest.mark.parametrize("world", list(LONG))
+def test_long_horizon_nees_yaw_and_attitude(long_runs, world):
+    """Over 100 s, the run- and time-averaged 15-state NEES and yaw NEES (φ_z, 1 dof) lie in the
+    99 % bands of ``χ²_{d·R}/R`` (R = 24 runs; averaging over time only narrows the true
+    spread, so the single-time band is conservative), and the RMS attitude error at the end
+    is no worse than INS only's on the same seeds (before the invariant update it was 3.2°
+    against 0.86° at 215 s)."""
+    st = long_runs[world][("sequential", "trifocal")]
+    ins = long_runs[world][("sequential", "ins")]
     assert st.runs == RUNS and st.finite
-    K = len(st.nees)
+    nees = float(np.mean(st.nees[1:]) / RUNS)
+    yaw = float(np.mean(st.nees_yaw[1:]) / RUNS)
     lo, hi = nees_band(15, RUNS, confidence=0.99)
-    lo3, hi3 = nees_band(3, RUNS, confidence=0.99)
-    for k in (K // 4, K // 2, K - 1):
-        assert lo <= st.nees[k] / RUNS <= hi, (k, st.nees[k] / RUNS, (lo, hi))
-        assert lo3 <= st.nees_pos[k] / RUNS <= hi3, (k, st.nees_pos[k] / RUNS, (lo3, hi3))
+    lo1, hi1 = nees_band(1, RUNS, confidence=0.99)
+    att = float(np.sqrt(np.mean(np.square(st.final_att))))
+    att_ins = float(np.sqrt(np.mean(np.square(ins.final_att))))
+    print(f"{world}: NEES {nees:.2f} in [{lo:.2f}, {hi:.2f}], yaw {yaw:.2f} in [{lo1:.2f}, {hi1:.2f}], "
+          f"attitude {att:.3f} vs INS {att_ins:.3f} deg")  # fmt: skip
+    assert lo <= nees <= hi, (nees, lo, hi)
+    assert lo1 <= yaw <= hi1, (yaw, lo1, hi1)
+    assert att <= att_ins, (att, att_ins)
 
 
-def test_update_nis_per_dof_near_one(nees_runs):
-    """The NIS of all sequential updates of 50 runs against χ²_dof: total NIS / dof within
-    5 % of 1 (the 99 % χ² band alone is ±0.5 % here; the rest allows the second-order
-    linearization error at the prior, measured at +0.2 % to +4 %)."""
-    ratio = nees_runs.nis / nees_runs.dof
+def test_close_to_the_truth_jacobian_reference(long_runs):
+    """Issue 13 item 3: on ``paper-loop`` the filter linearized at its estimates is within 20 %
+    of the truth-Jacobian reference in position RMSE and within 10 % in time-averaged NEES
+    (before the fixes of MATH.md §9.6-9.8: RMSE 1.67 m against 0.83 m, NEES 29 against 13)."""
+    runs = long_runs["paper-loop"]
+    est, ideal = (runs[("sequential", m)].summary() for m in ("trifocal", "trifocal-ideal"))
+    print(
+        f"RMSE {est['position_rmse_m']:.3f} vs ideal {ideal['position_rmse_m']:.3f} m; "
+        f"NEES {est['nees_mean']:.2f} vs {ideal['nees_mean']:.2f}"
+    )
+    rmse, rmse_ideal = est["position_rmse_m"], ideal["position_rmse_m"]
+    nees, nees_ideal = est["nees_mean"], ideal["nees_mean"]
+    assert rmse <= 1.2 * rmse_ideal, (rmse, rmse_ideal)
+    assert abs(nees - nees_ideal) <= 0.1 * nees_ideal, (nees, nees_ideal)
+
+
+def test_update_nis_per_dof_near_one(long_runs):
+    """The NIS of all sequential updates of 24 runs of 100 s (own-models world) against χ²_dof:
+    total NIS / dof within 5 % of 1 (the 99 % χ² band alone is ±0.3 % here; the rest allows
+    the second-order linearization error at the prior)."""
+    st = long_runs["own-models"][("sequential", "trifocal")]
+    ratio = st.nis / st.dof
     assert 0.95 < ratio < 1.05, ratio
 
 
@@ -136,9 +170,11 @@ def test_gating_removes_20_percent_wrong_matches(consistent_world):
 def test_loop_update_resets_error_and_epipolar_leaves_along_track():
     """MATH §13 item 16 (paper-loop, 115 s: the second pass starts at 107.5 s).  In ``loop``
     mode the first loop update brings the trifocal position error in every axis to within
-    3x the larger error of the two first-pass keyframes it uses (plus 5 cm) and at least 3x
-    below its error before the update; the epipolar baseline keeps at least half of its
-    along-track error (scale is unobservable to it); INS only has drifted beyond both."""
+    3x the larger error of the two first-pass keyframes it uses (plus 5 cm) and at least 2x
+    below its error before the update (the sequential updates now hold the error before the
+    loop at 2-2.5x the first-pass level, so a reset to that level halves it; with the old
+    linearization the error before was 5x the level); the epipolar baseline keeps at least
+    half of its along-track error (scale is unobservable to it); INS only has drifted beyond both."""
     cfg = get_preset("paper-loop").replace(duration=115.0)
     w = build_world(cfg)
     arrays = world_arrays(w)
@@ -159,7 +195,7 @@ def test_loop_update_resets_error_and_epipolar_leaves_along_track():
         before, after = err["trifocal"][0][k, :3], err["trifocal"][1][k, :3]
         level = np.abs(err["trifocal"][1][[i1, i2], :3]).max()
         assert np.all(np.abs(after) <= 3 * level + 0.05), (after, level)
-        assert np.linalg.norm(after) * 3 <= np.linalg.norm(before), (after, before)
+        assert np.linalg.norm(after) * 2 <= np.linalg.norm(before), (after, before)
         v = np.asarray(truth.v[k])
         along = v / np.linalg.norm(v)
         e_before, e_after = err["epipolar"][0][k, :3] @ along, err["epipolar"][1][k, :3] @ along
@@ -176,7 +212,7 @@ def test_clone_mode_loop_update_keeps_the_joint_covariance_consistent():
     import dataclasses
 
     from jaxnav.experiments import filter_camera
-    from jaxnav.filter import _Carry, _triplet_update
+    from jaxnav.update import Carry, triplet_update_carry
 
     cfg = get_preset("paper-loop").replace(duration=115.0, max_features=24)
     w = build_world(cfg)
@@ -202,7 +238,7 @@ def test_clone_mode_loop_update_keeps_the_joint_covariance_consistent():
     buf_Pf = np.zeros((R, 15, 6))
     buf_Pf[0], buf_Pf[1] = spd(15, 1e-4)[:, [0, 1, 2, 6, 7, 8]], spd(15, 1e-4)[:, [0, 1, 2, 6, 7, 8]]
     nav = truth.__class__(*(np.asarray(x[k]) for x in truth))._replace(p=np.asarray(truth.p[k]) + [0.3, -0.2, 0.1])
-    c = _Carry(nav=nav, P_ll=jnp.asarray(joint[:15, :15]), P_lc=jnp.asarray(joint[:15, 15:]),
+    c = Carry(nav=nav, P_ll=jnp.asarray(joint[:15, :15]), P_lc=jnp.asarray(joint[:15, 15:]),
                P_cc=jnp.asarray(joint[15:, 15:]), Phi=jnp.eye(15), buf_p=jnp.asarray(buf_p),
                buf_C=jnp.asarray(buf_C), buf_P21=jnp.zeros((R, 6, 6)), buf_Pf=jnp.asarray(buf_Pf))  # fmt: skip
     cam = filter_camera(w)
@@ -212,10 +248,13 @@ def test_clone_mode_loop_update_keeps_the_joint_covariance_consistent():
     fc = FilterConfig(updates="both", gate_probability=None, consensus=0)
     idx = jnp.array([0, 1])
     args = (cam, jnp.asarray(cfg.pixel_sigma), c, idx, jnp.asarray(uv), jnp.asarray(mask), True, k)
-    new, *_ = _triplet_update(fc, *args)
-    ref, *_ = _triplet_update(dataclasses.replace(fc, mode="paper"), *args)
+    new, _ = triplet_update_carry(fc, *args)
+    ref, _ = triplet_update_carry(dataclasses.replace(fc, mode="paper"), *args)
     np.testing.assert_allclose(np.asarray(new.nav.p), np.asarray(ref.nav.p), rtol=0, atol=1e-10)
-    np.testing.assert_allclose(np.asarray(new.P_ll), np.asarray(ref.P_ll), rtol=1e-9, atol=1e-15)
+    # rounding of the invariant-coordinate transforms T = I + N with |p| ≈ 20 m over a 39-state
+    # joint: about n · eps · |T|² ≈ 39 · 2.2e-16 · 400 ≈ 3e-12 of the largest entry
+    P_ref = np.asarray(ref.P_ll)
+    np.testing.assert_allclose(np.asarray(new.P_ll), P_ref, rtol=1e-9, atol=1e-11 * np.abs(P_ref).max())
     assert not np.allclose(np.asarray(new.nav.p), np.asarray(nav.p))  # the update did something
     post = np.block([[np.asarray(new.P_ll), np.asarray(new.P_lc)], [np.asarray(new.P_lc).T, np.asarray(new.P_cc)]])
     assert np.linalg.eigvalsh(post).min() >= -1e-12 * np.trace(post)
@@ -223,3 +262,41 @@ def test_clone_mode_loop_update_keeps_the_joint_covariance_consistent():
     # the clones were corrected through their correlation with the live state
     moved = np.abs(np.asarray(new.buf_p) - buf_p).max(axis=1)
     assert moved[(k - 1) % R] > 0 and moved[(k - 2) % R] > 0 and moved[0] == moved[1] == 0
+
+
+def test_joint_nis_test_detects_unmodelled_image_noise_and_stays_bounded():
+    """Issue 13 item 4: from 8 to 20 s of a 30 s run the pixels carry 3x the image noise the
+    filter assumes (a blurred or badly tracked stretch).  The per-update joint NIS test flags
+    at least 90 % of the updates in that window and at most 2 % outside it (its false-alarm
+    rate is 1 − 0.9999); the response is reported per update (``FilterOutput.response``) and
+    the filter stays bounded, with either response, at less than a tenth of INS only's error."""
+    cfg = get_preset("paper-loop").replace(duration=30.0, max_features=48)
+    w = build_world(cfg)
+    arrays = world_arrays(w)
+    run = SIM(arrays, jax.random.key(0), cfg=cfg)
+    inputs = filter_inputs(w, arrays, run, "sequential", fresh_noise_key=jax.random.key(5))
+    truth = keyframe_truth(w, arrays, run)
+    kt = np.asarray(w.schedule.kf_t)
+    window = (kt >= 8.0) & (kt <= 20.0)
+    sch = inputs.schedule
+    extra = np.sqrt(8.0) * cfg.pixel_sigma * jax.random.normal(jax.random.key(9), sch.seq_uv.shape)
+    hit = (jnp.asarray(window)[:, None] & sch.seq_mask)[..., None, None]
+    bad = inputs._replace(schedule=sch._replace(seq_uv=jnp.where(hit, sch.seq_uv + extra, sch.seq_uv)))
+    noise = filter_noise(cfg)
+    ins = run_filter(inputs, FilterConfig(method="ins"), noise)
+    ins_err = np.linalg.norm(np.asarray(nav_error(truth, ins.nav))[:, :3], axis=1).max()
+    ran = np.asarray(inputs.schedule.do_seq)
+    clean = run_filter(inputs, FilterConfig(), noise)
+    assert np.mean(np.asarray(clean.response)[ran, 0] > 0) <= 0.02
+    for response, code in (("inflate", 1), ("skip", 2)):
+        out = run_filter(bad, FilterConfig(on_inconsistent=response), noise)
+        flagged = np.asarray(out.response)[:, 0] == code
+        inside, outside = flagged[window & ran].mean(), flagged[~window & ran].mean()
+        err = np.linalg.norm(np.asarray(nav_error(truth, out.nav))[:, :3], axis=1)
+        print(f"{response}: flagged {inside:.2f} inside, {outside:.3f} outside; max error {err.max():.2f} m "
+              f"(INS only {ins_err:.1f} m)")  # fmt: skip
+        assert bool(np.all(np.asarray(out.finite)))
+        assert inside >= 0.9 and outside <= 0.02, (inside, outside)
+        assert err.max() < 0.1 * ins_err, (err.max(), ins_err)
+        if response == "inflate":
+            assert np.all(np.asarray(out.inflation)[flagged, 0] > 1.0)
