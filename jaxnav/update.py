@@ -443,7 +443,8 @@ def triplet_update_carry(
             return linearize_features(cfg, cam, sig, *poses(dd), yy[None], m[None], None)
 
         f = jax.vmap(one)(d, y, mask)  # (M, 1, ...) per-feature linearization points
-        return Features(*(a[:, 0] for a in f[:6]), f.p_lin)
+        r, H1, H2, H3, D, y_lin = (a[:, 0] for a in f[:6])
+        return Features(r, H1, H2, H3, D, y_lin, f.p_lin)
 
     def linearize(d: Array) -> tuple[Array, Array, Array]:
         feats = features_at(d)
@@ -484,7 +485,7 @@ def triplet_update_carry(
         """
 
         def iterate(_: int, st: tuple[Array, ...]) -> tuple[Array, ...]:
-            d, _, _, _, _, dd = st
+            d, dd = st[0], st[5]
             rj, Hj, Rj = linearize(dd if loo_points else d)
             if loo_points:  # feature i expanded about its own point: r_i + H_i (δ − δ_{−i})
                 zj = -rj + jnp.einsum("frn,fn->fr", Hj, dd)
