@@ -333,7 +333,6 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
     invariant = config.coordinates == "invariant"  # type: ignore[attr-defined]
     joint_p = config.joint_gate_probability  # type: ignore[attr-defined]
     inflate = config.on_inconsistent == "inflate"  # type: ignore[attr-defined]
-    chord = config.mean_jacobian == "prior"  # type: ignore[attr-defined]
     loo_points = config.mean_jacobian == "leave_one_out"  # type: ignore[attr-defined]
     gate = None if gate_p is None else float(chi2.ppf(gate_p, 3))
     a = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
@@ -409,7 +408,6 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
 
             def solve(used: np.ndarray, P=P, H=H, r=r, R=R, p0=p0, C0=C0, y=y) -> tuple:  # noqa: ANN001
                 dx, P_post, nis, _, logdet = structured_update(P, H[used], -r[used], R[used], None)
-                P_first = P_post
                 Hj, zj, Rj, zm = H, -r, R, -r
                 dd = np.tile(dx, (len(r), 1))
                 if loo_points:
@@ -422,16 +420,12 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
                     else:
                         rj, Hj, Rj = linearize(dx, p0, C0, y)
                         zj = -rj + np.einsum("frn,n->fr", Hj, dx)
-                    dxj, P_post, _, _, _ = structured_update(P, Hj[used], zj[used], Rj[used], None)
-                    if chord:  # the mean keeps the prior's H and R
-                        zm = -rj + np.einsum("frn,n->fr", H, dx)
-                        dx = structured_update(P, H[used], zm[used], R[used], None)[0]
-                    else:
-                        dx, zm = dxj, zj
+                    dx, P_post, _, _, _ = structured_update(P, Hj[used], zj[used], Rj[used], None)
+                    zm = zj
                     if loo_points:
                         dd = np.tile(dx, (len(r), 1))
                         dd[used] -= loo_corrections(P_post, Hj[used], (zj - Hj @ dx)[used], Rj[used])
-                Pm, Hm, Rm, Hc, Rc = (P_first, H, R, Hj, Rj) if chord else (P_post, Hj, Rj, Hj, Rj)
+                Pm, Hm, Rm, Hc, Rc = P_post, Hj, Rj, Hj, Rj
                 e = zm - np.einsum("frn,n->fr", Hm, dx)  # post-fit residuals of the mean's last step
                 return dx, P_post, nis, logdet, (Pm, Hm, e, Rm, Hc, Rc)
 
@@ -456,8 +450,6 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
                         lam = nis / n_dof
                         zl = e + np.einsum("frn,n->fr", Hm, dx)
                         dx, P_post, _, _, _ = structured_update(P, Hm[used], zl[used], lam * Rm[used], None)
-                        if chord:
-                            P_post = structured_update(P, Hc[used], zl[used], lam * Rc[used], None)[1]
                     else:
                         raise NotImplementedError("on_inconsistent='skip' is not in the NumPy reference")
             if invariant:

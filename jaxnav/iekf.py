@@ -158,19 +158,6 @@ def leave_one_out_corrections(P_post: ArrayLike, H: ArrayLike, e: ArrayLike, R: 
     return jnp.where(valid[:, None], jnp.einsum("ij,frj,fr->fi", P_post, Ht, w), 0.0)
 
 
-def information_vector(H: ArrayLike, z: ArrayLike, R: ArrayLike, used: ArrayLike) -> Array:
-    """``b = Σ_i H_iᵀ R_i⁻¹ z_i`` over the ``used`` blocks, ``(n,)`` (whitened as in
-    :func:`structured_update`): with the posterior ``P⁺`` of the same ``H``, ``R`` and features,
-    ``P⁺ b`` is the update's correction."""
-    H, z, R = jnp.asarray(H), jnp.asarray(z), jnp.asarray(R)
-    u = jnp.asarray(used)
-    eye = jnp.eye(H.shape[1], dtype=H.dtype)
-    Lr = small_cholesky(jnp.where(u[:, None, None], 0.5 * (R + jnp.swapaxes(R, -1, -2)), eye))
-    Ht = lower_solve(Lr, jnp.where(u[:, None, None], H, 0.0))
-    zt = lower_solve(Lr, jnp.where(u[:, None], z, 0.0)[..., None])[..., 0]
-    return jnp.einsum("fri,fr->i", Ht, zt)
-
-
 def structured_update(
     P: ArrayLike,
     H: ArrayLike,

@@ -243,10 +243,8 @@ class FilterConfig:
             in ``FilterOutput.response``.
         mean_jacobian: where each feature is re-linearized in the Gauss-Newton iterations
             (MATH.md §9.8): ``"leave_one_out"`` (default: at the iterate without that feature's
-            own influence, so that its Jacobian is independent of its own image noise),
-            ``"iterate"`` (every feature at the iterate, the classic iterated EKF) or
-            ``"prior"`` (the mean keeps the prior's ``H``, chord iterations; the covariance
-            still comes from the last iterate).
+            own influence, so that its Jacobian is independent of its own image noise) or
+            ``"iterate"`` (every feature at the iterate, the classic iterated EKF).
         state_second_order: add the Gaussian second-order filter's state term
             ``½ tr(A P A P)`` to each feature's noise (:func:`jaxnav.update.state_second_order_noise`;
             off by default: measured to change little, MATH.md §9.8).
@@ -288,7 +286,7 @@ class FilterConfig:
         _choice("coordinates", self.coordinates, ("invariant", "standard"))
         _choice("jacobians_at", self.jacobians_at, ("estimate", "truth"))
         _choice("on_inconsistent", self.on_inconsistent, ("inflate", "skip"))
-        _choice("mean_jacobian", self.mean_jacobian, ("leave_one_out", "iterate", "prior"))
+        _choice("mean_jacobian", self.mean_jacobian, ("leave_one_out", "iterate"))
         if not isinstance(self.consensus, int) or isinstance(self.consensus, bool) or self.consensus < 0:
             raise ValueError(f"consensus must be an int >= 0 (rounds of the re-gate), got {self.consensus!r}")
         if self.iterations < 1:

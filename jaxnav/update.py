@@ -42,9 +42,8 @@ from jaxnav.constraints.autodiff import residual_and_point_jacobian
 from jaxnav.constraints.common import scale_normalized
 from jaxnav.constraints.trifocal import row_basis
 from jaxnav.iekf import (
-    UpdateResult,
     effective_noise,
-    information_vector,
+    feature_nis,
     leave_one_out_corrections,
     leave_one_out_nis,
     lower_solve,
@@ -105,21 +104,25 @@ class UpdateInfo(NamedTuple):
     inflation: Array
 
 
-class _Solution(NamedTuple):
-    """An iterated solve: the update at the prior with the accepted features (gate, NIS),
-    the correction and posterior covariance, the mean's last linear problem (``P_mean``,
-    ``H_mean``, post-fit residuals ``e``, ``R_mean``: what the leave-one-out test needs) and
-    the covariance's last Jacobian and noise."""
+class _Loop(NamedTuple):
+    """The state of an update's iteration loop (:func:`triplet_update_carry`, steps 4-5a): the
+    features in the solve, each feature's linearization point ``dd (M, n)``, the current
+    correction and posterior, the last linear problem (``H``, ``R``, post-fit residuals ``e``),
+    the NIS and ``log det S`` at the prior linearization, the iteration within the current
+    solve, the consensus drops so far and whether the update is finished."""
 
-    first: UpdateResult
+    used: Array
+    dd: Array
     dx: Array
     P: Array
-    P_mean: Array
-    H_mean: Array
+    H: Array
+    R: Array
     e: Array
-    R_mean: Array
-    H_cov: Array
-    R_cov: Array
+    nis: Array
+    logdet: Array
+    it: Array
+    dropped: Array
+    done: Array
 
 
 # ---- residuals ---------------------------------------------------------------------------------
@@ -138,6 +141,11 @@ def raw_residual_fn(cfg: FilterConfig) -> Callable[..., Array]:
     else:
         f, views = partial(epipolar_residual, views=(1, 3)), (0, 2)
     return scale_normalized(f, views) if cfg.normalize_scale else f
+
+
+def residual_rows(cfg: FilterConfig) -> int:
+    """Scalar rows per feature of ``cfg.method``: trifocal ``cfg.rows``, three-view 3, epipolar 1."""
+    return {"trifocal": cfg.rows, "threeview": 3, "epipolar": 1}[cfg.method]
 
 
 def _projects(cfg: FilterConfig) -> bool:
@@ -428,131 +436,124 @@ def triplet_update_carry(
         T = jnp.eye(n, dtype=P.dtype) + invariant_map(n, list(zip(offsets, prior_positions, strict=True)), c.nav.v)
         P = T @ P @ T.T
 
-    # 3. linearization at a joint correction d (n,), shared by all features, or at one
-    # correction per feature dd (M, n) (views t1, t2, t3 <- blocks t1, t2, live)
+    # 3. linearization of every feature at its own joint correction dd (M, n) (views t1, t2,
+    # t3 <- blocks t1, t2, live); dd = 0 is the prior
     def poses(d: Array) -> tuple[Array, Array]:
         dp = jnp.stack([d[o + 6 : o + 9], d[o : o + 3], d[0:3]])
         dphi = jnp.stack([d[o + 9 : o + 12], d[o + 3 : o + 6], d[6:9]])
         return jax.vmap(partial(_retract_pose, invariant=invariant))(p0, C0, dp, dphi)
 
-    def features_at(d: Array) -> Features:
-        if d.ndim == 1:
-            return linearize_features(cfg, cam, sig, *poses(d), y, mask, truth)
-
-        def one(dd: Array, yy: Array, m: Array) -> Features:
-            return linearize_features(cfg, cam, sig, *poses(dd), yy[None], m[None], None)
-
-        f = jax.vmap(one)(d, y, mask)  # (M, 1, ...) per-feature linearization points
-        r, H1, H2, H3, D, y_lin = (a[:, 0] for a in f[:6])
-        return Features(r, H1, H2, H3, D, y_lin, f.p_lin)
-
-    def linearize(d: Array) -> tuple[Array, Array, Array]:
-        feats = features_at(d)
-        R = effective_noise(feats.D, sig)
-        if cfg.uses_second_order_noise or cfg.state_second_order:
-            positions, rotations = poses(d if d.ndim == 1 else jnp.zeros(n, d.dtype))
+    def linearize(dd: Array) -> tuple[Array, Array, Array]:
+        def at(d: Array, yy: Array, m: Array, t: TruthPoints | None) -> tuple[Features, Array]:
+            """Features ``yy (k, 3, 2)`` linearized at the joint correction ``d (n,)``."""
+            positions, rotations = poses(d)
+            f = linearize_features(cfg, cam, sig, positions, rotations, yy, m, t)
+            R = effective_noise(f.D, sig)
             if cfg.uses_second_order_noise:
-                R = R + second_order_noise(cfg, cam, positions, rotations, feats, sig)
+                R = R + second_order_noise(cfg, cam, positions, rotations, f, sig)
             if cfg.state_second_order:
                 sel = jnp.concatenate([jnp.arange(o + 6, o + 12), jnp.arange(o, o + 6), jnp.asarray(POSE)])
-                R = R + state_second_order_noise(cfg, cam, positions, rotations, feats.y_lin, P[sel][:, sel], invariant)
+                R = R + state_second_order_noise(cfg, cam, positions, rotations, f.y_lin, P[sel][:, sel], invariant)
+            return f, R
+
+        if loo_points:  # one linearization point per feature (truth is None here)
+
+            def single(d: Array, yy: Array, m: Array) -> tuple[Features, Array]:
+                f, R = at(d, yy[None], m[None], None)
+                return f._replace(**{k: v[0] for k, v in f._asdict().items() if k != "p_lin"}), R[0]
+
+            feats, R = jax.vmap(single)(dd, y, mask)
+        else:  # every feature at the same point: one set of poses (and tensor) for all
+            feats, R = at(dd[0], y, mask, truth)
         R = jnp.where(mask[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
         return feats.r, joint_jacobian(feats, o, invariant), R
 
-    one = jnp.ones((), dtype=P.dtype)
-    r, H, R = linearize(jnp.zeros(n, dtype=P.dtype))
-    rows = r.shape[-1]
+    rows = residual_rows(cfg)
     gate = None if cfg.gate_probability is None else chi2_quantile(cfg.gate_probability, rows)
-
-    # 4. iterated solve from the prior with a fixed set of features
-    chord = cfg.mean_jacobian == "prior"
+    rounds = cfg.consensus if gate is not None else 0
     loo_points = cfg.mean_jacobian == "leave_one_out" and truth is None
+    one = jnp.ones((), dtype=P.dtype)
 
-    def solve(first: UpdateResult) -> _Solution:
-        """Iterate from the prior with the features ``first.used`` (MATH.md §9.8).
+    # 4-5a. the iterated solve and the consensus rounds, one loop around one traced
+    # linearization (issue 15: program size).  A solve is ``cfg.iterations`` linearizations
+    # from the prior with a fixed feature set: the first at the prior (its per-feature NIS
+    # gates, its NIS and log det S are reported), every later one at the points that
+    # ``mean_jacobian`` chooses (MATH.md §9.8, docs/consistency.md):
+    #
+    # * ``"leave_one_out"`` (default): feature i at the iterate without its own influence,
+    #   δ_j − P⁺ H̃_iᵀ (I − G_i)⁻¹ ẽ_i (:func:`~jaxnav.iekf.leave_one_out_corrections`), so
+    #   that its Jacobian is independent of its own image noise (which would bias the mean: an
+    #   errors-in-variables effect in the state) while it still follows the nonlinearity;
+    # * ``"iterate"``: every feature at the Gauss-Newton iterate δ_j (the iterated EKF).
+    #
+    # The covariance is that of the last linearization.  At the end of a solve the consensus
+    # re-gate (data snooping, Baarda) tests the used features by the leave-one-out NIS of
+    # their post-fit residuals in that last linear problem (exact for it, so χ²(rows) for a
+    # feature that agrees with the rest); the single worst above the gate is dropped (one at a
+    # time: one gross error inflates the others' post-fit residuals) and the solve restarts
+    # from the prior, at most ``cfg.consensus`` times.
+    M = mask.shape[0]
+    zero_pts = jnp.zeros((M, n), P.dtype)
+    zf = jnp.zeros((), P.dtype)
+    init = _Loop(
+        used=mask, dd=zero_pts, dx=jnp.zeros(n, P.dtype), P=P, H=jnp.zeros((M, rows, n), P.dtype),
+        R=jnp.broadcast_to(jnp.eye(rows, dtype=P.dtype), (M, rows, rows)), e=jnp.zeros((M, rows), P.dtype),
+        nis=zf, logdet=zf, it=jnp.asarray(0), dropped=jnp.asarray(0), done=jnp.asarray(False),
+    )  # fmt: skip
 
-        Every iterate re-linearizes the residuals; the covariance is that of the last
-        linearization, as in the iterated EKF.  ``mean_jacobian`` chooses where:
-
-        * ``"iterate"``: every feature at the Gauss-Newton iterate ``x̂ ⊕ δ_j`` (classic);
-        * ``"leave_one_out"`` (default): feature ``i`` at the iterate *without its own
-          influence*, ``δ_j − P⁺ H̃_iᵀ (I − G_i)⁻¹ ẽ_i`` (:func:`~jaxnav.iekf.leave_one_out_corrections`),
-          so that its Jacobian does not depend on its own image noise (which would bias the
-          mean, an errors-in-variables effect in the state), while every feature still follows
-          the nonlinearity of the state;
-        * ``"prior"``: the mean keeps the Jacobian and noise of the prior (chord iterations),
-          ``δ_{j+1} = P⁺₀ H₀ᵀ R₀⁻¹ (−h(x̂ ⊕ δ_j) + H₀ δ_j)``.
-        """
-
-        def iterate(_: int, st: tuple[Array, ...]) -> tuple[Array, ...]:
-            d, dd = st[0], st[5]
-            rj, Hj, Rj = linearize(dd if loo_points else d)
-            if loo_points:  # feature i expanded about its own point: r_i + H_i (δ − δ_{−i})
-                zj = -rj + jnp.einsum("frn,fn->fr", Hj, dd)
-            else:
-                zj = -rj + jnp.einsum("frn,n->fr", Hj, d)
-            cov = structured_update(P, Hj, zj, Rj, mask=first.used)
-            if chord:
-                zm = -rj + jnp.einsum("frn,n->fr", H, d)
-                return first.P @ information_vector(H, zm, R, first.used), cov.P, Hj, Rj, zm, dd
+    def step(s: Array, L: _Loop) -> _Loop:
+        def work() -> _Loop:
+            r, H, R = linearize(L.dd)
+            z = -r + jnp.einsum("frn,fn->fr", H, L.dd)
+            used = L.used
+            if gate is not None:  # the per-feature χ² gate, at the very first linearization
+                nis_i = feature_nis(P, H, z, R, mask)
+                used = jnp.where(s == 0, mask & (nis_i <= gate), used)
+            res = structured_update(P, H, z, R, mask=used)
+            e = z - jnp.einsum("frn,n->fr", H, res.dx)
+            start = L.it == 0
+            nis, logdet = jnp.where(start, res.nis, L.nis), jnp.where(start, res.logdet, L.logdet)
             if loo_points:
-                e = zj - jnp.einsum("frn,n->fr", Hj, cov.dx)
-                dd = cov.dx[None, :] - leave_one_out_corrections(cov.P, Hj, e, Rj, first.used)
-            return cov.dx, cov.P, Hj, Rj, zj, dd
+                dd = res.dx[None, :] - leave_one_out_corrections(res.P, H, e, R, used)
+            else:
+                dd = jnp.broadcast_to(res.dx, (M, n))
+            it = L.it + 1
+            end = it >= cfg.iterations
+            drop = jnp.asarray(False)
+            if rounds and gate is not None:
+                loo = jnp.where(used, leave_one_out_nis(res.P, H, e, R, used), -1.0)
+                worst = jnp.argmax(loo)
+                drop = end & (loo[worst] > gate) & (L.dropped < rounds)
+                used = used.at[worst].set(used[worst] & ~drop)
+            return _Loop(
+                used=used, dd=jnp.where(drop, zero_pts, dd), dx=res.dx, P=res.P, H=H, R=R, e=e, nis=nis,
+                logdet=logdet, it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype),
+                done=end & ~drop,
+            )  # fmt: skip
 
-        dd0 = jnp.zeros((0, n), P.dtype)
-        if loo_points:
-            dd0 = first.dx[None, :] - leave_one_out_corrections(first.P, H, -r - H @ first.dx, R, first.used)
-        init = (first.dx, first.P, H, R, -r, dd0)
-        dx, P_post, Hc, Rc, zm, _ = jax.lax.fori_loop(1, cfg.iterations, iterate, init)
-        Pm, Hm, Rm = (first.P, H, R) if chord else (P_post, Hc, Rc)
-        return _Solution(first, dx, P_post, Pm, Hm, zm - jnp.einsum("frn,n->fr", Hm, dx), Rm, Hc, Rc)
+        return jax.lax.cond(L.done, lambda: L, work)
 
-    gated = structured_update(P, H, -r, R, mask=mask, gate=gate)
-    # 5a. consensus re-gate by data snooping (Baarda): a wrong match that passed the wide prior
-    # gate (early, P ≈ P0) disagrees with the estimate the other features make.  Each round
-    # tests the used features by the leave-one-out NIS of their post-fit residuals in the
-    # mean's last linear problem (exact for it, so χ²(rows) for a feature that agrees with the
-    # rest), drops the single worst if it exceeds the gate and solves again from the prior.
-    # One at a time, because one gross error inflates the others' post-fit residuals.  The
-    # rounds are one loop around one traced copy of the solve (issue 15: program size).
-    if cfg.consensus and gate is not None:
-
-        def round_(i: Array, carry: tuple) -> tuple:
-            used, st, todo = carry
-            st = jax.lax.cond(todo, lambda: solve(structured_update(P, H, -r, R, mask=used)), lambda: st)
-            loo = jnp.where(used, leave_one_out_nis(st.P_mean, st.H_mean, st.e, st.R_mean, used), -1.0)
-            worst = jnp.argmax(loo)
-            drop = (loo[worst] > gate) & (i < cfg.consensus)
-            return used.at[worst].set(used[worst] & ~drop), st, drop
-
-        blank = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(solve, gated))
-        _, state, _ = jax.lax.fori_loop(0, cfg.consensus + 1, round_, (gated.used, blank, jnp.asarray(True)))
-    else:
-        state = solve(gated)
+    L = jax.lax.fori_loop(0, cfg.iterations * (rounds + 1), step, init)
+    first_dof = rows * jnp.sum(L.used)
 
     # 5b. joint NIS test of the accepted features, with a defined response
-    first, dx, P_post = state.first, state.dx, state.P
+    dx, P_post = L.dx, L.P
     response = jnp.asarray(RESPONSE_NONE, dtype=jnp.int32)
     inflation = one
     apply = jnp.asarray(True)
-    table = joint_gate_table(cfg, rows, mask.shape[0])
+    table = joint_gate_table(cfg, rows, M)
     if table is not None:
-        n_used = jnp.sum(first.used)
-        fails = (n_used > 0) & (first.nis > table[n_used])
+        n_used = jnp.sum(L.used)
+        fails = (n_used > 0) & (L.nis > table[n_used])
         if cfg.on_inconsistent == "inflate":
             # covariance matching: the image noise that explains the observed NIS, λ = NIS/dof,
-            # applied to the last linear problems of the mean (z = e + H δx⁺) and the covariance
-            lam = jnp.where(fails, first.nis / jnp.maximum(first.dof, 1), 1.0)
-            zm = state.e + jnp.einsum("frn,n->fr", state.H_mean, dx)
+            # applied to the last linear problem (z = e + H δx⁺)
+            lam = jnp.where(fails, L.nis / jnp.maximum(first_dof, 1), 1.0)
 
             def inflate() -> tuple[Array, Array]:
-                scaled = lambda Rx: jnp.where(mask[:, None, None], lam * Rx, Rx)  # noqa: E731
-                mean = structured_update(P, state.H_mean, zm, scaled(state.R_mean), mask=first.used)
-                if not chord:
-                    return mean.dx, mean.P
-                zero = jnp.zeros_like(zm)
-                return mean.dx, structured_update(P, state.H_cov, zero, scaled(state.R_cov), mask=first.used).P
+                z = L.e + jnp.einsum("frn,n->fr", L.H, dx)
+                res = structured_update(P, L.H, z, jnp.where(mask[:, None, None], lam * L.R, L.R), mask=L.used)
+                return res.dx, res.P
 
             dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))
             response = jnp.where(fails, RESPONSE_INFLATED, RESPONSE_NONE).astype(jnp.int32)
@@ -589,5 +590,5 @@ def triplet_update_carry(
         )  # fmt: skip
     if table is not None and cfg.on_inconsistent == "skip":
         new = jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, c)
-    info = UpdateInfo(first.nis, first.dof.astype(first.nis.dtype), first.logdet, first.used, response, inflation)
+    info = UpdateInfo(L.nis, first_dof.astype(L.nis.dtype), L.logdet, L.used, response, inflation)
     return new, info
