@@ -82,6 +82,9 @@ def main() -> None:
         print(f"{name}: {row['seconds']:.0f} s flight, {time.perf_counter() - t0:.0f} s wall: "
               + ", ".join(f"{k} {v:.3f}" for k, v in row.items() if isinstance(v, float) and k != "seconds"),
               flush=True)  # fmt: skip
+        if a.out is not None:  # after every flight: a long run that stops keeps what it did
+            a.out.mkdir(parents=True, exist_ok=True)
+            (a.out / "whole_flights.json").write_text(json.dumps(rows, indent=2))
     fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
     print("\n| flight | s | INS only | epipolar before → after | three-view before → after | "
           "trifocal before → after | trifocal ≤ INS and ≤ 1.5 × epipolar |\n|---|---|---|---|---|---|---|")  # fmt: skip
@@ -90,8 +93,6 @@ def main() -> None:
         print(f"| {name} | {r['seconds']:.0f} | {fmt(r['ins'])} | " + " | ".join(cells)
               + f" | {'yes' if r['check'] else 'no'} |")  # fmt: skip
     if a.out is not None:
-        a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "whole_flights.json").write_text(json.dumps(rows, indent=2))
         print(f"wrote {a.out / 'whole_flights.json'}")
 
 

@@ -16,8 +16,10 @@ Cross-covariances between the current state and the two stored poses (MATH.md §
   first-pass pair is used with ``P31 = P32 = 0`` (MATH.md §9.3 default).
 
 The defaults linearize each update at the Sampson-corrected image points (MATH.md §9.7) in
-right-invariant error coordinates (§9.6), test every update's joint NIS and inflate the
-image noise of an update the model cannot explain (reported in ``FilterOutput.response``).
+right-invariant error coordinates (§9.6), re-linearize each feature in the Gauss-Newton
+iterations at the iterate without its own influence (docs/consistency.md §9.8), test every
+update's joint NIS and inflate the image noise of an update the model cannot explain
+(reported in ``FilterOutput.response``).
 """
 
 from __future__ import annotations

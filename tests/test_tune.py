@@ -46,12 +46,12 @@ def _fresh_process(code: str, timeout: float = 900):  # noqa: ANN202
 
 
 def _recovery_checks() -> None:
-    """Both checks on the recovery data (4 runs of 20 s of mems-loop, independent image noise
+    """Both checks on the recovery data (4 runs of 12 s of mems-loop, independent image noise
     per update), sharing one compiled optimizer step; prints ``<NAME> OK`` or the failure."""
     import traceback
 
     jax.config.update("jax_enable_x64", True)
-    cfg = MEMS.replace(duration=20.0)
+    cfg = MEMS.replace(duration=12.0)
     _, inputs, _ = simulated_batch(cfg, range(4))
     true = NoiseParams.from_noise(filter_noise(cfg))
     for name, check in (("RECOVERY", _check_recovery), ("NONFINITE", _check_non_finite)):
@@ -159,7 +159,7 @@ def _check_recovery(inputs, true) -> None:  # noqa: ANN001
     for k in ("log_pixel_sigma", "log_gyro_noise", "log_accel_bias_rw"):
         assert abs(math.log(ratio[k])) < math.log(1.25), (k, ratio[k])
     for k in ("log_accel_noise", "log_gyro_bias_rw"):
-        assert abs(math.log(ratio[k])) < 3 * 0.24, (k, ratio[k])
+        assert abs(math.log(ratio[k])) < 3 * 0.31, (k, ratio[k])
     assert ratio["log_P0_scale"] == 1.0  # held fixed by default
     assert res.loss[-1] < res.loss[0]
 
@@ -173,15 +173,16 @@ def _check_non_finite(inputs, true) -> None:  # noqa: ANN001
 
 
 def test_nll_tuning_recovers_the_true_noise(recovery_run):
-    """Recovery (issue 6): 4 runs of 20 s of mems-loop (truth: the filter's own models,
+    """Recovery (issue 6): 4 runs of 12 s of mems-loop (truth: the filter's own models,
     independent image noise per update), every sigma started 5x too large, 60 Adam steps.
 
     Tolerances from the Cramér-Rao bound of these data, ``sd(ln σ) = diag(F⁻¹)^½`` with ``F``
     the Hessian of the total NLL at the truth (``benchmarks/bench_tune.py --crb``; measured
-    per 20 s run: σ_a 0.47, σ_g 0.12, σ_ba 0.13, σ_bg 0.48, σ_px 0.007, so for 4 runs 0.23,
-    0.06, 0.06, 0.24, 0.004).  Pixel σ, σ_g and σ_ba must come within 25 % (>= 3.5 CRB σ);
-    σ_a and σ_bg, which these data determine only to ±23 %, within 3 CRB σ (a factor 2.0),
-    i.e. well inside the 5x start.  Measured: 1.19, 0.96, 1.01, 1.16, 0.99 (all within 25 %).
+    per 20 s run: σ_a 0.47, σ_g 0.12, σ_ba 0.13, σ_bg 0.48, σ_px 0.007; the information grows
+    with the data, so for 4 runs of 12 s each is ×√(20/12)/2: 0.30, 0.077, 0.084, 0.31,
+    0.0045).  Pixel σ, σ_g and σ_ba must come within 25 % (>= 2.7 CRB σ); σ_a and σ_bg,
+    which these data determine only to ±31 %, within 3 CRB σ (a factor 2.5), i.e. well inside
+    the 5x start.  Measured: 1.055, 0.992, 1.051, 0.88, 0.993 (σ_a, σ_g, σ_ba, σ_bg, σ_px).
     """
     print(recovery_run)
     assert "RECOVERY OK" in recovery_run, recovery_run[-3000:]
