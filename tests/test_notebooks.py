@@ -48,7 +48,7 @@ import json, numpy as np
 import jax
 jax.config.update("jax_enable_x64", True)
 from tests.test_notebooks import _run
-ns = _run("noise_tuning.ipynb", {"JAXNAV_NB_RUNS": "1", "JAXNAV_NB_DURATION": "6", "JAXNAV_NB_STEPS": "NB_STEPS",
+ns = _run("noise_tuning.ipynb", {"JAXNAV_NB_RUNS": "1", "JAXNAV_NB_DURATION": "6", "JAXNAV_NB_STEPS": "@STEPS@",
                                  "JAXNAV_NB_HELD_OUT": "1", "JAXNAV_NB_EUROC_STEPS": "3",
                                  "JAXNAV_NB_EUROC_KEYFRAMES": "40"})
 eu = ns["res_euroc"]
@@ -59,7 +59,7 @@ print("RESULT " + json.dumps({
     "eu_accel": [float(eu.final.log_accel_noise), float(ns["sheet"].log_accel_noise)],
     "eu_finite": bool(all(np.isfinite(v["tuned"][0]) for v in ns["euroc_rows"].values())),
 }))
-""".replace("NB_STEPS", str(_NB_STEPS))
+""".replace("@STEPS@", str(_NB_STEPS))
 
 
 def test_noise_tuning_notebook_runs():
