@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -143,15 +144,7 @@ def plot_monte_carlo(
             if band is not None:
                 ax.fill_between(t, band[0] * sig, band[1] * sig, color=col, alpha=0.15, lw=0)
         ax.set_ylabel(name)
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3, which="both")
-    axes[0].set_title(title)
-    axes[0].legend(fontsize=7, ncol=2, loc="upper left")
-    axes[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish_log_panels(fig, axes, title, path, ncol=2)
 
 
 def plot_tuning(
@@ -223,10 +216,17 @@ def plot_nees(
             if name in blocks:
                 ax.plot(t, blocks[name] / runs, color=f"C{k}", lw=1.0, label=method)
         ax.set_ylabel(f"{name}")
+    return _finish_log_panels(fig, axes, title, path, ncol=3)
+
+
+def _finish_log_panels(fig: Any, axes: Any, title: str, path: Path, ncol: int) -> Path:
+    """Log y axes and grids on every panel, title and legend on the first, time label on the
+    last; save at 110 dpi and close.  Returns ``path``."""
+    for ax in axes:
         ax.set_yscale("log")
         ax.grid(alpha=0.3, which="both")
     axes[0].set_title(title)
-    axes[0].legend(fontsize=7, ncol=3, loc="upper left")
+    axes[0].legend(fontsize=7, ncol=ncol, loc="upper left")
     axes[-1].set_xlabel("time [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
