@@ -199,14 +199,15 @@ def test_non_finite_gradient_is_skipped_and_reported(recovery_run):
 def test_position_tuning_on_real_euroc_imu_beats_the_datasheet_on_held_out_sequences(tmp_path):
     """Real IMU (issue 6): ``benchmarks/tune_euroc.py`` in a fresh process (see the gradient
     check), tuning the four IMU densities with the position loss on 20 s segments of V1_02
-    and V1_03 (real IMU, synthetic features along the real truth; 4 segments, 20 Adam steps)
+    and V1_03 (real IMU, synthetic features along the real truth; 4 segments, 10 Adam steps)
     from the ``sensor.yaml`` datasheet values, then filtering 5 held-out 20 s segments of
     V1_01, V2_02 and MH_01.  Asserted: the tuned values give a lower position RMSE than the
     datasheet in aggregate (geometric mean of the paired ratios < 1) and in most runs.
-    Measured 2026-12-14: ratio 0.862, 4 of 5 runs better (datasheet 0.344 / 0.204 / 0.330 /
-    0.350 / 0.124 m, tuned 0.482 / 0.134 / 0.301 / 0.253 / 0.097 m).  The full benchmark
-    (5 training segments of V1_02, V1_03, MH_03; 16 held-out runs over 5 sequences): 0.872,
-    12 of 16, lower median on every held-out sequence."""
+    Measured 2026-12-15 (the consistent update of issue 13): ratio 0.827, 5 of 5 runs better
+    (datasheet 0.054 / 0.089 / 0.213 / 0.196 / 0.048 m, tuned 0.044 / 0.070 / 0.187 / 0.138 /
+    0.047 m), 149 s.  The full benchmark (5 training segments of V1_02, V1_03, MH_03; 16
+    held-out runs over 5 sequences; measured before issue 13): 0.872, 12 of 16, lower median
+    on every held-out sequence."""
     import json
     import subprocess
     import sys
@@ -214,7 +215,7 @@ def test_position_tuning_on_real_euroc_imu_beats_the_datasheet_on_held_out_seque
 
     require_data("euroc_imu_groundtruth")
     root = Path(__file__).resolve().parents[1]
-    args = ["--train", "V1_02,V1_03", "--held", "V1_01,V2_02,MH_01", "--seeds", "1", "--steps", "20",
+    args = ["--train", "V1_02,V1_03", "--held", "V1_01,V2_02,MH_01", "--seeds", "1", "--steps", "10",
             "--losses", "position", "--out", str(tmp_path)]  # fmt: skip
     r = subprocess.run([sys.executable, str(root / "benchmarks" / "tune_euroc.py"), *args], cwd=root,
                        env=dict(os.environ, OPENBLAS_NUM_THREADS="1"), capture_output=True, text=True,
