@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 
 from jaxnav.experiments import filter_noise, simulated_batch
 from jaxnav.filter import FilterConfig
@@ -90,17 +89,17 @@ def test_noise_params_round_trip():
 
 
 def _gradient_check() -> None:
-    """``check_grads`` (forward and reverse mode, first order) of the three losses of one
-    filtered sequence (stacked into one vector: one set of compiles) with respect to all six
-    log parameters, at a point 2x off the truth.
+    """Forward and reverse mode (first order) of the three losses of one filtered sequence
+    (stacked into one vector: one set of compiles) with respect to all six log parameters, at
+    a point 2x off the truth, checked as ``jax.test_util.check_grads`` does it.
 
-    check_grads compares the JVP with central finite differences (step 1e-4 in log-sigma).  In
-    float64 the central-difference truncation error is about eps^2 |f'''| / 6, 1e-8 relative
-    here, so rtol = 1e-5 leaves room for that and still catches a wrong derivative (a missing
-    chain-rule term is an O(1) relative error).  Reverse mode is then checked the way
+    The JVP along random directions is compared with central finite differences (step 1e-4
+    in log-sigma).  In float64 the central-difference truncation error is about
+    eps^2 |f'''| / 6, 1e-8 relative here, so rtol = 1e-5 leaves room for that and still
+    catches a wrong derivative (a missing chain-rule term is an O(1) relative error).  Reverse mode is then checked the way
     check_grads' "rev" mode does it, ``<w, J v>`` (JVP) against ``<Jᵀ w, v>`` (VJP) for random
-    ``v``, ``w``, but with the VJP inside ``jit``: check_grads transposes the jitted function
-    eagerly, and compiling that separate backward program crashed XLA:CPU once in CI
+    ``v``, ``w``, but with the JVP and VJP inside ``jit``: check_grads transposes the jitted
+    function eagerly, and compiling that separate backward program crashed XLA:CPU once in CI
     (segmentation fault in ``backend_compile``).  No χ² gate: gating makes the losses
     piecewise in the set of features used.
     """
@@ -114,12 +113,17 @@ def _gradient_check() -> None:
         return jnp.stack([finish_loss(n, jnp.divide(*loss_terms(n, out, tr))) for n in LOSSES])
 
     assert np.all(np.isfinite(np.asarray(losses(p))))
-    check_grads(losses, (p,), order=1, modes=("fwd",), eps=1e-4, atol=1e-6, rtol=1e-5)
     rng = np.random.default_rng(0)
     jvp = jax.jit(lambda q, v: jax.jvp(losses, (q,), (v,))[1])
     vjp = jax.jit(lambda q, w: jax.vjp(losses, q)[1](w)[0])
+    eps = 1e-4
     for _ in range(2):
         v = NoiseParams._make(jnp.asarray(x) for x in rng.standard_normal(6))
+        # forward mode against central differences along v, check_grads' "fwd" criterion
+        # (one compiled JVP shared with the reverse-mode check below)
+        shift = lambda k: NoiseParams._make(a + k * eps * b for a, b in zip(p, v, strict=True))  # noqa: B023, E731
+        fd = (np.asarray(losses(shift(1.0))) - np.asarray(losses(shift(-1.0)))) / (2 * eps)
+        np.testing.assert_allclose(np.asarray(jvp(p, v)), fd, rtol=1e-5, atol=1e-6)
         w = jnp.asarray(rng.standard_normal(3))
         lhs = float(jnp.dot(w, jvp(p, v)))
         rhs = float(sum(a * b for a, b in zip(vjp(p, w), v, strict=True)))
