@@ -96,12 +96,12 @@ def _gradient_check() -> None:
     The JVP along random directions is compared with central finite differences (step 1e-4
     in log-sigma).  In float64 the central-difference truncation error is about
     eps^2 |f'''| / 6, 1e-8 relative here, so rtol = 1e-5 leaves room for that and still
-    catches a wrong derivative (a missing chain-rule term is an O(1) relative error).  Reverse mode is then checked the way
-    check_grads' "rev" mode does it, ``<w, J v>`` (JVP) against ``<Jᵀ w, v>`` (VJP) for random
-    ``v``, ``w``, but with the JVP and VJP inside ``jit``: check_grads transposes the jitted
-    function eagerly, and compiling that separate backward program crashed XLA:CPU once in CI
-    (segmentation fault in ``backend_compile``).  No χ² gate: gating makes the losses
-    piecewise in the set of features used.
+    catches a wrong derivative (a missing chain-rule term is an O(1) relative error).
+    Reverse mode is then checked the way check_grads' "rev" mode does it, ``<w, J v>`` (JVP)
+    against ``<Jᵀ w, v>`` (VJP) for random ``v``, ``w``, but with the JVP and VJP inside
+    ``jit``: check_grads transposes the jitted function eagerly, and compiling that separate
+    backward program crashed XLA:CPU once in CI (segmentation fault in ``backend_compile``).
+    No χ² gate: gating makes the losses piecewise in the set of features used.
     """
     _, inputs, truth = simulated_batch(MEMS.replace(duration=3.0, max_features=12), [3])
     inp, tr = jax.tree.map(lambda x: x[0], (inputs, truth))
