@@ -96,6 +96,14 @@ class PipelineError(ValueError):
     """Unusable input for ``jaxnav run`` (the message says what and where)."""
 
 
+def _no_calibration(seq: Sequence) -> str:
+    """The error for a sequence without camera calibration, naming the file the reader looked
+    for (its note, e.g. ``no camera calibration (<folder>/mav0/cam0/sensor.yaml absent)``)."""
+    said = [n for n in seq.notes if "camera calibration" in n]
+    where = said[0] if said else "no camera calibration"
+    return f"{seq.name}: {where}; cam0 intrinsics and T_BS are needed"
+
+
 # ---- IMU between keyframes ---------------------------------------------------------------
 
 
@@ -449,7 +457,7 @@ def prepare(
                          "the mean specific force, no lever arm) over a floor field at z = 0")  # fmt: skip
         else:
             if seq.camera is None or seq.R_cb is None or seq.lever_arm is None:
-                raise PipelineError(f"{seq.name}: no camera calibration (cam0 intrinsics and T_BS are needed)")
+                raise PipelineError(_no_calibration(seq))
             from dataclasses import replace
 
             cam = replace(seq.camera, distortion=(0.0, 0.0, 0.0, 0.0))
@@ -558,7 +566,7 @@ def _image_triplets(seq, kf_t, max_features, cache_dir, say, descriptor="sift"):
     if not seq.image_files or seq.cam_t is None:
         raise PipelineError(f"{seq.name}: --features images needs an ASL folder with cam0/data.csv and images")
     if seq.camera is None or seq.R_cb is None or seq.lever_arm is None:
-        raise PipelineError(f"{seq.name}: no camera calibration (cam0/sensor.yaml)")
+        raise PipelineError(_no_calibration(seq))
     cam_t = np.asarray(seq.cam_t)
     frames = []
     for x in kf_t:

@@ -302,6 +302,7 @@ def test_cmd_run_missing_calibration_and_bad_imu_rows(tmp_path):
     with pytest.raises(SystemExit) as e:
         pl.cmd_run(_args(dataset="euroc", path=str(tmp_path / "seq"), out=str(tmp_path / "o")))
     assert "no camera calibration" in str(e.value.code)
+    assert str(mav0 / "cam0" / "sensor.yaml") in str(e.value.code)  # the file it looked for
     rows[50] = f"{t[50]},nan,0,0,0,0,9.81"
     (mav0 / "imu0" / "data.csv").write_text("\n".join(rows) + "\n")
     with pytest.raises(SystemExit) as e:
