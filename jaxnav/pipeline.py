@@ -14,8 +14,10 @@ Data sources and features (``--features``):
   :func:`jaxnav.vision.render_view` along the Vicon trajectory, through the same front end.
 
 The filter (:func:`jaxnav.filter.run_filter`) takes keyframes every ``keyframe_every``
-camera frames; the real IMU between keyframes is split exactly at the keyframe times and
-padded with ``dt = 0`` steps to a common length (:func:`imu_intervals`).  Every method runs
+listed camera frames (default: the count closest to :data:`KEYFRAME_SPACING_S` at the
+median interval of the listed frame times, so a folder with every second frame or with
+dropped frames gets the same spacing); the real IMU between keyframes is split exactly at
+the keyframe times and padded with ``dt = 0`` steps to a common length (:func:`imu_intervals`).  Every method runs
 on the same inputs; :func:`run_pipeline` returns the per-method results and
 :func:`write_outputs` writes ``report.json``, one TUM trajectory per method and the figures
 (matched features, update time and position error per update, as the paper's Figures 5-7).
@@ -70,6 +72,7 @@ if TYPE_CHECKING:
     from jaxnav.types import Sequence
 
 METHODS = ("ins", "epipolar", "threeview", "trifocal")
+KEYFRAME_SPACING_S = 0.2  # default keyframe spacing (the paper's 5 Hz), s
 DATASETS = ("euroc", "tumvi", "sfly", "eqvio")
 FEATURES = ("synthetic", "tracks", "images", "rendered")
 
@@ -387,6 +390,17 @@ def _blackout_mask(kf_t: np.ndarray, windows: list[tuple[float, float]] | None) 
     return m
 
 
+def default_keyframe_every(cam_t: np.ndarray) -> int:
+    """Listed camera frames per keyframe for a spacing of :data:`KEYFRAME_SPACING_S`: the
+    nearest integer to the spacing over the median interval of the frame times ``cam_t``
+    (s, ``(F,)``), at least 1 (10 for a 50 Hz camera, 4 at 20 Hz, 2 at 10 Hz)."""
+    dt = np.diff(np.asarray(cam_t, dtype=float))
+    dt = dt[dt > 0]
+    if dt.size == 0:
+        return 1
+    return max(1, round(KEYFRAME_SPACING_S / float(np.median(dt))))
+
+
 def prepare(
     dataset: str, seq, *, features: str = "synthetic", tracks=None, start: float | None = 0.0,  # noqa: ANN001
     duration: float | None = None, keyframe_every: int | None = None, max_features: int = 48,
@@ -425,7 +439,7 @@ def prepare(
         cam_t = np.asarray(tracks.t)
     else:
         cam_t = camera_times(seq, dataset)
-    every = keyframe_every or (10 if dataset == "sfly" else 4)
+    every = keyframe_every or default_keyframe_every(cam_t)
     if start is None:
         t_begin = max(float(seq.t[0]), float(seq.truth.t[0]))
         start = max(0.0, motion_onset(seq.truth) - 0.25 - t_begin)
@@ -439,9 +453,13 @@ def prepare(
     sigma = pixel_sigma if pixel_sigma is not None else (1.5 if features in ("tracks", "images") else 1.0)
     extra: dict = {
         "keyframe_every": every,
+        "keyframe_spacing_s": float(np.median(np.diff(kf_t))) if K > 1 else None,
         "camera_frames_in_window": int(((cam_t >= kf_t[0]) & (cam_t <= kf_t[-1])).sum()),
     }
-    say(f"{K} keyframes over {kf_t[-1] - kf_t[0]:.1f} s (every {every} camera frames), features: {features}")
+    say(
+        f"{K} keyframes over {kf_t[-1] - kf_t[0]:.1f} s (every {every} camera frames, "
+        f"{extra['keyframe_spacing_s'] or 0.0:.3f} s apart), features: {features}"
+    )
 
     if features == "synthetic":
         from jaxnav.sim.along import downward_R_cb, synthetic_along
@@ -979,7 +997,8 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:  # noqa: ANN001
         "--keyframe-every",
         type=int,
         default=None,
-        help="camera frames per keyframe (default 10 for sfly's 50 Hz, 4 for 20 Hz cameras: 0.2 s)",
+        help="listed camera frames per keyframe (default: 0.2 s apart at the median interval of the frame times, "
+        "e.g. 10 at 50 Hz, 4 at 20 Hz, 2 at 10 Hz)",
     )
     r.add_argument("--max-features", type=int, default=48, help="feature slots per update (default 48)")
     r.add_argument("--pixel-sigma", type=float, default=None, help="image noise, px (1; 1.5 for real features)")

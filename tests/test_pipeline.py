@@ -522,3 +522,16 @@ def test_loop_triplets_need_a_config_that_keeps_keyframes():
     bad = inputs._replace(schedule=sch._replace(do_loop=jnp.asarray(np.arange(sch.do_loop.shape[0]) == 3)))
     with pytest.raises(ValueError, match="do_loop.*updates = 'sequential'"):
         run_filter(bad, FilterConfig(), filter_noise(cfg))
+
+
+def test_default_keyframe_spacing_follows_the_frame_times():
+    """0.2 s keyframes whatever the listed frame rate (issue 14): 10 frames at 50 Hz, 4 at
+    20 Hz, 2 at 10 Hz (a folder holding every second 20 Hz frame), and dropped frames do not
+    move the median interval."""
+    t = np.arange(0.0, 10.0, 0.05)
+    assert pl.default_keyframe_every(np.arange(0.0, 10.0, 0.02)) == 10
+    assert pl.default_keyframe_every(t) == 4
+    assert pl.default_keyframe_every(t[::2]) == 2
+    dropped = np.delete(t, np.arange(5, 200, 17))  # 6 % of the frames missing
+    assert pl.default_keyframe_every(dropped) == 4
+    assert pl.default_keyframe_every(np.array([1.0])) == 1
