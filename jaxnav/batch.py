@@ -292,13 +292,12 @@ def local_rows(x: Array) -> np.ndarray:
 def _worker_init() -> None:
     """Runs first in each spawned worker: one CPU device, single-threaded Eigen and BLAS."""
     flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", ""))
-    if "xla_cpu_multi_thread_eigen" not in flags:
-        flags += " --xla_cpu_multi_thread_eigen=false"
     os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=1").strip()
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     from jaxnav.jax_setup import configure_jax
 
-    configure_jax()  # the parent's JAXNAV_CACHE_DIR (or "off") is inherited
+    # float64, single-threaded Eigen and the parent's JAXNAV_CACHE_DIR (or "off"), inherited
+    configure_jax()
 
 
 def _worker_run(args: tuple) -> FilterOutput:
