@@ -413,7 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_tune)
 
     from jaxnav.batch import add_batch_parser
-    from jaxnav.pipeline import add_run_parser
+    from jaxnav.run_cli import add_run_parser
 
     add_run_parser(sub)
     add_batch_parser(sub)

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from jaxnav import pipeline as pl
+from jaxnav import run_cli, run_outputs
 from jaxnav.sim import along
 
 from .conftest import require_data
@@ -237,7 +238,7 @@ def test_euroc_v101_synthetic_runs_finite_beats_ins_and_writes_outputs(tmp_path)
     ins, tri = _ate(prep, res["ins"]), _ate(prep, res["trifocal"])
     print(f"\nEuRoC V1_01 ATE: ins {ins:.3f} m, trifocal {tri:.3f} m ({ins / tri:.1f}x)")
     assert res["trifocal"].finite and tri < ins / 3
-    rep = pl.write_outputs(tmp_path, prep, res)
+    rep = run_outputs.write_outputs(tmp_path, prep, res)
     on_disk = json.loads((tmp_path / "report.json").read_text())
     assert on_disk["methods"]["trifocal"]["ate_rmse_m"] == pytest.approx(tri)
     for key in ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "update_time_ms_median",
@@ -269,7 +270,7 @@ def test_eqvio_real_tracks_run_finite_and_beat_ins():
 def _args(**kw) -> argparse.Namespace:
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="command")
-    pl.add_run_parser(sub)
+    run_cli.add_run_parser(sub)
     argv = ["run", kw.pop("dataset"), kw.pop("path")]
     for k, v in kw.items():
         argv += [f"--{k}"] if v is True else [f"--{k}", str(v)]
@@ -279,10 +280,10 @@ def _args(**kw) -> argparse.Namespace:
 def test_cmd_run_missing_path_exits_with_a_clear_message(tmp_path):
     missing = tmp_path / "no_such_folder"
     with pytest.raises(SystemExit) as e:
-        pl.cmd_run(_args(dataset="euroc", path=str(missing), out=str(tmp_path / "o1")))
+        run_cli.cmd_run(_args(dataset="euroc", path=str(missing), out=str(tmp_path / "o1")))
     assert str(missing) in str(e.value.code) and "does not exist" in str(e.value.code)
     with pytest.raises(SystemExit) as e:
-        pl.cmd_run(_args(dataset="sfly", path=str(missing), out=str(tmp_path / "o2")))
+        run_cli.cmd_run(_args(dataset="sfly", path=str(missing), out=str(tmp_path / "o2")))
     assert str(missing) in str(e.value.code)
 
 
@@ -300,13 +301,13 @@ def test_cmd_run_missing_calibration_and_bad_imu_rows(tmp_path):
     (mav0 / "state_groundtruth_estimate0" / "data.csv").write_text("\n".join(gt) + "\n")
     (mav0 / "cam0" / "data.csv").write_text("\n".join(f"{ti},{ti}.png" for ti in t[::10]) + "\n")
     with pytest.raises(SystemExit) as e:
-        pl.cmd_run(_args(dataset="euroc", path=str(tmp_path / "seq"), out=str(tmp_path / "o")))
+        run_cli.cmd_run(_args(dataset="euroc", path=str(tmp_path / "seq"), out=str(tmp_path / "o")))
     assert "no camera calibration" in str(e.value.code)
     assert str(mav0 / "cam0" / "sensor.yaml") in str(e.value.code)  # the file it looked for
     rows[50] = f"{t[50]},nan,0,0,0,0,9.81"
     (mav0 / "imu0" / "data.csv").write_text("\n".join(rows) + "\n")
     with pytest.raises(SystemExit) as e:
-        pl.cmd_run(_args(dataset="euroc", path=str(tmp_path / "seq"), out=str(tmp_path / "o"), force=True))
+        run_cli.cmd_run(_args(dataset="euroc", path=str(tmp_path / "seq"), out=str(tmp_path / "o"), force=True))
     assert "data.csv" in str(e.value.code)
 
 
@@ -316,7 +317,7 @@ def test_cmd_run_refuses_a_non_empty_out(tmp_path):
     out.mkdir()
     (out / "x").write_text("keep")
     with pytest.raises(SystemExit) as e:
-        pl.cmd_run(_args(dataset="sfly", path="shared", out=str(out)))
+        run_cli.cmd_run(_args(dataset="sfly", path="shared", out=str(out)))
     assert "not empty" in str(e.value.code)
 
 

@@ -1,0 +1,146 @@
+"""``jaxnav run``: its argument parser and command (load, prepare, run every method, write
+the report, trajectories and figures)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from jaxnav._cli_util import add_cache_argument, configure_jax, prepare_out
+from jaxnav.pipeline import FEATURES, METHODS, prepare, run_pipeline
+from jaxnav.run_data import DATASETS, load_dataset
+from jaxnav.run_outputs import write_outputs
+
+
+def add_run_parser(subparsers) -> argparse.ArgumentParser:  # noqa: ANN001
+    """Add ``run`` to a ``jaxnav`` sub-command parser set."""
+    r = subparsers.add_parser("run", help="run every method on a real sequence (real IMU and ground truth)")
+    r.add_argument("dataset", choices=DATASETS, help="euroc, tumvi, sfly or eqvio")
+    r.add_argument("path", help="dataset folder or file, or 'shared' (euroc/tumvi: also V1_01, room1, ...)")
+    r.add_argument(
+        "--method", default="all", help="all (default) or a comma list of ins, epipolar, threeview, trifocal"
+    )
+    r.add_argument(
+        "--features",
+        default=None,
+        choices=FEATURES,
+        help="synthetic (default; tracks for eqvio), tracks, images (EuRoC ASL images), rendered (sfly)",
+    )
+    r.add_argument(
+        "--start",
+        default="auto",
+        help="seconds to skip after the start of IMU and truth, or auto (default: 0.25 s before the motion onset)",
+    )
+    r.add_argument("--duration", type=float, default=None, help="seconds to process (default: all)")
+    r.add_argument(
+        "--keyframe-every",
+        type=int,
+        default=None,
+        help="listed camera frames per keyframe (default: 0.2 s apart at the median interval of the frame times, "
+        "e.g. 10 at 50 Hz, 4 at 20 Hz, 2 at 10 Hz)",
+    )
+    r.add_argument("--max-features", type=int, default=48, help="feature slots per update (default 48)")
+    r.add_argument("--pixel-sigma", type=float, default=None, help="image noise, px (1; 1.5 for real features)")
+    r.add_argument(
+        "--updates",
+        default="sequential",
+        choices=("sequential", "both"),
+        help="sequential triplets, or also loop triplets where the sequence revisits a place",
+    )
+    r.add_argument(
+        "--descriptor",
+        default="sift",
+        choices=("sift", "icimgp"),
+        help="descriptor for --features images/rendered (icimgp: the reconstruction in jaxnav.vision.icimgp)",
+    )
+    r.add_argument("--loop-min-age", type=float, default=10.0, help="a loop pair is at least this many s older")
+    r.add_argument("--imu-noise-scale", type=float, default=1.0, help="multiply the IMU noise densities")
+    r.add_argument("--groundtruth", default=None, help="ground-truth file overriding the dataset's")
+    r.add_argument("--drop-bad-rows", action="store_true", help="drop malformed data rows instead of stopping")
+    r.add_argument("--no-timing", action="store_true", help="skip the per-update timing")
+    r.add_argument("--seed", type=int, default=0, help="seed of the synthetic landmarks and pixel noise")
+    r.add_argument("--out", default=None, help="output folder (default runs/run-<dataset>-<time>)")
+    r.add_argument("--force", action="store_true", help="write into a non-empty output folder")
+    add_cache_argument(r)
+    r.set_defaults(func=cmd_run)
+    return r
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``jaxnav run``: load, prepare, run every method, write report, trajectories, figures."""
+    from datetime import datetime
+
+    cache = configure_jax(args)
+    methods = METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
+    for m in methods:
+        if m not in METHODS:
+            raise SystemExit(f"jaxnav: --method {m!r}: choose 'all' or a comma list of {', '.join(METHODS)}")
+    if args.duration is not None and args.duration <= 0:
+        raise SystemExit("jaxnav: --duration must be positive")
+    if args.keyframe_every is not None and args.keyframe_every < 1:
+        raise SystemExit("jaxnav: --keyframe-every must be at least 1")
+    if args.max_features < 1:
+        raise SystemExit("jaxnav: --max-features must be at least 1")
+    features = args.features or ("tracks" if args.dataset == "eqvio" else "synthetic")
+    if str(args.start) == "auto":
+        start = None
+    else:
+        try:
+            start = float(args.start)
+        except ValueError:
+            raise SystemExit(f"jaxnav: --start {args.start!r}: give seconds or 'auto'") from None
+        if start < 0:
+            raise SystemExit("jaxnav: --start must not be negative")
+    t0 = time.perf_counter()
+
+    def say(msg: str) -> None:
+        print(f"[jaxnav] {msg} ({time.perf_counter() - t0:.1f} s)", flush=True)
+
+    try:
+        seq, tracks = load_dataset(args.dataset, args.path, drop_bad_rows=args.drop_bad_rows,
+                                   groundtruth=args.groundtruth)  # fmt: skip
+        say(f"read {args.dataset} {seq.name}: {len(seq)} IMU samples over {seq.duration:.1f} s")
+        out = Path(args.out) if args.out else Path("runs") / f"run-{args.dataset}-{datetime.now():%Y%m%d-%H%M%S}"
+        prepare_out(out, args.force)
+        prep = prepare(
+            args.dataset, seq, features=features, tracks=tracks, start=start, duration=args.duration,
+            keyframe_every=args.keyframe_every, max_features=args.max_features, pixel_sigma=args.pixel_sigma,
+            seed=args.seed, updates=args.updates, imu_noise_scale=args.imu_noise_scale, progress=say,
+            descriptor=args.descriptor, loop_min_age=args.loop_min_age,
+        )  # fmt: skip
+    except (ValueError, OSError) as e:  # PipelineError, the readers' DataError, a missing file
+        raise SystemExit(f"jaxnav: {e}") from None
+    for n in prep.notes:
+        if n.startswith("IMU:") or "dropped" in n:
+            print(f"[jaxnav] note: {n}", flush=True)
+    sk = prep.extra.get("skipped_triplets", {})
+    if sk:
+        print(f"[jaxnav] triplets not scheduled: {sk}", flush=True)
+    prep.extra["compile_cache_dir"] = cache
+    results = run_pipeline(prep, methods, timing=not args.no_timing, progress=say)
+    bad = [m for m, r in results.items() if not r.finite]
+    rep = write_outputs(out, prep, results)
+    for m, entry in rep["methods"].items():
+        resp = entry.get("joint_test_responses", {})
+        if any(resp.values()):
+            n_inf, n_skip = resp.get("inflated", 0), resp.get("skipped", 0)
+            print(f"[jaxnav] {m}: {n_inf} update(s) failed the joint NIS test and had their image noise inflated, "
+                  f"{n_skip} were skipped (FilterConfig.on_inconsistent)", flush=True)  # fmt: skip
+    rows = [("method", "ATE [m]", "ATE SE3 [m]", "final [m]", "features", "update ms")]
+    for m, entry in rep["methods"].items():
+        f = lambda x, d=3: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
+        rows.append((m, f(entry["ate_rmse_m"]), f(entry["ate_rmse_se3_m"]), f(entry["final_position_error_m"]),
+                     f(entry["features_per_update_mean"], 1), f(entry["update_time_ms_median"], 2)))  # fmt: skip
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    print()
+    for k, r in enumerate(rows):
+        print("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))
+        if k == 0:
+            print("  ".join("-" * w for w in widths))
+    print(f"\n[jaxnav] wrote {out}/report.json, trajectory_*.tum and figures ({time.perf_counter() - t0:.1f} s)")
+    if bad:
+        print(f"[jaxnav] warning: non-finite output for {', '.join(bad)} (no trajectory written)", file=sys.stderr)
+        return 1
+    return 0
