@@ -412,7 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_cache_argument(t)
     t.set_defaults(func=cmd_tune)
 
-    from jaxnav.batch import add_batch_parser
+    from jaxnav.batch_manifest import add_batch_parser
     from jaxnav.run_cli import add_run_parser
 
     add_run_parser(sub)

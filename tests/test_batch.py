@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxnav import batch
+from jaxnav import batch, batch_manifest
 from jaxnav.experiments import filter_noise, simulated_batch
 from jaxnav.filter import FilterConfig, run_filter
 from jaxnav.sim import get_preset
@@ -164,7 +164,7 @@ def test_padded_sequences_match_each_run_alone() -> None:
     entries = [{"name": "a", "preset": "paper-loop", "seed": 5, "duration": 4.0, "sim": {"max_features": 16}},
                {"name": "b", "preset": "paper-loop", "seed": 6, "duration": 3.0,
                 "sim": {"max_features": 16, "keyframe_every": 5}}]  # fmt: skip
-    seqs, noise = [batch.load_sequence(e).inputs for e in entries], filter_noise(CFG)
+    seqs, noise = [batch_manifest.load_sequence(e).inputs for e in entries], filter_noise(CFG)
     stacked, mask = batch.pad_sequences(seqs)
     K = [s.schedule.do_seq.shape[0] for s in seqs]
     assert mask.shape == (2, max(K)) and mask.sum(axis=1).tolist() == K
@@ -191,7 +191,7 @@ def _entries(n: int) -> list[dict]:
 
 def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[str] = []
-    real = batch._default_runner
+    real = batch_manifest._default_runner
 
     class Interrupted(Exception):
         pass
@@ -204,7 +204,7 @@ def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pyte
 
     out = tmp_path / "out"
     with pytest.raises(Interrupted):
-        batch.run_manifest(_entries(3), out, batch_size=1, runner=interrupted, progress=None)
+        batch_manifest.run_manifest(_entries(3), out, batch_size=1, runner=interrupted, progress=None)
     assert calls == ["pl-0"]
     rep0 = json.loads((out / "sequences" / "pl-0.json").read_text())
     assert rep0["complete"] and rep0["ate_m"] > 0
@@ -219,9 +219,9 @@ def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pyte
         calls.extend(s.name for s in seqs)
         return real(seqs)
 
-    monkeypatch.setattr(batch, "_default_runner", counting)
+    monkeypatch.setattr(batch_manifest, "_default_runner", counting)
     args = argparse.Namespace(manifest=str(manifest), out=str(out), batch_size=2, devices=None, workers=0)
-    assert batch.cmd_batch(args) == 0
+    assert batch_manifest.cmd_batch(args) == 0
     assert sorted(calls) == ["pl-1", "pl-2"]  # pl-0 was not redone
     rows = list(__import__("csv").DictReader(open(out / "summary.csv")))
     assert [r["name"] for r in rows] == ["pl-0", "pl-1", "pl-2"]
@@ -232,32 +232,33 @@ def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pyte
 
     # a third call does nothing; a truncated report is redone
     calls.clear()
-    assert batch.cmd_batch(args) == 0
+    assert batch_manifest.cmd_batch(args) == 0
     assert calls == []
     (out / "sequences" / "pl-1.json").write_text('{"name": "pl-1", "comp')
-    assert batch.cmd_batch(args) == 0
+    assert batch_manifest.cmd_batch(args) == 0
     assert calls == ["pl-1"]
 
 
 def test_manifest_real_data_hook_and_validation(tmp_path: Path, reference) -> None:  # noqa: ANN001
-    with pytest.raises(batch.NotSupportedError, match="not supported yet"):
-        batch.load_sequence({"name": "mh01", "dataset": "euroc", "path": "/data/MH_01"})
+    with pytest.raises(batch_manifest.NotSupportedError, match="not supported yet"):
+        batch_manifest.load_sequence({"name": "mh01", "dataset": "euroc", "path": "/data/MH_01"})
     d = tmp_path / "m"
     d.mkdir()
     (d / "a.json").write_text(json.dumps({"preset": "paper-loop", "seed": 1}))
     (d / "b.json").write_text(
         json.dumps([{"name": "x", "preset": "paper-loop"}, {"name": "y", "preset": "paper-loop"}])
     )
-    assert [e["name"] for e in batch.read_manifest(d)] == ["a", "x", "y"]
+    assert [e["name"] for e in batch_manifest.read_manifest(d)] == ["a", "x", "y"]
     (d / "c.json").write_text(json.dumps({"name": "x", "preset": "paper-loop"}))
     with pytest.raises(ValueError, match="twice"):
-        batch.read_manifest(d)
+        batch_manifest.read_manifest(d)
     with pytest.raises(ValueError, match="unknown keys"):
-        batch.load_sequence({"name": "z", "preset": "paper-loop", "sede": 3})
+        batch_manifest.load_sequence({"name": "z", "preset": "paper-loop", "sede": 3})
     m = tmp_path / "bad.json"
     m.write_text(json.dumps([{"name": "e", "dataset": "euroc", "path": "x"}]))
     with pytest.raises(SystemExit, match="not supported yet"):
-        batch.cmd_batch(argparse.Namespace(manifest=str(m), out=str(tmp_path / "o"), batch_size=None, devices=None))
+        args = argparse.Namespace(manifest=str(m), out=str(tmp_path / "o"), batch_size=None, devices=None)
+        batch_manifest.cmd_batch(args)
     with pytest.raises(ValueError, match="same leading batch axis"):
         batch.run_many(reference[0]._replace(P0=reference[0].P0[:1]), FCFG, filter_noise(CFG))
 

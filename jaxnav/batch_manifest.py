@@ -1,0 +1,414 @@
+"""``jaxnav batch MANIFEST --out DIR``: every sequence of a manifest through
+:func:`jaxnav.batch.run_many` (or a :class:`jaxnav.batch.WorkerPool`), one report per
+sequence written atomically, resumable (the manifest format and the outputs are described in
+:mod:`jaxnav.batch`).  Datasets are added with :func:`register_dataset`."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from jaxnav.batch import WorkerPool, configure_host_devices, run_many, to_host
+from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput
+
+
+class NotSupportedError(ValueError):
+    """A manifest entry of a kind this version cannot run yet."""
+
+
+@dataclass
+class LoadedSequence:
+    """One manifest entry made ready to filter: unbatched ``inputs``, keyframe truth positions
+    ``true_p (K, 3)``, keyframe times ``kf_t (K,)``, and the filter's ``config`` and ``noise``."""
+
+    name: str
+    entry: dict
+    inputs: FilterInputs
+    true_p: np.ndarray
+    kf_t: np.ndarray
+    config: FilterConfig
+    noise: FilterNoise
+
+    @property
+    def imu_steps(self) -> int:
+        return int(self.inputs.dts.shape[0])
+
+    def group_key(self) -> tuple:
+        """Sequences with equal keys can be filtered in one batch (same program, same noise)."""
+        shapes = tuple((tuple(x.shape), str(x.dtype)) for x in jax.tree.leaves(self.inputs))
+        noise = tuple(np.asarray(x).tobytes() for x in jax.tree.leaves(self.noise))
+        return (self.config, shapes, noise)
+
+
+DatasetLoader = Callable[[dict], LoadedSequence]
+_DATASETS: dict[str, DatasetLoader] = {}
+
+
+def register_dataset(name: str, loader: DatasetLoader) -> None:
+    """Register the loader of real-data manifest entries ``{"dataset": name, ...}``: it gets the
+    entry (with ``name``) and returns a :class:`LoadedSequence` (inputs, truth, config, noise)."""
+    _DATASETS[name] = loader
+
+
+_SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "filter", "independent_noise"}
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+_WORLDS: dict[Any, tuple] = {}
+_SIMULATE: list[Callable] = []
+
+
+def _world(cfg: Any) -> tuple:
+    """``(world, arrays)`` of a SimConfig, built once per config (entries share worlds)."""
+    from jaxnav.sim import build_world, world_arrays
+
+    if cfg not in _WORLDS:
+        if len(_WORLDS) >= 8:
+            _WORLDS.pop(next(iter(_WORLDS)))
+        w = build_world(cfg)
+        _WORLDS[cfg] = (w, world_arrays(w))
+    return _WORLDS[cfg]
+
+
+def _simulate(arrays: Any, seed: int, cfg: Any) -> Any:
+    from jaxnav.sim import simulate_run
+
+    if not _SIMULATE:
+        _SIMULATE.append(jax.jit(simulate_run, static_argnames="cfg"))
+    return _SIMULATE[0](arrays, jax.random.key(seed), cfg=cfg)
+
+
+def _sim_sequence(entry: dict) -> LoadedSequence:
+    from jaxnav.experiments import filter_config, filter_inputs, filter_noise, keyframe_truth
+    from jaxnav.sim import get_preset
+
+    extra = set(entry) - _SIM_KEYS
+    if extra:
+        raise ValueError(
+            f"entry {entry['name']!r}: unknown keys {sorted(extra)}; simulated entries take {sorted(_SIM_KEYS)}"
+        )
+    cfg = get_preset(entry["preset"])
+    changes = dict(entry.get("sim", {}))
+    if "duration" in entry:
+        changes["duration"] = float(entry["duration"])
+    cfg = cfg.replace(**changes) if changes else cfg
+    method, updates = entry.get("method", "trifocal"), entry.get("updates", "sequential")
+    fcfg = filter_config(method, updates, **entry.get("filter", {}))
+    world, arrays = _world(cfg)
+    seed = int(entry.get("seed", 0))
+    run = _simulate(arrays, seed, cfg)
+    key = jax.random.fold_in(jax.random.key(seed), 1) if entry.get("independent_noise", False) else None
+    inputs = filter_inputs(world, arrays, run, fcfg.updates, fresh_noise_key=key)
+    truth = keyframe_truth(world, arrays, run)
+    return LoadedSequence(entry["name"], entry, inputs, np.asarray(truth.p), np.asarray(world.schedule.kf_t),
+                          fcfg, filter_noise(cfg))  # fmt: skip
+
+
+def load_sequence(entry: dict) -> LoadedSequence:
+    """A manifest entry → :class:`LoadedSequence`: simulated (``"preset"``) or real data
+    (``"dataset"``, through :func:`register_dataset`)."""
+    if "dataset" in entry:
+        ds = entry["dataset"]
+        if ds not in _DATASETS:
+            raise NotSupportedError(
+                f"entry {entry.get('name')!r}: real-data entries (dataset {ds!r}) are not supported yet; "
+                f"a loader must be registered with jaxnav.batch_manifest.register_dataset({ds!r}, loader)"
+            )
+        return _DATASETS[ds](entry)
+    if "preset" in entry:
+        return _sim_sequence(entry)
+    raise ValueError(f"entry {entry.get('name')!r} needs a 'preset' (simulated) or a 'dataset' (real data)")
+
+
+def read_manifest(path: str | Path) -> list[dict]:
+    """The entries of a manifest file or folder (see the module docstring), names checked."""
+    path = Path(path)
+    items: list[tuple[dict, str | None]] = []
+
+    def take(doc: Any, stem: str | None, where: Path) -> None:
+        defaults: dict = {}
+        if isinstance(doc, dict) and "sequences" in doc:
+            defaults, doc = doc.get("defaults", {}), doc["sequences"]
+        docs = doc if isinstance(doc, list) else [doc]
+        for d in docs:
+            if not isinstance(d, dict):
+                raise ValueError(f"{where}: every manifest entry must be a JSON object, got {d!r}")
+            items.append(({**defaults, **d}, stem if len(docs) == 1 else None))
+
+    if path.is_dir():
+        files = [path / "manifest.json"] if (path / "manifest.json").exists() else sorted(path.glob("*.json"))
+        if not files:
+            raise ValueError(f"{path}: no manifest.json and no *.json entries")
+    elif path.exists():
+        files = [path]
+    else:
+        raise ValueError(f"manifest {path} not found")
+    for f in files:
+        try:
+            doc = json.loads(f.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{f}: not valid JSON ({err})") from None
+        take(doc, f.stem if path.is_dir() and f.name != "manifest.json" else None, f)
+    entries, names = [], set()
+    for i, (e, stem) in enumerate(items):
+        name = str(e.get("name") or stem or f"seq-{i:03d}")
+        if not _NAME_RE.match(name):
+            raise ValueError(f"sequence name {name!r}: use letters, digits, '.', '_' and '-' only")
+        if name in names:
+            raise ValueError(f"sequence name {name!r} appears twice in the manifest")
+        names.add(name)
+        entries.append({**e, "name": name})
+    return entries
+
+
+def _entry_hash(entry: dict) -> str:
+    return hashlib.sha256(json.dumps(entry, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def report_path(out: Path, name: str) -> Path:
+    return Path(out) / "sequences" / f"{name}.json"
+
+
+def completed_report(out: Path, entry: dict) -> dict | None:
+    """The report of ``entry`` in ``out`` if it is complete and made from the same entry."""
+    try:
+        rep = json.loads(report_path(out, entry["name"]).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if isinstance(rep, dict) and rep.get("complete") is True and rep.get("entry_hash") == _entry_hash(entry):
+        return rep
+    return None
+
+
+Runner = Callable[[list[LoadedSequence]], list[FilterOutput]]
+
+
+def _default_runner(seqs: list[LoadedSequence]) -> list[FilterOutput]:
+    """Filter one group of equal-shape sequences with :func:`run_many`."""
+    from jaxnav.tune import stack_inputs
+
+    out = to_host(run_many(stack_inputs([s.inputs for s in seqs]), seqs[0].config, seqs[0].noise))
+    return [jax.tree.map(lambda x: x[i], out) for i in range(len(seqs))]  # noqa: B023
+
+
+def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: int) -> dict:
+    est = np.asarray(out.nav.p)
+    err = np.linalg.norm(est - s.true_p, axis=-1)
+    dof = np.asarray(out.dof)
+    return {
+        "name": s.name,
+        "entry": s.entry,
+        "entry_hash": _entry_hash(s.entry),
+        "filter_config": dataclasses.asdict(s.config),
+        "keyframes": int(est.shape[0]),
+        "imu_steps": s.imu_steps,
+        "ate_m": float(np.sqrt(np.mean(err**2))),
+        "final_position_error_m": float(err[-1]),
+        "max_position_error_m": float(err.max()),
+        "updates": int(np.sum(dof > 0)),
+        "nis_per_dof": float(np.asarray(out.nis)[dof > 0].sum() / dof.sum()) if dof.sum() else None,
+        "all_finite": bool(np.all(np.asarray(out.finite))),
+        "time_s": run_s,  # share of its batch's wall time (the first batch of a kind compiles)
+        "batch": batch,
+        "devices": jax.device_count(),
+        "trajectory": {
+            "t_s": s.kf_t.round(4).tolist(),
+            "est_p_m": est.round(6).tolist(),
+            "true_p_m": s.true_p.round(6).tolist(),
+        },  # fmt: skip
+        "complete": True,
+    }
+
+
+SUMMARY_COLUMNS = ("name", "source", "keyframes", "imu_steps", "ate_m", "final_position_error_m", "time_s", "status")
+
+
+def _summary_row(rep: dict, status: str) -> dict:
+    e = rep["entry"]
+    src = f"dataset:{e['dataset']}" if "dataset" in e else f"{e.get('preset')}/seed {e.get('seed', 0)}"
+    return {"name": rep["name"], "source": src, "keyframes": rep["keyframes"], "imu_steps": rep["imu_steps"],
+            "ate_m": f"{rep['ate_m']:.4f}", "final_position_error_m": f"{rep['final_position_error_m']:.4f}",
+            "time_s": f"{rep['time_s']:.3f}", "status": status}  # fmt: skip
+
+
+def write_summary(out: Path, rows: list[dict]) -> None:
+    """``summary.csv`` and ``summary.md`` (written atomically)."""
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=SUMMARY_COLUMNS)
+    w.writeheader()
+    w.writerows(rows)
+    _write_atomic(Path(out) / "summary.csv", buf.getvalue())
+    lines = ["| " + " | ".join(SUMMARY_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_COLUMNS)]
+    lines += ["| " + " | ".join(str(r[c]) for c in SUMMARY_COLUMNS) + " |" for r in rows]
+    _write_atomic(Path(out) / "summary.md", "\n".join(lines) + "\n")
+
+
+def run_manifest(
+    entries: list[dict],
+    out: str | Path,
+    *,
+    batch_size: int | None = None,
+    runner: Runner | None = None,
+    workers: int = 0,
+    progress: Callable[[str], None] | None = print,
+) -> list[dict]:
+    """Filter every entry not already done in ``out``; write reports and the summary.
+
+    Sequences with the same filter config, shapes and noise run together in batches of
+    ``batch_size`` (default: the device count) through ``runner`` (default :func:`run_many`);
+    each sequence's report is written as soon as its batch is done, so an interrupted run
+    loses at most one batch.  ``workers > 0``: run the batches in a :class:`WorkerPool` of
+    that many processes instead of over this process's devices.  Returns the summary rows
+    (status ``"done"`` or ``"skipped"``).
+    """
+    out = Path(out)
+    (out / "sequences").mkdir(parents=True, exist_ok=True)
+    pool = WorkerPool(workers) if workers > 0 and runner is None else None
+    if runner is None:
+        runner = _default_runner if pool is None else partial(_pool_runner, pool)
+    try:
+        return _run_manifest(entries, out, batch_size or (pool.workers if pool else jax.device_count()), runner,
+                             progress, pool)  # fmt: skip
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _pool_runner(pool: WorkerPool, seqs: list[LoadedSequence]) -> list[FilterOutput]:
+    from jaxnav.tune import stack_inputs
+
+    out = pool.run(stack_inputs([s.inputs for s in seqs]), seqs[0].config, seqs[0].noise)
+    return [jax.tree.map(lambda x: x[i], out) for i in range(len(seqs))]  # noqa: B023
+
+
+def _run_manifest(
+    entries: list[dict],
+    out: Path,
+    bs: int,
+    runner: Runner,
+    progress: Callable[[str], None] | None,
+    pool: WorkerPool | None,
+) -> list[dict]:
+    if bs < 1:
+        raise ValueError("batch_size must be at least 1")
+    say = progress or (lambda _s: None)
+    reports: dict[str, tuple[dict, str]] = {}
+    todo = []
+    for e in entries:
+        rep = completed_report(out, e)
+        if rep is None:
+            todo.append(e)
+        else:
+            reports[e["name"]] = (rep, "skipped")
+    n_total = len(entries)
+    where = (
+        f"{pool.workers} worker processes" if pool else f"{jax.device_count()} device(s) ({jax.devices()[0].platform})"
+    )
+    say(f"[jaxnav] batch: {n_total} sequences, {len(reports)} already done, {len(todo)} to run on "
+        f"{where}, batches of up to {bs}")  # fmt: skip
+    t0 = time.perf_counter()
+    done = len(reports)
+    pending: dict[tuple, list[LoadedSequence]] = {}
+
+    def flush(seqs: list[LoadedSequence]) -> None:
+        nonlocal done
+        t1 = time.perf_counter()
+        outs = runner(seqs)
+        dt = (time.perf_counter() - t1) / len(seqs)
+        for s, o in zip(seqs, outs, strict=True):
+            rep = _sequence_report(s, o, dt, len(seqs))
+            _write_atomic(report_path(out, s.name), json.dumps(rep, indent=1))
+            reports[s.name] = (rep, "done")
+            done += 1
+            say(f"[jaxnav] [{done}/{n_total}] {s.name}: ATE {rep['ate_m']:.3f} m, "
+                f"{rep['keyframes']} keyframes, {dt:.2f} s")  # fmt: skip
+
+    # load lazily: a batch runs as soon as `bs` sequences of one kind (config, shapes,
+    # noise) are ready, so memory holds at most one batch per kind
+    for e in todo:
+        s = load_sequence(e)
+        group = pending.setdefault(s.group_key(), [])
+        group.append(s)
+        if len(group) == bs:
+            flush(group)
+            group.clear()
+    for group in pending.values():
+        if group:
+            flush(group)
+    rows = [_summary_row(*reports[e["name"]]) for e in entries]
+    write_summary(out, rows)
+    say(f"[jaxnav] wrote {out / 'summary.csv'} and {out / 'summary.md'} ({time.perf_counter() - t0:.1f} s)")
+    return rows
+
+
+def add_batch_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """``jaxnav batch MANIFEST --out DIR`` (wire into ``jaxnav.cli``)."""
+    b = subparsers.add_parser("batch", help="filter every sequence of a manifest (resumable), sharded over all devices")
+    b.add_argument("manifest", help="manifest JSON file, or a folder (its manifest.json, else every *.json)")
+    b.add_argument("--out", required=True, help="output folder; sequences already reported there are skipped")
+    b.add_argument("--batch-size", type=int, default=None, help="sequences per sharded call (default: devices)")
+    b.add_argument("--devices", type=int, default=None,
+                   help="CPU host devices (default: every core; only before JAX has started)")  # fmt: skip
+    b.add_argument("--workers", type=int, default=None,
+                   help="N worker processes of one device each (0: devices; default: one per core on a "
+                        "CPU-only machine, where workers measured ~10%% faster, else devices)")  # fmt: skip
+    from jaxnav._cli_util import add_cache_argument
+
+    add_cache_argument(b)
+    b.set_defaults(func=cmd_batch)
+    return b
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    """Run ``jaxnav batch``; returns the exit code."""
+    configure_host_devices(getattr(args, "devices", None))
+    from jaxnav._cli_util import configure_jax
+
+    configure_jax(args)
+    if args.batch_size is not None and args.batch_size < 1:
+        raise SystemExit("jaxnav: --batch-size must be at least 1")
+    workers = getattr(args, "workers", None)
+    if workers is None:  # the faster of the two on CPU (module docstring), devices elsewhere
+        cores = os.cpu_count() or 1
+        workers = cores if cores > 1 and jax.default_backend() == "cpu" else 0
+    if workers < 0:
+        raise SystemExit("jaxnav: --workers must be 0 (devices) or more")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"jaxnav: --out {out} exists and is not a folder")
+    try:
+        entries = read_manifest(args.manifest)
+        for e in entries:  # fail on unsupported entries before anything runs
+            if "dataset" in e and e["dataset"] not in _DATASETS:
+                load_sequence(e)
+        run_manifest(entries, out, batch_size=args.batch_size, workers=workers)
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"jaxnav: {e}") from None
+    sys.stdout.flush()
+    return 0
