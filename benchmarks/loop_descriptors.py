@@ -48,7 +48,7 @@ def main() -> None:
     rows, curves = {}, {}
     for desc in ("sift", "icimgp"):
         t0 = time.perf_counter()
-        prep = pl.prepare("sfly", seq, features="rendered", updates="both", descriptor=desc, cache_dir=a.cache,
+        prep = pl.prepare("sfly", seq, features="rendered", updates="both", frontend=desc, cache_dir=a.cache,
                           loop_min_age=a.loop_min_age)  # fmt: skip
         t_prep = time.perf_counter() - t0
         sch = prep.inputs.schedule

@@ -277,12 +277,34 @@ def default_keyframe_every(cam_t: np.ndarray) -> int:
     return max(1, round(KEYFRAME_SPACING_S / float(np.median(dt))))
 
 
+def default_max_features(features: str) -> int:
+    """Feature slots per update when none are asked for: 150 for real images (the bucketed
+    KLT or SIFT triplets of EuRoC number 300-450 per update, and the update's cost is linear
+    in the slots), 48 for every other source."""
+    return 150 if features == "images" else 48
+
+
+def default_pixel_sigma(features: str, frontend: str | None = None) -> float:
+    """Image noise σ (px) when none is given.
+
+    * ``images`` with the KLT front end: 0.3 px, the noise of the 1-dof epipolar residual of
+      the real MH_05 part 1 tracks (NIS/dof 1.02 at 0.3 px with the datasheet IMU; no truth
+      used); the renders' known-truth KLT error is smaller (median 0.19-0.24 px of the 2-D
+      error, ``tests/test_vision.py``).
+    * ``images`` with descriptors, and real ``tracks``: 1.5 px.
+    * ``synthetic`` and ``rendered``: 1 px (the simulated noise).
+    """
+    if features == "images":
+        return 0.3 if frontend in (None, "klt") else 1.5
+    return 1.5 if features == "tracks" else 1.0
+
+
 def prepare(
     dataset: str, seq, *, features: str = "synthetic", tracks=None, start: float | None = 0.0,  # noqa: ANN001
-    duration: float | None = None, keyframe_every: int | None = None, max_features: int = 48,
+    duration: float | None = None, keyframe_every: int | None = None, max_features: int | None = None,
     pixel_sigma: float | None = None, seed: int = 0, updates: str = "sequential", imu_noise_scale: float = 1.0,
     blackout: list[tuple[float, float]] | None = None, pad_to: int | None = None, min_triplets: int = 8,
-    num_keyframes: int | None = None, min_baseline: float = 0.02, descriptor: str = "sift",
+    num_keyframes: int | None = None, min_baseline: float = 0.02, frontend: str | None = None,
     loop_min_age: float = 10.0, cache_dir: str | Path | None = None, progress=None,  # noqa: ANN001
 ) -> Prepared:  # fmt: skip
     """Keyframes, features, schedule and filter inputs of one sequence (see the module docstring).
@@ -293,7 +315,8 @@ def prepare(
     ``blackout``: windows ``(t0, t1)`` in s after the first keyframe where no features are
     available (fault injection: those updates are skipped).
 
-    ``descriptor``: ``"sift"`` or ``"icimgp"`` for ``features="images"``/``"rendered"``.
+    ``frontend``: ``"klt"``, ``"sift"`` or ``"icimgp"`` (:data:`jaxnav.run_features.FRONTENDS`)
+    for ``features="images"``/``"rendered"``; ``None``: KLT for images, SIFT for renders.
     ``updates``: ``"both"`` also schedules loop triplets: for synthetic features by
     landmark id, for images by revisit of the true camera centre (:func:`centre_loop_finder`),
     at least ``loop_min_age`` s apart.
@@ -326,7 +349,10 @@ def prepare(
     K = len(kf_t)
     bl = _blackout_mask(kf_t, blackout)
     at = interpolate_truth(seq.truth, kf_t)
-    sigma = pixel_sigma if pixel_sigma is not None else (1.5 if features in ("tracks", "images") else 1.0)
+    if features in ("images", "rendered"):
+        frontend = frontend or ("klt" if features == "images" else "sift")
+    max_features = max_features or default_max_features(features)
+    sigma = pixel_sigma if pixel_sigma is not None else default_pixel_sigma(features, frontend)
     extra: dict = {
         "keyframe_every": every,
         "keyframe_spacing_s": float(np.median(np.diff(kf_t))) if K > 1 else None,
@@ -360,7 +386,7 @@ def prepare(
                          "points on the walls, floor and ceiling of a box room around the flight volume")  # fmt: skip
         along = synthetic_along(seq.truth, kf_t, cam, R_cb, lever, layout=layout, max_features=max_features,
                                 pixel_sigma=sigma, seed=seed, min_triplets=min_triplets, updates=updates,
-                                blackout=bl, min_baseline=min_baseline)  # fmt: skip
+                                blackout=bl, min_baseline=min_baseline, loop_min_age=loop_min_age)  # fmt: skip
         schedule, info = along.schedule, along.info
         extra["landmarks"] = int(len(along.landmarks))
     else:
@@ -378,10 +404,12 @@ def prepare(
                 return xy @ K_[:2, :2].T + K_[:2, 2]
 
         elif features == "images":
-            triplet, cam, R_cb, lever = _image_triplets(seq, kf_t, max_features, cache_dir, say, descriptor)
+            assert frontend is not None
+            triplet, cam, R_cb, lever = _image_triplets(seq, kf_t, max_features, cache_dir, say, frontend)
         else:  # rendered
+            assert frontend is not None
             triplet, cam, R_cb, lever = _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say,
-                                                           descriptor)  # fmt: skip
+                                                           frontend)  # fmt: skip
         centres = at.p + np.einsum("kij,j->ki", at.C, np.asarray(lever))
         loop = None
         if updates != "sequential":
@@ -401,7 +429,7 @@ def prepare(
         notes.append("IMU noise: no sensor figures in the dataset; jaxnav.pipeline defaults used")
     extra.update({
         "pixel_sigma_px": float(sigma), "max_features": int(max_features), "updates": updates,
-        "descriptor": descriptor if features in ("images", "rendered") else None,
+        "frontend": frontend if features in ("images", "rendered") else None,
         "imu_steps_per_interval_max": int(iv.dts.shape[1]), "imu_steps_per_interval_min": int(iv.counts.min()),
         "scheduled_sequential": int(np.asarray(schedule.do_seq).sum()),
         "scheduled_loop": int(np.asarray(schedule.do_loop).sum()), "skipped_triplets": dict(info.skipped),

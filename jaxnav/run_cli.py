@@ -11,6 +11,7 @@ from pathlib import Path
 from jaxnav._cli_util import add_cache_argument, configure_jax, prepare_out
 from jaxnav.pipeline import FEATURES, METHODS, prepare, run_pipeline
 from jaxnav.run_data import DATASETS, load_dataset
+from jaxnav.run_features import FRONTENDS
 from jaxnav.run_outputs import write_outputs
 
 
@@ -41,8 +42,14 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:  # noqa: ANN001
         help="listed camera frames per keyframe (default: 0.2 s apart at the median interval of the frame times, "
         "e.g. 10 at 50 Hz, 4 at 20 Hz, 2 at 10 Hz)",
     )
-    r.add_argument("--max-features", type=int, default=48, help="feature slots per update (default 48)")
-    r.add_argument("--pixel-sigma", type=float, default=None, help="image noise, px (1; 1.5 for real features)")
+    r.add_argument(
+        "--max-features", type=int, default=None,
+        help="feature slots per update (default 150 for --features images, 48 otherwise), filled by spatial bucketing",
+    )  # fmt: skip
+    r.add_argument(
+        "--pixel-sigma", type=float, default=None,
+        help="image noise, px (default 0.3 for KLT on images, 1.5 for descriptors on images and for tracks, 1 else)",
+    )  # fmt: skip
     r.add_argument(
         "--updates",
         default="sequential",
@@ -50,11 +57,14 @@ def add_run_parser(subparsers) -> argparse.ArgumentParser:  # noqa: ANN001
         help="sequential triplets, or also loop triplets where the sequence revisits a place",
     )
     r.add_argument(
-        "--descriptor",
-        default="sift",
-        choices=("sift", "icimgp"),
-        help="descriptor for --features images/rendered (icimgp: the reconstruction in jaxnav.vision.icimgp)",
+        "--frontend",
+        default=None,
+        choices=FRONTENDS,
+        help="image front end for --features images/rendered: klt (Lucas-Kanade tracks, the default for images), "
+        "sift (the default for rendered) or icimgp (SIFT keypoints, the descriptor reconstructed in "
+        "jaxnav.vision.icimgp); loop triplets always use descriptors",
     )
+    r.add_argument("--descriptor", dest="frontend", choices=FRONTENDS, help=argparse.SUPPRESS)  # old name
     r.add_argument("--loop-min-age", type=float, default=10.0, help="a loop pair is at least this many s older")
     r.add_argument("--imu-noise-scale", type=float, default=1.0, help="multiply the IMU noise densities")
     r.add_argument("--groundtruth", default=None, help="ground-truth file overriding the dataset's")
@@ -81,7 +91,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise SystemExit("jaxnav: --duration must be positive")
     if args.keyframe_every is not None and args.keyframe_every < 1:
         raise SystemExit("jaxnav: --keyframe-every must be at least 1")
-    if args.max_features < 1:
+    if args.max_features is not None and args.max_features < 1:
         raise SystemExit("jaxnav: --max-features must be at least 1")
     features = args.features or ("tracks" if args.dataset == "eqvio" else "synthetic")
     if str(args.start) == "auto":
@@ -108,7 +118,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             args.dataset, seq, features=features, tracks=tracks, start=start, duration=args.duration,
             keyframe_every=args.keyframe_every, max_features=args.max_features, pixel_sigma=args.pixel_sigma,
             seed=args.seed, updates=args.updates, imu_noise_scale=args.imu_noise_scale, progress=say,
-            descriptor=args.descriptor, loop_min_age=args.loop_min_age,
+            frontend=args.frontend, loop_min_age=args.loop_min_age,
         )  # fmt: skip
     except (ValueError, OSError) as e:  # PipelineError, the readers' DataError, a missing file
         raise SystemExit(f"jaxnav: {e}") from None

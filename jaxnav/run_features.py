@@ -56,9 +56,49 @@ def centre_loop_finder(
     return find
 
 
-def _image_triplets(seq, kf_t, max_features, cache_dir, say, descriptor="sift"):  # noqa: ANN001, ANN202
-    """Triplet function over an EuRoC ASL folder's cam0 images (:class:`jaxnav.vision.FrontEnd`)."""
-    from jaxnav.vision import Frame, FrontEnd, FrontEndConfig
+#: Front ends of ``jaxnav run --frontend``: KLT tracks (the default for real images) or the
+#: paper's descriptors (SIFT keypoints with SIFT or ICIMGP descriptors).
+FRONTENDS = ("klt", "sift", "icimgp")
+
+
+def frontend_config(frontend: str):  # noqa: ANN201
+    """:class:`jaxnav.vision.FrontEndConfig` of a ``--frontend`` name (:data:`FRONTENDS`)."""
+    from jaxnav.vision import FrontEndConfig
+
+    if frontend not in FRONTENDS:
+        raise PipelineError(f"unknown front end {frontend!r}; choose one of {', '.join(FRONTENDS)}")
+    if frontend == "klt":
+        return FrontEndConfig(tracker="klt")
+    return FrontEndConfig(descriptor="icimgp" if frontend == "icimgp" else "sift")
+
+
+class _Progress:
+    """Periodic front-end progress lines: every ``every`` triplets, the count and ms per triplet."""
+
+    def __init__(self, say, total: int, every: int = 20) -> None:  # noqa: ANN001
+        import time
+
+        self.say, self.total, self.every, self.n = say, total, every, 0
+        self.clock = time.perf_counter
+        self.t0 = self.clock()
+
+    def tick(self) -> None:
+        self.n += 1
+        if self.n % self.every == 0 or self.n == self.total:
+            ms = 1e3 * (self.clock() - self.t0) / self.n
+            self.say(f"front end: {self.n}/{self.total} sequential triplets, {ms:.0f} ms each")
+
+
+def _image_triplets(seq, kf_t, max_features, cache_dir, say, frontend="klt"):  # noqa: ANN001, ANN202
+    """Triplet function over an EuRoC ASL folder's cam0 images (:class:`jaxnav.vision.FrontEnd`).
+
+    Sequential triplets ``(k-2, k-1, k)`` go through the ``frontend`` chosen; loop triplets
+    (older pair, current keyframe) through SIFT descriptors when ``frontend == "klt"``,
+    because a KLT track cannot be re-found after the camera has left and come back.
+    """
+    from dataclasses import replace
+
+    from jaxnav.vision import Frame, FrontEnd
 
     if not seq.image_files or seq.cam_t is None:
         raise PipelineError(f"{seq.name}: --features images needs an ASL folder with cam0/data.csv and images")
@@ -72,24 +112,28 @@ def _image_triplets(seq, kf_t, max_features, cache_dir, say, descriptor="sift"):
         if not path.is_file():
             raise PipelineError(f"{seq.name}: image {path} is missing")
         frames.append(Frame(frame_id=path.stem, path=path, time=float(cam_t[j])))
-    fe = FrontEnd(
-        config=FrontEndConfig(descriptor=descriptor), camera=seq.camera, dataset=seq.name, cache_dir=cache_dir
-    )
-    say(f"front end on {len(frames)} keyframe images (cached in {fe.cache.root if fe.cache else 'memory'})")
-    from dataclasses import replace
+    fe = FrontEnd(config=frontend_config(frontend), camera=seq.camera, dataset=seq.name, cache_dir=cache_dir)
+    loop_fe = fe
+    if frontend == "klt":
+        loop_fe = FrontEnd(config=frontend_config("sift"), camera=seq.camera, dataset=seq.name, cache_dir=cache_dir)
+    say(f"front end {frontend} on {len(frames)} keyframe images (cached in {fe.cache.root if fe.cache else 'memory'})")
+    progress = _Progress(say, max(len(frames) - 2, 0))
 
     def triplet(i1: int, i2: int, k: int) -> np.ndarray:
-        uv, mask, _ = fe.triplets_padded(frames[i1], frames[i2], frames[k], max_features)
+        sequential = (i1, i2) == (k - 2, k - 1)
+        uv, mask, _ = (fe if sequential else loop_fe).triplets_padded(frames[i1], frames[i2], frames[k], max_features)
+        if sequential:
+            progress.tick()
         return uv[mask]
 
     return triplet, replace(seq.camera, distortion=(0.0, 0.0, 0.0, 0.0)), seq.R_cb, seq.lever_arm
 
 
-def _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say, descriptor="sift"):  # noqa: ANN001, ANN202
+def _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say, frontend="sift"):  # noqa: ANN001, ANN202
     """Triplet function over rendered downward views of a textured floor along the truth."""
     from jaxnav.camera import PinholeCamera
     from jaxnav.sim.along import downward_R_cb, interpolate_truth
-    from jaxnav.vision import Frame, FrontEnd, FrontEndConfig, grace_hopper_texture, render_view
+    from jaxnav.vision import Frame, FrontEnd, grace_hopper_texture, render_view
 
     if dataset != "sfly":
         raise PipelineError("--features rendered is for sfly (a downward camera over a textured floor)")
@@ -104,9 +148,7 @@ def _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say, descrip
     for k in range(len(kf_t)):
         img = render_view(tex, m_per_px, cam, at.C[k] @ R_cb, at.p[k], noise_sigma=2.0, rng=np.random.default_rng(k))
         frames.append(Frame(frame_id=f"{seq.name}-{kf_t[k]:.4f}", image=img, time=float(kf_t[k])))
-    fe = FrontEnd(
-        config=FrontEndConfig(descriptor=descriptor), camera=cam, dataset=f"{seq.name}-rendered", cache_dir=cache_dir
-    )
+    fe = FrontEnd(config=frontend_config(frontend), camera=cam, dataset=f"{seq.name}-rendered", cache_dir=cache_dir)
     say(f"rendered {len(frames)} views; front end (cached)")
 
     def triplet(i1: int, i2: int, k: int) -> np.ndarray:

@@ -190,19 +190,24 @@ def test_render_places_texture_points_at_their_true_pixels():
         render_view(tex, M_PER_PX, CAM, downward_R_cn(0.0, 1.4, 0.0), c)
 
 
-@pytest.mark.parametrize("descriptor", ["sift", "icimgp"])
-def test_render_triplets_satisfy_the_true_geometry(renders, descriptor):
-    fe = FrontEnd(FrontEndConfig(descriptor=descriptor), CAM, use_cache=False)
+@pytest.mark.parametrize("tracker", ["sift", "icimgp", "klt"])
+def test_render_triplets_satisfy_the_true_geometry(renders, tracker):
+    cfg = FrontEndConfig(tracker="klt") if tracker == "klt" else FrontEndConfig(descriptor=tracker)
+    fe = FrontEnd(cfg, CAM, use_cache=False)
     frames = [Frame(f"view{k}", image=im) for k, im in enumerate(renders)]
     tri = fe.triplets(*frames)
-    # measured 206 (SIFT) and 206 (ICIMGP) of about 500 keypoints per 320x240 image
+    # measured 206 (SIFT), 206 (ICIMGP) of about 500 keypoints per 320x240 image, 174 KLT
+    # tracks of 276 corners
     assert tri.count >= 100
     # Reprojection: view-1 pixel -> true ground point -> views 2 and 3.  SIFT localizes
     # keypoints to about 0.1 px on these images (measured median 0.11-0.13 px, 95th
     # percentile 0.46 px, mean offset below 0.02 px with precise upscaling); a wrong match or
-    # a convention error costs pixels.
-    X = ground_point_of_pixel(tri.uv[:, 0], CAM, *POSES[0])
-    for k in (1, 2):
+    # a convention error costs pixels.  KLT detects in view 2 and tracks to views 1 and 3,
+    # so the reference is view 2 there (measured median 0.19 / 0.24 px, 95th percentile
+    # 0.46 / 0.54 px, mean offset below 0.03 px).
+    ref = 1 if tracker == "klt" else 0
+    X = ground_point_of_pixel(tri.uv[:, ref], CAM, *POSES[ref])
+    for k in {0, 1, 2} - {ref}:
         err = tri.uv[:, k] - project_points(X, CAM, *POSES[k])[0]
         e = np.linalg.norm(err, axis=1)
         assert np.median(e) < 0.3
@@ -396,6 +401,52 @@ def test_chaining_joins_on_view2_locations_and_drops_ambiguity():
     tri = chain_triplets((f, f2, f), m12, m23, FrontEndConfig(verify_13=False), CAM)
     assert sorted(map(tuple, tri.keypoint_idx.tolist())) == [(0, 0, 0), (2, 3, 2)]
     assert tri.info["chained"] == 2
+
+
+def test_klt_tracks_on_renders(renders):
+    """Forward-backward KLT from view 1 to view 2 of the renders against the true motion."""
+    from jaxnav.vision.klt import KLTParams, detect_corners, track_fb
+
+    p = KLTParams()
+    c = detect_corners(renders[0], p)
+    assert 100 <= len(c) <= p.max_corners
+    # the per-cell cap spreads corners: no cell of the 8 x 5 grid holds more than its share
+    cell = (c[:, 0] * 8 // CAM.width).astype(int) * 5 + (c[:, 1] * 5 // CAM.height).astype(int)
+    assert np.bincount(cell).max() <= -(-p.max_corners // 40)
+    pb, ok, fb = track_fb(renders[0], renders[1], c, p)
+    # measured 0.77 kept: the 30 px shift takes about 10 % of the corners out of the image,
+    # the 3.4° yaw and 3 % scale change fail the forward-backward check of some more
+    assert ok.mean() > 0.6 and np.all(fb[ok] < p.fb_threshold_px)
+    X = ground_point_of_pixel(c[ok].astype(np.float64), CAM, *POSES[0])
+    e = np.linalg.norm(pb[ok] - project_points(X, CAM, *POSES[1])[0], axis=1)
+    # LK on 1-grey-level noise: sub-pixel (a convention error, e.g. a half-pixel shift, or a
+    # lost track costs 0.5 px and more)
+    assert np.median(e) < 0.3 and np.percentile(e, 95) < 1.0
+    # a blank middle view has no corners: the triplet says so
+    fe = FrontEnd(FrontEndConfig(tracker="klt"), CAM, use_cache=False)
+    blank = Frame("blank", image=np.full((240, 320), 90, np.uint8))
+    with pytest.raises(NoMatchesError, match="'blank'.*no corners"):
+        fe.triplets(Frame("a", image=renders[0]), blank, Frame("c", image=renders[2]))
+
+
+def test_spread_order_fills_every_cell_first():
+    from jaxnav.vision.triplets import spread_order
+
+    rng = np.random.default_rng(3)
+    # 50 points crowded in the top-left cell (the best scores) and one in each of 3 others
+    pts = np.concatenate([rng.uniform(0, 20, (50, 2)), [[300.0, 10.0], [10.0, 230.0], [300.0, 230.0]]])
+    score = np.concatenate([np.arange(50.0), [100.0, 101.0, 102.0]])
+    order = spread_order(pts, score, (320, 240), grid=(4, 3))
+    assert sorted(order.tolist()) == list(range(53))
+    # round one: the best of each of the 4 occupied cells, in score order; then the crowd
+    assert order[:4].tolist() == [0, 50, 51, 52]
+    assert order[4:].tolist() == list(range(1, 50))
+    # one cell: plain score order
+    np.testing.assert_array_equal(spread_order(pts, score, (320, 240), grid=(1, 1)), np.argsort(score))
+    uv = np.repeat(pts[:, None, :], 3, axis=1)
+    out, mask = pad_triplets(uv, 4, score, spread=(pts, (320, 240), (4, 3)))
+    np.testing.assert_array_equal(out[:, 1], pts[[0, 50, 51, 52]])
+    assert mask.all()
 
 
 def test_pad_triplets_keeps_the_best():

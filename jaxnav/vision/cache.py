@@ -7,8 +7,9 @@ bytes, shape and dtype), the front-end parameters, the calibration, the OpenCV v
 :data:`CACHE_FORMAT`.  Anything that changes a result changes the key, so stale entries are
 never read; they are only left behind (delete the folder to reclaim space).
 
-Location: the ``cache_dir`` passed in, else ``$JAXNAV_CACHE_DIR``, else
-``$XDG_CACHE_HOME/jaxnav/frontend``, else ``~/.cache/jaxnav/frontend``.  Files are written to
+Location: the ``cache_dir`` passed in, else ``$JAXNAV_FRONTEND_CACHE_DIR``, else
+``$XDG_CACHE_HOME/jaxnav/frontend``, else ``~/.cache/jaxnav/frontend``.  (It is not the XLA
+compilation cache's ``$JAXNAV_CACHE_DIR``: that one is size-capped and may be ``off``.)  Files are written to
 a temporary name and renamed, so a crashed or concurrent run never leaves a half-written
 entry under a valid name; an unreadable entry is treated as a miss.
 """
@@ -32,9 +33,10 @@ CACHE_FORMAT = 1
 
 
 def default_cache_dir() -> Path:
-    """``$JAXNAV_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxnav/frontend``, else ``~/.cache/jaxnav/frontend``."""
-    if os.environ.get("JAXNAV_CACHE_DIR"):
-        return Path(os.environ["JAXNAV_CACHE_DIR"])
+    """``$JAXNAV_FRONTEND_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxnav/frontend``, else
+    ``~/.cache/jaxnav/frontend``."""
+    if os.environ.get("JAXNAV_FRONTEND_CACHE_DIR"):
+        return Path(os.environ["JAXNAV_FRONTEND_CACHE_DIR"]).expanduser()
     base = Path(os.environ["XDG_CACHE_HOME"]) if os.environ.get("XDG_CACHE_HOME") else Path.home() / ".cache"
     return base / "jaxnav" / "frontend"
 

@@ -48,8 +48,10 @@ import numpy as np
 
 from jaxnav.camera import PinholeCamera
 from jaxnav.vision.icimgp import ICIMGPParams, describe_icimgp
+from jaxnav.vision.klt import KLTParams
 
 Descriptor = Literal["sift", "icimgp"]
+Tracker = Literal["descriptor", "klt"]
 Geometry = Literal["auto", "essential", "fundamental"]
 
 #: Criteria of ``cv2.undistortPoints`` (iterations, tolerance): see the module docstring.
@@ -100,6 +102,13 @@ class FrontEndConfig:
             ``False`` (OpenCV's default) renders with known truth show a bias of about
             0.03 px and more large errors.
         icimgp: ICIMGP parameters (used when ``descriptor == "icimgp"``).
+        tracker: ``"descriptor"`` (detect and describe every image, match pairs by
+            descriptor, chain through view 2: :mod:`jaxnav.vision.triplets`) or ``"klt"``
+            (corners in view 2 tracked by pyramidal Lucas-Kanade to views 1 and 3:
+            :mod:`jaxnav.vision.klt`; the RANSAC parameters above apply to both).
+        klt: KLT parameters (used when ``tracker == "klt"``).
+        select_grid: ``(columns, rows)`` of the spatial bucketing that chooses which
+            triplets fill the filter's slots (:func:`jaxnav.vision.triplets.spread_order`).
     """
 
     n_features: int = 1000
@@ -117,8 +126,13 @@ class FrontEndConfig:
     n_octave_layers: int = 3
     precise_upscale: bool = True
     icimgp: ICIMGPParams = field(default_factory=ICIMGPParams)
+    tracker: Tracker = "descriptor"
+    klt: KLTParams = field(default_factory=KLTParams)
+    select_grid: tuple[int, int] = (12, 8)
 
     def __post_init__(self) -> None:
+        if self.tracker not in ("descriptor", "klt"):
+            raise ValueError(f"tracker must be 'descriptor' or 'klt', got {self.tracker!r}")
         if self.descriptor not in ("sift", "icimgp"):
             raise ValueError(f"descriptor must be 'sift' or 'icimgp', got {self.descriptor!r}")
         if self.geometry not in ("auto", "essential", "fundamental"):
@@ -141,8 +155,21 @@ class FrontEndConfig:
         return out
 
     def key(self) -> dict:
-        """All parameters, as plain JSON-able values (cache key part)."""
-        return asdict(self)
+        """The parameters that change a triplet result, as plain JSON-able values (cache key
+        part): the detector's and descriptor's only for the descriptor tracker, KLT's only
+        for KLT; ``select_grid`` is applied after the cache and is not part of it."""
+        d = asdict(self)
+        d.pop("select_grid")
+        if self.tracker == "klt":
+            for k in self.detection_key():
+                d.pop(k, None)
+            d.pop("icimgp", None)
+            d.pop("ratio"), d.pop("cross_check")
+        else:
+            d.pop("klt")
+            if self.descriptor != "icimgp":
+                d.pop("icimgp")
+        return d
 
     def model(self, camera: PinholeCamera | None) -> Literal["essential", "fundamental"]:
         """The two-view model used with ``camera`` (resolves ``"auto"``)."""

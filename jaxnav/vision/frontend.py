@@ -23,9 +23,21 @@ import numpy as np
 
 from jaxnav.camera import PinholeCamera
 from jaxnav.vision import features as _features
+from jaxnav.vision import klt as _klt
 from jaxnav.vision.cache import DiskCache, array_fingerprint, cache_key, file_fingerprint
-from jaxnav.vision.features import Features, FrontEndConfig, NoMatchesError, PairMatch, match_features
-from jaxnav.vision.triplets import Triplets, chain_triplets
+from jaxnav.vision.features import (
+    Features,
+    FrontEndConfig,
+    NoMatchesError,
+    PairMatch,
+    geometric_inliers,
+    match_features,
+    undistort_pixels,
+)
+from jaxnav.vision.triplets import Triplets, chain_triplets, empty_triplets
+
+#: Frames whose grey image stays in memory (a sequential run needs three).
+_RECENT_FRAMES = 6
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,7 +86,9 @@ def _camera_key(camera: PinholeCamera | None) -> dict[str, Any] | None:
 
 
 class FrontEnd:
-    """SIFT/ICIMGP + ratio test + RANSAC + chaining, with a disk cache.
+    """Triplets of three frames, with a disk cache: SIFT/ICIMGP + ratio test + RANSAC +
+    chaining (``config.tracker == "descriptor"``) or KLT from the middle view + RANSAC
+    (``"klt"``, :mod:`jaxnav.vision.klt`).
 
     Args:
         config: front-end parameters.
@@ -89,6 +103,8 @@ class FrontEnd:
     Attributes:
         detector_calls: number of images run through the detector by this object.
         cache: the :class:`~jaxnav.vision.cache.DiskCache` (``None`` when disabled).
+        images_loaded: number of image reads (a frame used by several triplets is read once
+            while it is among the last few frames used).
     """
 
     def __init__(
@@ -107,7 +123,10 @@ class FrontEnd:
         self.cache = DiskCache(cache_dir) if use_cache else None
         self.fingerprint_mode = fingerprint
         self.detector_calls = 0
+        self.images_loaded = 0
         self._features: dict[str, Features] = {}
+        self._matches: dict[tuple[str, str], PairMatch] = {}
+        self._recent: dict[str, np.ndarray] = {}
         self.model = self.config.model(camera)
 
     # -- keys ---------------------------------------------------------------------------
@@ -143,16 +162,77 @@ class FrontEnd:
                 feats = Features.from_arrays(arrays)
         if feats is None:
             self.detector_calls += 1
-            feats = _features.detect_and_describe(frame.load(), self.config, self.camera)
+            feats = _features.detect_and_describe(self._gray(frame), self.config, self.camera)
             if self.cache is not None:
                 meta = {"frame_id": frame.frame_id, "config": self.config.detection_key()}
                 self.cache.store(self.dataset, "features", key, feats.to_arrays(), meta)
         self._features[key] = feats
         return feats
 
+    def _gray(self, frame: Frame) -> np.ndarray:
+        """The frame's grey image, kept in memory while it is among the last frames used."""
+        key = frame.frame_id
+        gray = self._recent.pop(key, None)
+        if gray is None:
+            self.images_loaded += 1
+            gray = frame.load()
+        self._recent[key] = gray
+        while len(self._recent) > _RECENT_FRAMES:
+            self._recent.pop(next(iter(self._recent)))
+        return gray
+
     def match(self, frame_a: Frame, frame_b: Frame) -> PairMatch:
-        """Ratio test + RANSAC (+ relative pose) between two frames (not disk-cached)."""
-        return match_features(self.features(frame_a), self.features(frame_b), self.config, self.camera)
+        """Ratio test + RANSAC (+ relative pose) between two frames (kept in memory, so the
+        pair shared by consecutive triplets is matched once; not disk-cached)."""
+        key = (self.features_key(frame_a), self.features_key(frame_b))
+        m = self._matches.get(key)
+        if m is None:
+            m = match_features(self.features(frame_a), self.features(frame_b), self.config, self.camera)
+            if len(self._matches) >= 2 * _RECENT_FRAMES:
+                self._matches.pop(next(iter(self._matches)))
+            self._matches[key] = m
+        return m
+
+    def _klt_triplets(self, frames: tuple[Frame, Frame, Frame], ids: tuple[str, str, str]) -> Triplets:
+        """KLT triplets (:mod:`jaxnav.vision.klt`): corners of view 2 tracked to views 1, 3."""
+        p = self.config.klt
+        calibrated = self.camera is not None
+        self.detector_calls += 1
+        corners = _klt.detect_corners(self._gray(frames[1]), p)
+        info = {"corners_2": len(corners), "tracked_23": 0, "tracked_21": 0, "tracked": 0, "inliers": 0}
+        if len(corners) == 0:
+            return empty_triplets(ids, f"frame {ids[1]!r}: no corners detected", info, calibrated)
+        g2 = self._gray(frames[1])
+        p3, ok3, fb3 = _klt.track_fb(g2, self._gray(frames[2]), corners, p)
+        i3 = np.nonzero(ok3)[0]  # only the corners that reached view 3 are tracked to view 1
+        p1, ok1, fb1 = _klt.track_fb(g2, self._gray(frames[0]), corners[i3], p)
+        idx = i3[ok1]
+        info.update(tracked_23=int(ok3.sum()), tracked_21=int(ok1.sum()), tracked=len(idx))
+        fb = fb3[idx] + fb1[ok1]
+        pix = np.stack([p1[ok1], corners[idx], p3[idx]], axis=1).astype(np.float64)  # (M, 3, 2)
+        if self.camera is not None:
+            xn, uv = undistort_pixels(pix.reshape(-1, 2), self.camera)
+            xn, uv = xn.reshape(-1, 3, 2), uv.reshape(-1, 3, 2)
+        else:
+            xn, uv = None, pix
+        geo = xn if xn is not None and self.model == "essential" else uv
+        keep = np.ones(len(idx), bool)
+        for a, b in ((1, 0), (1, 2), (0, 2)):
+            inl, M = geometric_inliers(geo[keep, a], geo[keep, b], self.config, self.model, self.camera)
+            if M is None:
+                reason = f"{int(keep.sum())} KLT tracks through views {ids}: RANSAC {a + 1}-{b + 1} failed"
+                return empty_triplets(ids, reason, info, calibrated)
+            keep[np.nonzero(keep)[0][~inl]] = False
+        info["inliers"] = int(keep.sum())
+        if not keep.any():
+            return empty_triplets(ids, "no KLT track passed the RANSAC checks", info, calibrated)
+        sel = idx[keep]
+        kidx = np.full((len(sel), 3), -1, np.int64)
+        kidx[:, 1] = sel
+        return Triplets(
+            frame_ids=ids, uv=uv[keep], normalized=None if xn is None else xn[keep], keypoint_idx=kidx,
+            score=fb[keep].astype(np.float32), info=info,
+        )  # fmt: skip
 
     def triplets(self, frame_1: Frame, frame_2: Frame, frame_3: Frame, *, strict: bool = True) -> Triplets:
         """Triplets of views 1, 2, 3 (order ``t1 < t2 < t3``), from the cache when possible.
@@ -172,10 +252,12 @@ class FrontEnd:
             if arrays is not None:
                 tri = Triplets.from_arrays(arrays)
         if tri is None:
-            f = (self.features(frame_1), self.features(frame_2), self.features(frame_3))
-            m12 = match_features(f[0], f[1], self.config, self.camera)
-            m23 = match_features(f[1], f[2], self.config, self.camera)
-            tri = chain_triplets(f, m12, m23, self.config, self.camera, ids)
+            if self.config.tracker == "klt":
+                tri = self._klt_triplets(frames, ids)
+            else:
+                f = (self.features(frame_1), self.features(frame_2), self.features(frame_3))
+                m12, m23 = self.match(frame_1, frame_2), self.match(frame_2, frame_3)
+                tri = chain_triplets(f, m12, m23, self.config, self.camera, ids)
             if self.cache is not None:
                 self.cache.store(self.dataset, "triplets", key, tri.to_arrays(), {"frames": ids, "info": tri.info})
         if strict and tri.count == 0:
@@ -188,7 +270,10 @@ class FrontEnd:
         """``(uv (m_max, 3, 2) undistorted pixels, mask (m_max,), count)``; never raises for
         a lack of matches (the mask is then all False)."""
         tri = self.triplets(frame_1, frame_2, frame_3, strict=False)
-        uv, mask = tri.padded(m_max)
+        size = None if self.camera is None else (self.camera.width, self.camera.height)
+        if size is None and tri.count:
+            size = (int(np.ceil(tri.uv[:, 1, 0].max())) + 1, int(np.ceil(tri.uv[:, 1, 1].max())) + 1)
+        uv, mask = tri.padded(m_max, image_size=size, grid=self.config.select_grid)
         return uv, mask, tri.count
 
 

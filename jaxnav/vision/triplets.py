@@ -61,9 +61,14 @@ class Triplets:
         """Number of triplets ``M``."""
         return int(self.uv.shape[0])
 
-    def padded(self, m_max: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(uv (m_max, 3, 2), mask (m_max,))``; see :func:`pad_triplets`."""
-        return pad_triplets(self.uv, m_max, self.score)
+    def padded(
+        self, m_max: int, image_size: tuple[int, int] | None = None, grid: tuple[int, int] = (12, 8)
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(uv (m_max, 3, 2), mask (m_max,))``; see :func:`pad_triplets`.  With
+        ``image_size = (width, height)`` the kept triplets are spread over a ``grid`` of
+        cells on view 2 (:func:`spread_order`)."""
+        spread = None if image_size is None else (self.uv[:, 1], image_size, grid)
+        return pad_triplets(self.uv, m_max, self.score, spread=spread)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Arrays for ``np.savez`` (see :meth:`from_arrays`)."""
@@ -203,7 +208,46 @@ def chain_triplets(
     return Triplets(frame_ids=frame_ids, uv=uv, normalized=normalized, keypoint_idx=kidx, score=score, info=info)
 
 
-def pad_triplets(uv: np.ndarray, m_max: int, score: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def spread_order(
+    points: np.ndarray, score: np.ndarray | None, image_size: tuple[int, int], grid: tuple[int, int] = (12, 8)
+) -> np.ndarray:
+    """Spatial bucketing (as OpenVINS and VINS-Mono do): the order in which to keep points.
+
+    The image is cut into ``grid = (columns, rows)`` cells; the best-scored point of every
+    cell comes first (cells in the order of their best score), then the second best of every
+    cell, and so on.  Keeping the first ``n`` of this order spreads the ``n`` points over the
+    image instead of letting one textured corner take them all.
+
+    Args:
+        points: ``(M, 2)`` pixels ``(u, v)``.  score: ``(M,)``, lower is better (``None``:
+            the input order).  image_size: ``(width, height)`` in px.
+
+    Returns:
+        ``(M,)`` int64 permutation of ``range(M)``.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    m = len(pts)
+    s = np.arange(m, dtype=np.float64) if score is None else np.asarray(score, dtype=np.float64)
+    cols, rows = grid
+    w, h = image_size
+    cx = np.clip((pts[:, 0] * cols / w).astype(np.int64), 0, cols - 1)
+    cy = np.clip((pts[:, 1] * rows / h).astype(np.int64), 0, rows - 1)
+    cell = cx * rows + cy
+    by_score = np.argsort(s, kind="stable")
+    c_sorted = cell[by_score]
+    order_in_cell = np.argsort(c_sorted, kind="stable")  # by cell, by score within the cell
+    first = np.searchsorted(c_sorted[order_in_cell], c_sorted[order_in_cell])
+    rank = np.empty(m, np.int64)
+    rank[order_in_cell] = np.arange(m) - first
+    # sort by (rank within cell, score): round r holds the r-th best of every cell
+    key = np.lexsort((np.arange(m), rank))
+    return by_score[key].astype(np.int64)
+
+
+def pad_triplets(
+    uv: np.ndarray, m_max: int, score: np.ndarray | None = None,
+    spread: tuple[np.ndarray, tuple[int, int], tuple[int, int]] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Fixed-size triplets for the static-shape filter.
 
     Args:
@@ -211,6 +255,8 @@ def pad_triplets(uv: np.ndarray, m_max: int, score: np.ndarray | None = None) ->
         m_max: the output size ``M_max``.
         score: ``(M,)`` quality (lower is better); when ``M > M_max`` the ``M_max`` best are
             kept (ties and ``score=None``: the first ones), in their original order.
+        spread: ``(points (M, 2), image_size, grid)``: when ``M > M_max``, keep the first
+            ``M_max`` of :func:`spread_order` instead of the best ``M_max`` by score.
 
     Returns:
         ``(uv (M_max, 3, 2) float64, mask (M_max,) bool)``: rows past the valid ones are
@@ -220,7 +266,10 @@ def pad_triplets(uv: np.ndarray, m_max: int, score: np.ndarray | None = None) ->
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 3, 2)
     m = uv.shape[0]
     if m > m_max:
-        order = np.arange(m) if score is None else np.argsort(np.asarray(score), kind="stable")
+        if spread is not None:
+            order = spread_order(spread[0], score, spread[1], spread[2])
+        else:
+            order = np.arange(m) if score is None else np.argsort(np.asarray(score), kind="stable")
         uv = uv[np.sort(order[:m_max])]
         m = m_max
     out = np.zeros((m_max, 3, 2))
