@@ -109,7 +109,8 @@ class _Loop(NamedTuple):
     features in the solve, each feature's linearization point ``dd (M, n)``, the current
     correction and posterior, the last linear problem (``H``, ``R``, post-fit residuals ``e``),
     the NIS and ``log det S`` at the prior linearization, the iteration within the current
-    solve, the consensus drops so far and whether the update is finished."""
+    solve, the consensus drops so far, whether the update is finished, and ``(r, H, R)`` of
+    the linearization at the prior (the first step's, reused by every restart)."""
 
     used: Array
     dd: Array
@@ -123,6 +124,7 @@ class _Loop(NamedTuple):
     it: Array
     dropped: Array
     done: Array
+    prior: tuple[Array, Array, Array]
 
 
 # ---- residuals ---------------------------------------------------------------------------------
@@ -444,6 +446,8 @@ def triplet_update_carry(
         return jax.vmap(partial(_retract_pose, invariant=invariant))(p0, C0, dp, dphi)
 
     def linearize(dd: Array) -> tuple[Array, Array, Array]:
+        """``(r, H, R)`` of every feature at its row of ``dd (M, n)``."""
+
         def at(d: Array, yy: Array, m: Array, t: TruthPoints | None) -> tuple[Features, Array]:
             """Features ``yy (k, 3, 2)`` linearized at the joint correction ``d (n,)``."""
             positions, rotations = poses(d)
@@ -499,11 +503,15 @@ def triplet_update_carry(
         used=mask, dd=zero_pts, dx=jnp.zeros(n, P.dtype), P=P, H=jnp.zeros((M, rows, n), P.dtype),
         R=jnp.broadcast_to(jnp.eye(rows, dtype=P.dtype), (M, rows, rows)), e=jnp.zeros((M, rows), P.dtype),
         nis=zf, logdet=zf, it=jnp.asarray(0), dropped=jnp.asarray(0), done=jnp.asarray(False),
+        prior=(jnp.zeros((M, rows), P.dtype), jnp.zeros((M, rows, n), P.dtype), jnp.zeros((M, rows, rows), P.dtype)),
     )  # fmt: skip
 
     def step(s: Array, L: _Loop) -> _Loop:
         def work() -> _Loop:
-            r, H, R = linearize(L.dd)
+            # the linearization at the prior does not depend on which features are used: the
+            # first step computes it, a restart after a consensus drop reuses it (one traced
+            # copy of linearize either way)
+            r, H, R = jax.lax.cond((L.it == 0) & (s > 0), lambda: L.prior, lambda: linearize(L.dd))
             z = -r + jnp.einsum("frn,fn->fr", H, L.dd)
             used = L.used
             if gate is not None:  # the per-feature χ² gate, at the very first linearization
@@ -525,10 +533,11 @@ def triplet_update_carry(
                 worst = jnp.argmax(loo)
                 drop = end & (loo[worst] > gate) & (L.dropped < rounds)
                 used = used.at[worst].set(used[worst] & ~drop)
+            prior = jax.tree.map(lambda a, b: jnp.where(s == 0, a, b), (r, H, R), L.prior)
             return _Loop(
                 used=used, dd=jnp.where(drop, zero_pts, dd), dx=res.dx, P=res.P, H=H, R=R, e=e, nis=nis,
                 logdet=logdet, it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype),
-                done=end & ~drop,
+                done=end & ~drop, prior=prior,
             )  # fmt: skip
 
         return jax.lax.cond(L.done, lambda: L, work)

@@ -1,5 +1,7 @@
-"""Image front end: SIFT (or the ICIMGP reconstruction) + ratio test + RANSAC, triplets by
-chaining, a disk cache, and renders of a textured ground plane for tests with known truth.
+"""Image front end: KLT tracks from the middle view (:mod:`jaxnav.vision.klt`) or SIFT (or the
+ICIMGP reconstruction) + ratio test + chaining, RANSAC, spatial bucketing of the triplets kept
+(:func:`spread_order`), a disk cache, and renders of a textured ground plane for tests with
+known truth.
 
 NumPy + OpenCV only (no JAX tracing here: the filter receives the triplets as arrays).
 Coordinates and frames: :mod:`jaxnav.vision.features` (pixels, undistorted pixels,
@@ -22,6 +24,7 @@ from jaxnav.vision.features import (
 )
 from jaxnav.vision.frontend import Frame, FrontEnd, euroc_frames
 from jaxnav.vision.icimgp import ICIMGPParams, describe_icimgp, describe_keypoints
+from jaxnav.vision.klt import KLTParams, detect_corners, track_fb
 from jaxnav.vision.render import (
     downward_R_cn,
     grace_hopper_texture,
@@ -30,7 +33,7 @@ from jaxnav.vision.render import (
     render_view,
     texture_point_pixel,
 )
-from jaxnav.vision.triplets import Triplets, chain_triplets, pad_triplets
+from jaxnav.vision.triplets import Triplets, chain_triplets, pad_triplets, spread_order
 
 __all__ = [
     "DiskCache",
@@ -40,6 +43,7 @@ __all__ = [
     "FrontEndConfig",
     "FrontEndError",
     "ICIMGPParams",
+    "KLTParams",
     "NoMatchesError",
     "PairMatch",
     "Triplets",
@@ -49,6 +53,7 @@ __all__ = [
     "describe_icimgp",
     "describe_keypoints",
     "detect_and_describe",
+    "detect_corners",
     "downward_R_cn",
     "euroc_frames",
     "fit_pure_rotation",
@@ -59,6 +64,8 @@ __all__ = [
     "pad_triplets",
     "project_points",
     "render_view",
+    "spread_order",
     "texture_point_pixel",
+    "track_fb",
     "undistort_pixels",
 ]

@@ -7,9 +7,17 @@ Example::
     tri = fe.triplets(frames[0], frames[5], frames[10])   # uv (M, 3, 2) undistorted pixels
     uv, mask = tri.padded(100)                            # static shape for the filter
 
-Two cache levels, both on disk (:mod:`jaxnav.vision.cache`) and in memory: per-frame
-features (keypoints and descriptors: a frame shared by consecutive triplets is processed once)
-and per-triplet results (a second run reads them and touches no image at all).
+Two trackers (``FrontEndConfig.tracker``): ``"descriptor"`` (SIFT/ICIMGP, ratio test, RANSAC
+per pair, chaining through view 2) and ``"klt"`` (corners of view 2 tracked to views 1 and 3,
+:mod:`jaxnav.vision.klt`).  :meth:`FrontEnd.triplets_padded` fills the filter's ``m_max``
+slots by spatial bucketing (:func:`jaxnav.vision.triplets.spread_order`, grid
+``FrontEndConfig.select_grid`` over view 2).
+
+Caches: per-frame features (keypoints and descriptors: a frame shared by consecutive
+triplets is processed once) and per-triplet results, on disk (:mod:`jaxnav.vision.cache`; a
+second run reads them and touches no image at all) and in memory; in memory only, the last
+few frames' grey images and the last pair matches (the pair shared by consecutive triplets
+is matched once).
 """
 
 from __future__ import annotations
