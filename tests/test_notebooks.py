@@ -33,7 +33,10 @@ def _run(name: str, env: dict[str, str]) -> dict:
 
 
 def test_paper_simulation_notebook_runs():
-    ns = _run("paper_simulation.ipynb", {"JAXNAV_NB_RUNS": "1", "JAXNAV_NB_DURATION": "110"})
+    # the two methods the assertions need (the other two compile 4 more filter programs;
+    # they run in tests/test_cli.py and tests/test_filter_consistency.py)
+    ns = _run("paper_simulation.ipynb", {"JAXNAV_NB_RUNS": "1", "JAXNAV_NB_DURATION": "110",
+                                         "JAXNAV_NB_METHODS": "ins,trifocal"})  # fmt: skip
     stats = ns["stats"]
     # one loop update at 107.5 s; the trifocal filter beats INS only at the end
     tri = stats[("loop", "trifocal")].summary()

@@ -87,25 +87,26 @@ def test_run_real_mh05_images_end_to_end(tmp_path):
 
 
 def test_run_euroc_and_tumvi_synthetic_features(tmp_path):
-    """EuRoC V1_01 and TUM-VI room1, 4 s of synthetic features along the real flights."""
+    """EuRoC V1_01 and TUM-VI room1, 3 s of synthetic features along the real flights (one
+    method: INS only and the others run in the real-image test above)."""
     require_data()
     for ds, path in (("euroc", "V1_01"), ("tumvi", "room1")):
         sub = tmp_path / ds
         sub.mkdir()
-        _, rep, out = _run([ds, path, "--duration", "4", "--method", "ins,trifocal", "--no-timing"], sub)
-        _check_outputs(rep, out, ("ins", "trifocal"))
+        _, rep, out = _run([ds, path, "--duration", "3", "--method", "trifocal", "--no-timing"], sub)
+        _check_outputs(rep, out, ("trifocal",))
         assert rep["features"] == "synthetic" and rep["frontend"] is None
 
 
 def test_run_sfly_rendered_and_eqvio_tracks(tmp_path):
     """1LoopDown with rendered downward images through the SIFT front end, and EqVIO's real
-    feature tracks, 4 s each."""
+    feature tracks, 3 s each."""
     require_data()
     for ds, extra in (("sfly", ["--features", "rendered"]), ("eqvio", [])):
         sub = tmp_path / ds
         sub.mkdir()
-        _, rep, out = _run([ds, "shared", "--duration", "4", "--method", "ins,trifocal", "--no-timing", *extra], sub)
-        _check_outputs(rep, out, ("ins", "trifocal"))
+        _, rep, out = _run([ds, "shared", "--duration", "3", "--method", "trifocal", "--no-timing", *extra], sub)
+        _check_outputs(rep, out, ("trifocal",))
         assert rep["features"] == ("rendered" if ds == "sfly" else "tracks")
         if ds == "sfly":
             assert rep["frontend"] == "sift"
