@@ -378,12 +378,14 @@ def test_constraints_vanish_on_opencv_projections():
 
 
 def test_gradients_finite_at_degenerate_inputs():
+    """No NaN in the gradients at degenerate inputs; with no motion at all every baseline is
+    exactly zero, so every residual is exactly zero and so is the gradient of its square."""
     p, C, Rcb, lev, _, y = config(7, n=4)
     degenerate = [
-        (np.repeat(p[:1], 3, axis=0), np.repeat(C[:1], 3, axis=0), y),  # no motion at all
-        (p, C, np.zeros_like(y)),  # every point at the principal point
+        (np.repeat(p[:1], 3, axis=0), np.repeat(C[:1], 3, axis=0), y, True),  # no motion at all
+        (p, C, np.zeros_like(y), False),  # every point at the principal point
     ]
-    for pp, CC, yy in degenerate:
+    for pp, CC, yy, static in degenerate:
         for rows in (3, 4):
 
             def loss(pp, CC, yy, rows=rows):
@@ -391,6 +393,8 @@ def test_gradients_finite_at_degenerate_inputs():
 
             grads = jax.grad(loss, argnums=(0, 1, 2))(jnp.asarray(pp), jnp.asarray(CC), jnp.asarray(yy))
             assert all(bool(jnp.all(jnp.isfinite(g))) for g in grads)
+            if static:
+                assert all(bool(jnp.all(g == 0.0)) for g in grads), rows
         for res in (threeview_residual, epipolar_residual):
 
             def loss2(pp, CC=CC, yy=yy, res=res):
@@ -398,6 +402,8 @@ def test_gradients_finite_at_degenerate_inputs():
 
             g = jax.grad(loss2)(jnp.asarray(pp))
             assert bool(jnp.all(jnp.isfinite(g)))
+            if static:
+                assert bool(jnp.all(g == 0.0)), res.__name__
 
 
 def test_bad_arguments():

@@ -119,20 +119,37 @@ def test_single_update_nis_rows3_in_band_and_rows4_recorded():
 
 def test_gating_rejection_rate_matches_alpha(consistent_world):
     """With the filter consistent, a 99 % per-feature gate rejects about 1 % of the valid
-    features: binomial 4σ tolerance around α·n."""
+    features.
+
+    The tolerance is 4σ of the rejected count, with σ from the data (no fudge term): the
+    features of one update share that update's state error, and consecutive updates share
+    much of it, so rejections are positively correlated and the count is over-dispersed
+    against a binomial.  Blocks of ``B = 10`` consecutive updates of one run are taken as
+    the independent units (batch means), and ``Σ_b (r_b − α n_b)²`` over blocks ``b``
+    (``r_b`` rejected of ``n_b`` valid features) estimates the variance of
+    ``Σ r − α Σ n`` under the hypothesis rate ``α`` (the cluster-robust variance); the
+    binomial σ is the floor."""
     w, arrays = consistent_world
     cfg = FilterConfig(gate_probability=0.99)
-    valid = used = 0
+    alpha = 0.01
+    n_k, r_k = [], []
     for s in range(6):
         run = SIM(arrays, jax.random.key(200 + s), cfg=w.cfg)
         inputs = filter_inputs(w, arrays, run, "sequential", fresh_noise_key=jax.random.key(300 + s))
         out = run_filter(inputs, cfg, filter_noise(w.cfg))
         ran = np.asarray(inputs.schedule.do_seq)
-        valid += int(np.asarray(inputs.schedule.seq_mask)[ran].sum())
-        used += int(np.asarray(out.used)[ran, 0].sum())
-    rejected = valid - used
-    expect, sd = 0.01 * valid, np.sqrt(0.01 * 0.99 * valid)
-    assert abs(rejected - expect) < 4 * sd + 0.004 * valid, (rejected, expect, sd)
+        n = np.asarray(inputs.schedule.seq_mask)[ran].sum(axis=1)
+        r = n - np.asarray(out.used)[ran, 0]
+        blocks = np.arange(len(n)) // 10  # batch means over 10 consecutive updates
+        n_k.append(np.bincount(blocks, weights=n))
+        r_k.append(np.bincount(blocks, weights=r))
+    n, r = np.concatenate(n_k), np.concatenate(r_k)
+    expect = alpha * n.sum()
+    sd_cluster = float(np.sqrt(np.sum((r - alpha * n) ** 2)))
+    sd_binomial = float(np.sqrt(alpha * (1 - alpha) * n.sum()))
+    print(f"\ngate rejections {r.sum():.0f} of {n.sum():.0f} ({r.sum() / n.sum():.4f}), expected {expect:.1f}, "
+          f"sd cluster {sd_cluster:.1f}, binomial {sd_binomial:.1f}")  # fmt: skip
+    assert abs(r.sum() - expect) < 4 * max(sd_cluster, sd_binomial), (r.sum(), expect, sd_cluster, sd_binomial)
 
 
 def test_gating_removes_20_percent_wrong_matches(consistent_world):

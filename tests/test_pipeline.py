@@ -62,7 +62,9 @@ def test_interpolate_truth_slerp_and_spline():
     at = along.interpolate_truth(GroundTruth(t=t, p=p, q_wxyz=q), np.array([0.5, 2.5, 7.0]), max_gap=1.5)
     c, s = math.cos(0.1), math.sin(0.1)
     np.testing.assert_allclose(at.C[0], [[c, -s, 0], [s, c, 0], [0, 0, 1]], atol=1e-12)
-    assert abs(at.p[1, 0] - 6.25) < 0.05 and abs(at.p[1, 1] - 5.0) < 1e-12
+    # the not-a-knot cubic spline reproduces every cubic exactly, so a quadratic to rounding
+    np.testing.assert_allclose(at.p[1], [6.25, 5.0, 0.0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(at.v[1, 0], 5.0, atol=1e-12)
     np.testing.assert_allclose(at.v[1, 1], 2.0, atol=1e-9)  # spline derivative where no truth v
     assert at.valid.tolist() == [True, True, False]
 
