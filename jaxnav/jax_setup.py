@@ -9,7 +9,11 @@ never calls it on import.
 Cache folder: ``$JAXNAV_CACHE_DIR`` if set (``off`` or an empty value disables the cache),
 else ``$XDG_CACHE_HOME/jaxnav/xla`` (default ``~/.cache/jaxnav/xla``).  The folder is shared
 safely by concurrent processes (worker pools, pytest-xdist workers): a size limit is set,
-which makes JAX guard every read and write with a file lock (``filelock``).
+which makes JAX guard every read and write with a file lock (``filelock``).  Every program is
+cached, however fast it compiled (JAX's default keeps only those over 1 s): a 30 s trifocal
+``jaxnav simulate`` compiles 87 small programs (eager ``jnp`` calls, the schedule's helpers)
+of 10-100 ms each, 4.7 s together, and with them cached its warm run went from 14.7 to 9.9 s
+(one-off measurement; 172 cache files, 1.4 MB).
 """
 
 from __future__ import annotations
@@ -56,7 +60,7 @@ def configure_jax(*, compile_cache: bool = True) -> str | None:
     folder.mkdir(parents=True, exist_ok=True)
     os.environ["JAXNAV_CACHE_DIR"] = str(folder)
     jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     return str(folder)
