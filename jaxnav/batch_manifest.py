@@ -69,20 +69,7 @@ _SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
-_WORLDS: dict[Any, tuple] = {}
 _SIMULATE: list[Callable] = []
-
-
-def _world(cfg: Any) -> tuple:
-    """``(world, arrays)`` of a SimConfig, built once per config (entries share worlds)."""
-    from jaxnav.sim import build_world, world_arrays
-
-    if cfg not in _WORLDS:
-        if len(_WORLDS) >= 8:
-            _WORLDS.pop(next(iter(_WORLDS)))
-        w = build_world(cfg)
-        _WORLDS[cfg] = (w, world_arrays(w))
-    return _WORLDS[cfg]
 
 
 def _simulate(arrays: Any, seed: int, cfg: Any) -> Any:
@@ -109,7 +96,9 @@ def _sim_sequence(entry: dict) -> LoadedSequence:
     cfg = cfg.replace(**changes) if changes else cfg
     method, updates = entry.get("method", "trifocal"), entry.get("updates", "sequential")
     fcfg = filter_config(method, updates, **entry.get("filter", {}))
-    world, arrays = _world(cfg)
+    from jaxnav.sim import cached_world
+
+    world, arrays = cached_world(cfg)
     seed = int(entry.get("seed", 0))
     run = _simulate(arrays, seed, cfg)
     key = jax.random.fold_in(jax.random.key(seed), 1) if entry.get("independent_noise", False) else None

@@ -48,10 +48,10 @@ def _preset(name: str, duration: float | None):  # noqa: ANN202
 
 
 def _build_world(cfg):  # noqa: ANN001, ANN202
-    from jaxnav.sim import build_world
+    from jaxnav.sim import cached_world
 
     try:
-        return build_world(cfg)
+        return cached_world(cfg)[0]
     except ValueError as e:
         raise SystemExit(f"jaxnav: {e}") from None
 

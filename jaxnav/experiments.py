@@ -8,7 +8,6 @@ figures and the trajectory CSV).
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -35,10 +34,9 @@ from jaxnav.sim import (
     SimRun,
     World,
     WorldArrays,
-    build_world,
+    cached_world,
     initial_covariance,
     simulate_run,
-    world_arrays,
 )
 from jaxnav.tune import stack_inputs
 from jaxnav.types import InsOutput, NavState
@@ -398,7 +396,7 @@ def run_filter_seeds(
     check_methods(tuple(methods))
     filter_kw = filter_kw or {}
     need_ref = any(m.endswith(IDEAL) for m in methods) or filter_kw.get("jacobians_at") == "truth"
-    world, arrays = _world(cfg)
+    world, arrays = cached_world(cfg)
     sim = _SIM
     noise = filter_noise(cfg) if noise is None else noise
     kf_t = np.asarray(world.schedule.kf_t)
@@ -432,14 +430,6 @@ def run_filter_seeds(
 _SIM = jax.jit(simulate_run, static_argnames="cfg")
 
 
-@functools.lru_cache(maxsize=4)
-def _world(cfg: SimConfig) -> tuple[World, WorldArrays]:
-    """The world of ``cfg`` and its arrays, built once per process (a 215 s world takes 2-3 s;
-    a Monte Carlo worker asks for it once per chunk of seeds)."""
-    world = build_world(cfg)
-    return world, world_arrays(world)
-
-
 def simulated_batch(
     cfg: SimConfig, seeds: list[int] | np.ndarray, updates: str = "sequential", *, independent_noise: bool = True
 ) -> tuple[World, FilterInputs, NavState]:
@@ -448,7 +438,7 @@ def simulated_batch(
     ``independent_noise``: every update gets its own pixel noise (the filter's own model,
     :func:`filter_inputs`).  Returns ``(world, inputs (B, ...), truth (B, K, ...))``.
     """
-    world, arrays = _world(cfg)
+    world, arrays = cached_world(cfg)
     sim = _SIM
     ins, trs = [], []
     for seed in seeds:

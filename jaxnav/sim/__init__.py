@@ -8,6 +8,7 @@ from jaxnav.sim.presets import PRESETS, SimConfig, get_preset
 from jaxnav.sim.runs import (
     SimRun,
     WorldArrays,
+    cached_world,
     initial_covariance,
     simulate_run,
     simulate_runs,
@@ -31,6 +32,7 @@ __all__ = [
     "World",
     "WorldArrays",
     "build_world",
+    "cached_world",
     "get_preset",
     "initial_covariance",
     "simulate_run",

@@ -14,6 +14,7 @@ runs.  Each run draws (MATH.md §3.1, §4.3):
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -23,7 +24,7 @@ from jax import Array
 
 from jaxnav.ins import inject
 from jaxnav.sim.presets import SimConfig
-from jaxnav.sim.world import World
+from jaxnav.sim.world import World, build_world
 from jaxnav.types import NavState
 
 
@@ -53,6 +54,16 @@ def world_arrays(world: World) -> WorldArrays:
         kf_uv=jnp.asarray(world.obs_uv[kf]),
         kf_mask=jnp.asarray(world.obs_mask[kf]),
     )
+
+
+@functools.lru_cache(maxsize=8)
+def cached_world(cfg: SimConfig) -> tuple[World, WorldArrays]:
+    """``(world, arrays)`` of ``cfg``, built once per process and configuration (the one world
+    cache of the package: a 215 s world takes 2-3 s to build, and the CLI, the Monte Carlo
+    workers and the batch manifest runner all ask for it).  The world is read-only by
+    convention; ``build_world`` gives a private copy."""
+    world = build_world(cfg)
+    return world, world_arrays(world)
 
 
 class SimRun(NamedTuple):
