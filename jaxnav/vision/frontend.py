@@ -134,7 +134,7 @@ class FrontEnd:
         self.images_loaded = 0
         self._features: dict[str, Features] = {}
         self._matches: dict[tuple[str, str], PairMatch] = {}
-        self._recent: dict[str, np.ndarray] = {}
+        self._recent: dict[str, tuple[Frame, np.ndarray]] = {}
         self.model = self.config.model(camera)
 
     # -- keys ---------------------------------------------------------------------------
@@ -180,14 +180,14 @@ class FrontEnd:
     def _gray(self, frame: Frame) -> np.ndarray:
         """The frame's grey image, kept in memory while it is among the last frames used."""
         key = frame.frame_id
-        gray = self._recent.pop(key, None)
-        if gray is None:
+        hit = self._recent.pop(key, None)
+        if hit is None or hit[0] is not frame:  # another Frame with the same id is another image
             self.images_loaded += 1
-            gray = frame.load()
-        self._recent[key] = gray
+            hit = (frame, frame.load())
+        self._recent[key] = hit
         while len(self._recent) > _RECENT_FRAMES:
             self._recent.pop(next(iter(self._recent)))
-        return gray
+        return hit[1]
 
     def match(self, frame_a: Frame, frame_b: Frame) -> PairMatch:
         """Ratio test + RANSAC (+ relative pose) between two frames (kept in memory, so the
