@@ -185,12 +185,10 @@ def main() -> None:
             cpu = 100 * r["cpu_s"] / r["run_s"]
             rows.append((name, str(B), f"{r['compile_s']:.1f}", f"{r['run_s']:.2f}", f"{rate:.2f}",
                          f"{rate * r['steps']:.3g}", f"{sp:.2f}x", f"{cpu:.0f}", f"{r['load']:.1f}"))  # fmt: skip
-    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    from jaxnav._cli_util import print_table  # here: the child processes set XLA_FLAGS before importing jax
+
     print()
-    for k, row in enumerate(rows):
-        print("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(row, widths, strict=True))))
-        if k == 0:
-            print("  ".join("-" * w for w in widths))
+    print_table(rows)
     print("\ngoal: >= 1.6x one device/worker when using both cores (devices 2 / workers 2, B >= 8)")
 
 

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from jaxnav._cli_util import add_cache_argument, configure_jax, prepare_out
+from jaxnav._cli_util import add_cache_argument, configure_jax, prepare_out, print_table
 from jaxnav.pipeline import FEATURES, METHODS, prepare, run_pipeline
 from jaxnav.run_data import DATASETS, load_dataset
 from jaxnav.run_features import FRONTENDS
@@ -143,12 +143,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         f = lambda x, d=3: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
         rows.append((m, f(entry["ate_rmse_m"]), f(entry["ate_rmse_se3_m"]), f(entry["final_position_error_m"]),
                      f(entry["features_per_update_mean"], 1), f(entry["update_time_ms_median"], 2)))  # fmt: skip
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     print()
-    for k, r in enumerate(rows):
-        print("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))
-        if k == 0:
-            print("  ".join("-" * w for w in widths))
+    print_table(rows)
     print(f"\n[jaxnav] wrote {out}/report.json, trajectory_*.tum and figures ({time.perf_counter() - t0:.1f} s)")
     if bad:
         print(f"[jaxnav] warning: non-finite output for {', '.join(bad)} (no trajectory written)", file=sys.stderr)

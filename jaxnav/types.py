@@ -217,7 +217,7 @@ class FilterConfig:
             which makes it exactly invariant to the overall scale
             (:func:`jaxnav.constraints.common.scale_normalized`).
         second_order_noise: add the second-order image-noise term to ``D R Dᵀ``
-            (:func:`jaxnav.update.second_order_noise`); ``None``: only for ``rows=4``, whose
+            (:func:`jaxnav.linearize.second_order_noise`); ``None``: only for ``rows=4``, whose
             fourth row has nearly no first-order noise.
         discretization: ``Φ``/``Q_d`` per IMU step (:func:`jaxnav.ins.step_transition`):
             ``"closed_form"`` (exact for random-walk biases, the default), ``"series"`` or
@@ -246,7 +246,7 @@ class FilterConfig:
             own influence, so that its Jacobian is independent of its own image noise) or
             ``"iterate"`` (every feature at the iterate, the classic iterated EKF).
         state_second_order: add the Gaussian second-order filter's state term
-            ``½ tr(A P A P)`` to each feature's noise (:func:`jaxnav.update.state_second_order_noise`;
+            ``½ tr(A P A P)`` to each feature's noise (:func:`jaxnav.linearize.state_second_order_noise`;
             off by default: measured to change little, MATH.md §9.8).
     """
 

@@ -9,7 +9,8 @@ A triplet ``(t1, t2, t3)`` with ``t3`` the current keyframe is fused in six step
    joint prior is moved to right-invariant error coordinates ``δx′ = T δx``, ``T = I + N``
    (MATH.md §9.6), in which the unobservable global translation and yaw are constant
    directions;
-3. **linearize** (:func:`linearize_features`): residual ``r``, Jacobians and effective noise
+3. **linearize** (:func:`jaxnav.linearize.linearize_features`, in its own module): residual
+   ``r``, Jacobians and effective noise
    ``D R_y Dᵀ`` of every feature at the image points' linearization point: the measured
    pixels, their Sampson correction (Gauss-Helmert, MATH.md §9.7; default) or, for the
    simulation reference, the true states and pixels;
@@ -28,7 +29,6 @@ Everything is a pure function of arrays; :func:`triplet_update_carry` is what
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from functools import partial
 from typing import NamedTuple
 
@@ -37,18 +37,22 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxnav.constraints import epipolar_residual, residual_and_jacobians, threeview_residual, trifocal_residual
-from jaxnav.constraints.autodiff import residual_and_point_jacobian
-from jaxnav.constraints.common import scale_normalized
-from jaxnav.constraints.trifocal import row_basis
 from jaxnav.iekf import (
     effective_noise,
     feature_nis,
     leave_one_out_corrections,
     leave_one_out_nis,
-    lower_solve,
-    small_cholesky,
     structured_update,
+)
+from jaxnav.linearize import (  # noqa: F401  (re-exported: step 3 of the update)
+    Features,
+    linearize_features,
+    raw_residual_fn,
+    residual_rows,
+    retract_pose,
+    sampson_points,
+    second_order_noise,
+    state_second_order_noise,
 )
 from jaxnav.rotations import skew, so3_exp
 from jaxnav.stats import chi2_quantile, chi2_quantile_table
@@ -127,188 +131,6 @@ class _Loop(NamedTuple):
     prior: tuple[Array, Array, Array]
 
 
-# ---- residuals ---------------------------------------------------------------------------------
-
-
-def raw_residual_fn(cfg: FilterConfig) -> Callable[..., Array]:
-    """The residual of ``cfg.method`` before any row projection: trifocal with its four rows
-    (MATH.md §6.2), three-view (§7), epipolar ``r_13`` (§8); scale-normalized on request
-    (:func:`~jaxnav.constraints.common.scale_normalized`)."""
-    f: Callable[..., Array]
-    views: tuple[int, ...]
-    if cfg.method == "trifocal":
-        f, views = partial(trifocal_residual, rows=4), (0, 1, 2)
-    elif cfg.method == "threeview":
-        f, views = threeview_residual, (0, 1, 2)
-    else:
-        f, views = partial(epipolar_residual, views=(1, 3)), (0, 2)
-    return scale_normalized(f, views) if cfg.normalize_scale else f
-
-
-def residual_rows(cfg: FilterConfig) -> int:
-    """Scalar rows per feature of ``cfg.method``: trifocal ``cfg.rows``, three-view 3, epipolar 1."""
-    return {"trifocal": cfg.rows, "threeview": 3, "epipolar": 1}[cfg.method]
-
-
-def _projects(cfg: FilterConfig) -> bool:
-    """Whether each feature's rows are projected on a 3-dimensional row space (trifocal rows=3)."""
-    return cfg.method == "trifocal" and cfg.rows == 3
-
-
-def _project(Q: Array | None, *xs: Array) -> tuple[Array, ...]:
-    """``Qᵀ x`` for every ``x (M, 4, ...)`` with ``Q (M, 4, 3)``; unchanged for ``Q = None``."""
-    if Q is None:
-        return xs
-    return tuple(jnp.einsum("fab,fa...->fb...", Q, x) for x in xs)
-
-
-def sampson_points(r: Array, D: Array, y: Array, sig: Array, mask: Array) -> Array:
-    """First-order (Sampson) estimate of the noise-free image points (MATH.md §9.7, step 2):
-    ``ŷ = ỹ − R_y Dᵀ (D R_y Dᵀ)⁻¹ r`` per feature.
-
-    Args:
-        r: ``(M, q)`` residuals at ``ỹ`` (``q`` independent rows: projected trifocal rows).
-        D: ``(M, q, 6)`` their image Jacobians at ``ỹ``.
-        y: ``(M, 3, 2)`` measured normalized coordinates ``ỹ``.
-        sig: ``(6,)`` standard deviations of the six coordinates (normalized units).
-        mask: ``(M,)`` valid features (the others are returned unchanged).
-    """
-    q = r.shape[-1]
-    S = jnp.einsum("fqi,fsi->fqs", D * (sig * sig), D)  # D R_y Dᵀ, R_y diagonal
-    S = jnp.where(mask[:, None, None], 0.5 * (S + jnp.swapaxes(S, -1, -2)), jnp.eye(q, dtype=S.dtype))
-    L = small_cholesky(S)  # S = L Lᵀ, so R_y Dᵀ S⁻¹ r = R_y (L⁻¹ D)ᵀ (L⁻¹ r)
-    Dt = lower_solve(L, jnp.where(mask[:, None, None], D, 0.0))
-    u = lower_solve(L, jnp.where(mask[:, None], r, 0.0)[..., None])[..., 0]
-    dy = (sig * sig) * jnp.einsum("fqi,fq->fi", Dt, u)
-    return jnp.where(mask[:, None, None], y - dy.reshape(y.shape), y)
-
-
-class Features(NamedTuple):
-    """Linearized features: ``r (M, rows)``, ``H1..H3 (M, rows, 15)`` (standard coordinates,
-    MATH.md §2.2), ``D (M, rows, 6)``, and the image points ``y_lin (M, 3, 2)`` and IMU
-    positions ``p_lin (3, 3)`` they were evaluated at."""
-
-    r: Array
-    H1: Array
-    H2: Array
-    H3: Array
-    D: Array
-    y_lin: Array
-    p_lin: Array
-
-
-def linearize_features(
-    cfg: FilterConfig,
-    cam: Camera,
-    sig: Array,
-    positions: Array,
-    rotations: Array,
-    y: Array,
-    mask: Array,
-    truth: TruthPoints | None = None,
-) -> Features:
-    """Residuals and Jacobians of every feature of one triplet at the poses
-    ``positions (3, 3)``, ``rotations (3, 3, 3)`` (views t1, t2, t3), at the image points'
-    linearization point of ``cfg.image_points`` (MATH.md §9.1, §9.7):
-
-    * ``"measured"``: ``h``, ``H``, ``D`` at the measured points ``ỹ`` (MATH.md §9.1);
-    * ``"sampson"``: at the Sampson-corrected points ``ŷ`` (:func:`sampson_points`), with the
-      pseudo-residual ``r′ = h(ŷ) + D(ŷ)(ỹ − ŷ)``; the rows=3 projection is taken at ``ŷ``;
-    * with ``truth`` (``cfg.jacobians_at="truth"``): ``H`` and ``D`` at the true poses and
-      noise-free points, the residual ``h(x, ỹ)`` at the estimate, projected with the truth's
-      row basis (the "ideal EKF" reference of Huang, Mourikis and Roumeliotis).
-
-    ``y (M, 3, 2)`` normalized coordinates; ``sig (6,)`` their standard deviations.
-    """
-    fn = raw_residual_fn(cfg)
-    kw = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
-    proj = _projects(cfg)
-
-    def basis(D: Array) -> Array | None:
-        return jax.vmap(row_basis)(D) if proj else None
-
-    if truth is not None:
-        yt = jnp.stack([(truth.uv[..., 0] - cam.cx) / cam.fx, (truth.uv[..., 1] - cam.cy) / cam.fy], axis=-1)
-        yt = jnp.where(mask[:, None, None], yt, 0.0)
-        _, H1, H2, H3, D = residual_and_jacobians(fn, truth.p, truth.C, yt, mask=mask, **kw)
-        Q = basis(D)
-        r = jnp.where(mask[:, None], fn(positions, rotations, y, **kw), 0.0)
-        r, H1, H2, H3, D = _project(Q, r, H1, H2, H3, D)
-        return Features(r, H1, H2, H3, D, yt, truth.p)
-    y_lin = y
-    if cfg.image_points == "sampson":
-        r0, D0 = residual_and_point_jacobian(fn, positions, rotations, y, mask=mask, **kw)
-        # the Sampson step needs independent rows: the trifocal rows are projected for it
-        # whatever cfg.rows is (four rows have a near-singular D R_y Dᵀ, MATH.md §6.6)
-        r0, D0 = _project(jax.vmap(row_basis)(D0) if cfg.method == "trifocal" else None, r0, D0)
-        y_lin = sampson_points(r0, D0, y, sig, mask)
-    r, H1, H2, H3, D = residual_and_jacobians(fn, positions, rotations, y_lin, mask=mask, **kw)
-    if cfg.image_points == "sampson":
-        r = r + jnp.einsum("fri,fi->fr", D, (y - y_lin).reshape(y.shape[0], 6))
-    r, H1, H2, H3, D = _project(basis(D), r, H1, H2, H3, D)
-    return Features(r, H1, H2, H3, D, y_lin, positions)
-
-
-def second_order_noise(
-    cfg: FilterConfig, cam: Camera, positions: Array, rotations: Array, feats: Features, sig: Array
-) -> Array:
-    """Second-order image-noise term of the effective noise at ``feats.y_lin``, ``(M, rows, rows)``.
-
-    ``h(y + v) ≈ h + D v + ½ vᵀ ∇²h v``; for Gaussian ``v ~ N(0, R_y)`` the quadratic part adds
-    ``Cov(½ vᵀ A_a v, ½ vᵀ A_b v) = ½ tr(A_a R_y A_b R_y)`` to ``D R_y Dᵀ`` (``A_a`` the Hessian
-    of row ``a``).  The trifocal rows are bilinear in the line pencils, and the row pairing two
-    near-epipolar lines is second-order small (MATH.md §6.6): without this term its first-order
-    noise ``D R_y Dᵀ`` nearly vanishes and the filter over-trusts it and diverges.  With rows=3
-    the Hessians are projected with the same (constant) basis as the rows.
-    """
-    fn = raw_residual_fn(cfg)
-
-    def hess(yy: Array) -> Array:
-        f = lambda z: fn(positions, rotations, z.reshape(1, 3, 2), R_cb=cam.R_cb, lever_arm=cam.lever_arm)[0]  # noqa: E731
-        return jax.hessian(f)(yy.reshape(6))  # (raw rows, 6, 6)
-
-    A = jax.vmap(hess)(feats.y_lin)
-    if _projects(cfg):
-        kw = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
-        D4 = residual_and_point_jacobian(fn, positions, rotations, feats.y_lin, **kw)[1]
-        A = _project(jax.vmap(row_basis)(D4), A)[0]
-    AR = A * (sig * sig)[None, None, None, :]  # A_a R_y (R_y diagonal)
-    return 0.5 * jnp.einsum("faij,fbji->fab", AR, AR)
-
-
-def state_second_order_noise(
-    cfg: FilterConfig,
-    cam: Camera,
-    positions: Array,
-    rotations: Array,
-    y_lin: Array,
-    P_pose: Array,
-    invariant: bool,
-) -> Array:
-    """Second-order *state* term of the innovation covariance, ``(M, rows, rows)``: the
-    Gaussian second-order filter's ``½ tr(A_a P A_b P)`` with ``A_a`` the Hessian of row ``a``
-    with respect to the 18 pose errors ``(δp, φ)`` of views t1, t2, t3 (in the update's error
-    coordinates) and ``P_pose (18, 18)`` their prior covariance (same order)."""
-    fn = raw_residual_fn(cfg)
-    kw = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
-
-    def one(yy: Array) -> Array:
-        def f(delta: Array) -> Array:
-            d = delta.reshape(3, 6)
-            pos, rot = jax.vmap(partial(_retract_pose, invariant=invariant))(positions, rotations, d[:, :3], d[:, 3:])
-            return fn(pos, rot, yy[None], **kw)[0]
-
-        z = jnp.zeros(18, dtype=positions.dtype)
-        A = jax.jacfwd(jax.jacfwd(f))(z)  # (raw rows, 18, 18)
-        if _projects(cfg):
-            D4 = jax.jacfwd(lambda q: fn(positions, rotations, q.reshape(1, 3, 2), **kw)[0])(yy.reshape(6))
-            A = jnp.einsum("ab,aij->bij", row_basis(D4), A)
-        AP = A @ P_pose
-        return 0.5 * jnp.einsum("aij,bji->ab", AP, AP)
-
-    return jax.vmap(one)(y_lin)
-
-
 # ---- joint state, coordinates and injection --------------------------------------------------------
 
 
@@ -351,13 +173,6 @@ def invariant_map(n: int, pose_positions: list[tuple[int, Array]], v: Array) -> 
 def _pose_offsets(o: int, with_clones: bool) -> list[int]:
     """Offsets of the pose blocks in the joint state: live, [clone k−1, clone k−2], t2, t1."""
     return [0, *([15, 21] if with_clones else []), o, o + 6]
-
-
-def _retract_pose(p: Array, C: Array, dp: Array, dphi: Array, invariant: bool) -> tuple[Array, Array]:
-    """``(p, C) ⊕ (δp, φ)``: ``C ← Exp(φ) C``; ``p ← Exp(φ) p + δp′`` (invariant, MATH.md §9.6)
-    or ``p ← p + δp`` (MATH.md §2.3)."""
-    R = so3_exp(dphi)
-    return (R @ p if invariant else p) + dp, R @ C
 
 
 def inject_live(nav: NavState, dx: Array, invariant: bool) -> NavState:
@@ -443,7 +258,7 @@ def triplet_update_carry(
     def poses(d: Array) -> tuple[Array, Array]:
         dp = jnp.stack([d[o + 6 : o + 9], d[o : o + 3], d[0:3]])
         dphi = jnp.stack([d[o + 9 : o + 12], d[o + 3 : o + 6], d[6:9]])
-        return jax.vmap(partial(_retract_pose, invariant=invariant))(p0, C0, dp, dphi)
+        return jax.vmap(partial(retract_pose, invariant=invariant))(p0, C0, dp, dphi)
 
     def linearize(dd: Array) -> tuple[Array, Array, Array]:
         """``(r, H, R)`` of every feature at its row of ``dd (M, n)``."""
@@ -575,7 +390,7 @@ def triplet_update_carry(
     nav = inject_live(c.nav, dx[:15], invariant)
     pose_p = []
     for off, slot in ((o, i2), (o + 6, i1), *(((15, sa), (21, sb)) if with_clones else ())):
-        pose_p.append(_retract_pose(c.buf_p[slot], c.buf_C[slot], dx[off : off + 3], dx[off + 3 : off + 6], invariant))
+        pose_p.append(retract_pose(c.buf_p[slot], c.buf_C[slot], dx[off : off + 3], dx[off + 3 : off + 6], invariant))
     if invariant:
         post_positions = [nav.p, *([pose_p[2][0], pose_p[3][0]] if with_clones else []), pose_p[0][0], pose_p[1][0]]
         Ti = jnp.eye(n, dtype=P.dtype) - invariant_map(n, list(zip(offsets, post_positions, strict=True)), nav.v)

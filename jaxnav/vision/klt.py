@@ -32,6 +32,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from jaxnav.vision.grid import grid_cells, rank_in_cell
+
 
 @dataclass(frozen=True)
 class KLTParams:
@@ -86,16 +88,9 @@ def detect_corners(gray: np.ndarray, params: KLTParams) -> np.ndarray:
     if pts is None:
         return np.zeros((0, 2), np.float32)
     pts = pts.reshape(-1, 2).astype(np.float32)
-    cols, rows = params.grid
-    cell = np.minimum((pts[:, 0] * cols / w).astype(int), cols - 1) * rows + np.minimum(
-        (pts[:, 1] * rows / h).astype(int), rows - 1
-    )
-    cap = -(-params.max_corners // (cols * rows))
+    cap = -(-params.max_corners // (params.grid[0] * params.grid[1]))
     # rank of each corner within its cell, in the detector's (strongest-first) order
-    order = np.argsort(cell, kind="stable")
-    first = np.searchsorted(cell[order], cell[order])
-    rank = np.empty(len(pts), int)
-    rank[order] = np.arange(len(pts)) - first
+    rank = rank_in_cell(grid_cells(pts, (w, h), params.grid))
     pts = pts[rank < cap][: params.max_corners]
     if params.subpix_win > 0 and len(pts):
         win = (params.subpix_win, params.subpix_win)

@@ -29,6 +29,7 @@ import numpy as np
 
 from jaxnav.camera import PinholeCamera
 from jaxnav.vision.features import Features, FrontEndConfig, PairMatch, geometric_inliers
+from jaxnav.vision.grid import grid_cells, rank_in_cell
 
 
 @dataclass(frozen=True, eq=False)
@@ -225,20 +226,11 @@ def spread_order(
     Returns:
         ``(M,)`` int64 permutation of ``range(M)``.
     """
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    m = len(pts)
+    cell = grid_cells(points, image_size, grid)
+    m = len(cell)
     s = np.arange(m, dtype=np.float64) if score is None else np.asarray(score, dtype=np.float64)
-    cols, rows = grid
-    w, h = image_size
-    cx = np.clip((pts[:, 0] * cols / w).astype(np.int64), 0, cols - 1)
-    cy = np.clip((pts[:, 1] * rows / h).astype(np.int64), 0, rows - 1)
-    cell = cx * rows + cy
     by_score = np.argsort(s, kind="stable")
-    c_sorted = cell[by_score]
-    order_in_cell = np.argsort(c_sorted, kind="stable")  # by cell, by score within the cell
-    first = np.searchsorted(c_sorted[order_in_cell], c_sorted[order_in_cell])
-    rank = np.empty(m, np.int64)
-    rank[order_in_cell] = np.arange(m) - first
+    rank = rank_in_cell(cell[by_score])  # rank within the cell, in score order
     # sort by (rank within cell, score): round r holds the r-th best of every cell
     key = np.lexsort((np.arange(m), rank))
     return by_score[key].astype(np.int64)
