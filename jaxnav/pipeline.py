@@ -476,6 +476,8 @@ def summarize(prep: Prepared, r: MethodResult) -> dict:
         entry.update(ate_rmse_m=None, ate_rmse_se3_m=None, final_position_error_m=None)
     n_upd = int(r.ran.sum())
     entry["updates"] = n_upd
+    ran = np.asarray(r.out.dof) > 0  # (K, 2): the sequential and the loop update of each keyframe
+    entry["sequential_updates"], entry["loop_updates"] = int(ran[:, 0].sum()), int(ran[:, 1].sum())
     entry["features_per_update_mean"] = float(r.features[r.ran].mean()) if n_upd else 0.0
     entry["features_used_per_update_mean"] = float(r.used[r.ran].mean()) if n_upd else 0.0
     if len(r.update_ms):

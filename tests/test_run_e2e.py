@@ -120,5 +120,7 @@ def test_run_with_loop_updates(tmp_path):
                         "--updates", "both", "--loop-min-age", "2"], tmp_path)  # fmt: skip
     _check_outputs(rep, out, ("trifocal",))
     assert rep["updates"] == "both" and rep["scheduled_loop"] > 0 and rep["scheduled_sequential"] > 0
-    # more updates ran than the sequential schedule alone holds
-    assert rep["methods"]["trifocal"]["updates"] >= rep["scheduled_sequential"]
+    # loop updates ran, beside the sequential ones
+    e = rep["methods"]["trifocal"]
+    assert e["loop_updates"] > 0 and e["sequential_updates"] > 0
+    assert e["loop_updates"] <= rep["scheduled_loop"] and e["sequential_updates"] <= rep["scheduled_sequential"]
