@@ -7,7 +7,7 @@ Prints four tables (nothing is asserted; the goals are printed next to the numbe
    median of ``--repeats`` warm calls, ratio to INS only (``--skip-methods`` to leave out);
 2. the default filter (trifocal rows=3, clone, sequential, gate 0.999, 2 Gauss-Newton
    iterations, scale-normalized): JAX compile and run time against the plain-NumPy
-   reference ``benchmarks/numpy_filter.py`` in the same process, their ratio and the largest
+   reference ``tests/reference/numpy_filter.py`` in the same process, their ratio and the largest
    state/covariance difference between the two over the run (``--numpy-duration`` times a
    shorter run and extrapolates linearly, labelled as such);
 3. ``--runs`` Monte Carlo runs with ``monte_carlo_filter(cfg, seeds, ("trifocal",),
@@ -41,14 +41,14 @@ import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import numpy_filter as nf  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from jaxnav.experiments import filter_config, filter_inputs, filter_noise, monte_carlo_filter  # noqa: E402
 from jaxnav.filter import FilterConfig, run_filter, triplet_update  # noqa: E402
 from jaxnav.ins import nav_error  # noqa: E402
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays  # noqa: E402
 from jaxnav.types import NavState  # noqa: E402
+from tests.reference import numpy_filter as nf  # noqa: E402
 
 
 def _table(head: tuple, rows: list) -> None:

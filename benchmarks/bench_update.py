@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -22,7 +23,10 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
-from jaxnav.iekf import dense_update, structured_update  # noqa: E402
+from jaxnav.iekf import structured_update  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from tests.reference.dense import dense_update  # noqa: E402
 
 
 def numpy_structured(P, H, z, R):

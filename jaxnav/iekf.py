@@ -223,22 +223,6 @@ def structured_update(
     return UpdateResult(dx, P_post, nis, nis_i, used, dof, logdet)
 
 
-def dense_update(P: ArrayLike, H: ArrayLike, z: ArrayLike, R: ArrayLike) -> tuple[Array, Array, Array]:
-    """Reference: the textbook Kalman update on the stacked rows, with the dense
-    ``(rN) × (rN)`` innovation matrix and Joseph form.  ``(dx, P⁺, NIS)``; for tests only."""
-    P = jnp.asarray(P)
-    H = jnp.asarray(H)
-    N, r, n = H.shape
-    Hs = H.reshape(N * r, n)
-    zs = jnp.asarray(z).reshape(N * r)
-    Rs = jax.scipy.linalg.block_diag(*jnp.asarray(R))
-    S = Hs @ P @ Hs.T + Rs
-    K = jnp.linalg.solve(S, Hs @ P).T
-    IKH = jnp.eye(n, dtype=P.dtype) - K @ Hs
-    Pp = IKH @ P @ IKH.T + K @ Rs @ K.T
-    return K @ zs, 0.5 * (Pp + Pp.T), zs @ jnp.linalg.solve(S, zs)
-
-
 def effective_noise(D: ArrayLike, pixel_sigma_normalized: ArrayLike) -> Array:
     """``R_i = D_i R_y D_iᵀ`` for isotropic image noise (MATH.md §6.3): ``(N, r, 6) -> (N, r, r)``.
 

@@ -11,7 +11,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from jaxnav.datasets import _so3
+from jaxnav import rotations_np
 from jaxnav.stats import chi2_quantile, nees_band  # noqa: F401  (re-exported: the χ² helpers live in stats)
 
 
@@ -40,7 +40,7 @@ def nees(err: ArrayLike, P: ArrayLike) -> Array:
 # (body to world, MATH.md §1.2).  TUM trajectory files store ``t tx ty tz qx qy qz qw`` with the
 # quaternion **scalar last** (``xyzw``); in memory jaxnav keeps ``wxyz`` (``GroundTruth.q_wxyz``).
 # Reorder with ``jaxnav.rotations.quat_wxyz_to_xyzw`` / ``quat_xyzw_to_wxyz`` (JAX) or their
-# float64 NumPy twins in ``jaxnav.datasets._so3`` (used here so that no float32 rounding
+# float64 NumPy twins in ``jaxnav.rotations_np`` (used here so that no float32 rounding
 # creeps in when JAX's 64-bit mode is off).
 
 
@@ -146,7 +146,7 @@ def umeyama(src: np.ndarray, dst: np.ndarray, mode: str = "se3") -> Alignment:
         a = np.sum(xc[:, 0] * yc[:, 0] + xc[:, 1] * yc[:, 1])
         b = np.sum(xc[:, 0] * yc[:, 1] - xc[:, 1] * yc[:, 0])
         yaw = float(np.arctan2(b, a))
-        R = _rot_z(yaw)
+        R = rotations_np.rot_z(yaw)
         return Alignment(R, my - R @ mx, 1.0)
     sigma = yc.T @ xc / x.shape[0]  # cross-covariance Σ_dst,src
     U, D, Vt = np.linalg.svd(sigma)
@@ -259,7 +259,7 @@ def rpe(est_p: np.ndarray, est_C: np.ndarray, ref_p: np.ndarray, ref_C: np.ndarr
     E_C = dCyT @ dCx
     E_p = np.einsum("nab,nb->na", dCyT, dpx - dpy)
     tr = np.linalg.norm(E_p, axis=1)
-    rot = np.linalg.norm(_so3.so3_log(E_C), axis=1)
+    rot = np.linalg.norm(rotations_np.so3_log(E_C), axis=1)
     return RpeResult(tr, rot, float(np.sqrt(np.mean(tr**2))), float(np.sqrt(np.mean(rot**2))), np.stack([i, j], 1))
 
 
@@ -309,7 +309,3 @@ def read_tum(path: str | Path, *, drop_bad_rows: bool = False) -> tuple[np.ndarr
             f"TUM trajectory: {tab.path}:{tab.lines[bad[0]]}: quaternion norm {nrm[bad[0]]:.4f}, expected 1"
         )
     return tab.time, tab.values[:, 0:3], q / nrm[:, None]
-
-
-def _rot_z(yaw: float) -> np.ndarray:
-    return _so3.rot_z(yaw)

@@ -47,20 +47,20 @@ def report_dict(prep: Prepared, results: dict[str, MethodResult]) -> dict:
 def write_outputs(out: Path, prep: Prepared, results: dict[str, MethodResult]) -> dict:
     """``report.json``, ``trajectory_<method>.tum``, ``truth.tum`` and the figures in ``out``."""
     from jaxnav.metrics import write_tum
-    from jaxnav.sim.along import quat_xyzw_from_dcm
+    from jaxnav.rotations_np import dcm_to_quat_xyzw
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rep = report_dict(prep, results)
     for m, r in results.items():
         if r.finite:
-            write_tum(out / f"trajectory_{m}.tum", prep.kf_t, r.p, quat_xyzw_from_dcm(r.C))
+            write_tum(out / f"trajectory_{m}.tum", prep.kf_t, r.p, dcm_to_quat_xyzw(r.C))
     from jaxnav.sim.along import interpolate_truth
 
     assert prep.seq.truth is not None
     at = interpolate_truth(prep.seq.truth, prep.kf_t)
     v = at.valid
-    write_tum(out / "truth.tum", prep.kf_t[v], at.p[v], quat_xyzw_from_dcm(at.C[v]))
+    write_tum(out / "truth.tum", prep.kf_t[v], at.p[v], dcm_to_quat_xyzw(at.C[v]))
     plot_figures(out, prep, results)
     with open(out / "report.json", "w") as fh:
         json.dump(rep, fh, indent=2, default=_json_default)

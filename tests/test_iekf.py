@@ -10,7 +10,6 @@ import pytest
 
 from jaxnav.iekf import (
     chi2_gate,
-    dense_update,
     effective_noise,
     leave_one_out_nis,
     lower_solve,
@@ -18,6 +17,7 @@ from jaxnav.iekf import (
     structured_update,
 )
 from jaxnav.metrics import nees_band
+from tests.reference.dense import dense_update
 
 UPDATE = jax.jit(structured_update, static_argnames=())
 

@@ -1,4 +1,4 @@
-"""The plain-NumPy reference filter (``benchmarks/numpy_filter.py``) agrees with ``run_filter``.
+"""The plain-NumPy reference filter (``tests/reference/numpy_filter.py``) agrees with ``run_filter``.
 
 The reference is what ``benchmarks/bench_filter.py`` times JAX against; this keeps it honest:
 same default configuration (trifocal rows=3, clone mode, sequential updates, χ² gate, two
@@ -7,18 +7,19 @@ Gauss-Newton iterations, scale normalization, closed-form Φ/Q_d), analytic Jaco
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import jax
 import numpy as np
 
 from jaxnav.experiments import filter_inputs, filter_noise
 from jaxnav.filter import FilterConfig, run_filter
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
+from tests.reference import numpy_filter
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-import numpy_filter  # noqa: E402
+#: The README's claim: the NumPy reference matches ``run_filter`` to 1e-9 m.  Both are float64
+#: with the same formulas and different summation orders, so they differ by rounding
+#: (3e-13 m measured on these 3 s); a wrong Jacobian, gate or clone term moves the position
+#: by millimetres or more.
+_P_ATOL = 1e-9
 
 
 def test_numpy_reference_matches_run_filter():
@@ -32,10 +33,10 @@ def test_numpy_reference_matches_run_filter():
     ref = numpy_filter.run_filter_numpy(inputs, noise, FilterConfig())
     assert int(np.sum(np.asarray(out.dof)[:, 0] > 0)) >= 3  # several trifocal updates ran
     np.testing.assert_array_equal(np.asarray(out.used)[:, 0], ref["used"])
-    np.testing.assert_allclose(np.asarray(out.nav.p), ref["p"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out.nav.p), ref["p"], rtol=0, atol=_P_ATOL)
     Pn = np.diagonal(ref["P"], axis1=1, axis2=2)
-    np.testing.assert_allclose(np.asarray(out.P_diag), Pn, rtol=1e-6, atol=0)
-    np.testing.assert_allclose(np.asarray(out.nis)[:, 0], ref["nis"], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(out.P_diag), Pn, rtol=1e-9, atol=0)
+    np.testing.assert_allclose(np.asarray(out.nis)[:, 0], ref["nis"], rtol=1e-9, atol=1e-9)
 
 
 def test_numpy_reference_matches_the_consensus_regate():
@@ -60,5 +61,5 @@ def test_numpy_reference_matches_the_consensus_regate():
     ref = numpy_filter.run_filter_numpy(inputs, noise, FilterConfig())
     assert np.sum(np.asarray(out.used)[:, 0]) < np.sum(np.asarray(plain.used)[:, 0])
     np.testing.assert_array_equal(np.asarray(out.used)[:, 0], ref["used"])
-    np.testing.assert_allclose(np.asarray(out.nav.p), ref["p"], rtol=0, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(out.nis)[:, 0], ref["nis"], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(out.nav.p), ref["p"], rtol=0, atol=_P_ATOL)
+    np.testing.assert_allclose(np.asarray(out.nis)[:, 0], ref["nis"], rtol=1e-9, atol=1e-9)

@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from jaxnav import rotations, rotations_np
 from jaxnav import rotations as R
 
 vec3 = arrays(np.float64, 3, elements=st.floats(-3.0, 3.0, allow_nan=False))
@@ -133,3 +134,33 @@ def test_orthonormalize_projects_onto_so3():
     np.testing.assert_allclose(Q @ Q.T, np.eye(3), atol=1e-14)
     assert np.linalg.det(Q) > 0
     assert np.abs(Q - C).max() < 1e-5
+
+
+def test_numpy_rotation_twins_match_jax():
+    rng = np.random.default_rng(3)
+    phi = rng.normal(size=(200, 3)) * 1.5
+    phi[:3] *= 1e-9
+    phi[3] = [np.pi - 1e-7, 0.0, 0.0]
+    C = rotations_np.so3_exp(phi)
+    np.testing.assert_allclose(C, np.asarray(rotations.so3_exp(phi)), atol=1e-12)
+    np.testing.assert_allclose(rotations_np.dcm_to_quat_wxyz(C), np.asarray(rotations.dcm_to_quat_wxyz(C)), atol=1e-12)
+    np.testing.assert_allclose(rotations_np.so3_log(C[4:]), np.asarray(rotations.so3_log(C[4:])), atol=1e-10)
+    rpy = rng.uniform(-1, 1, size=(50, 3))
+    np.testing.assert_allclose(
+        rotations_np.euler_zyx_to_dcm(*rpy.T), np.asarray(rotations.euler_zyx_to_dcm(*rpy.T)), atol=1e-14
+    )
+    q = rotations_np.dcm_to_quat_wxyz(C)
+    np.testing.assert_array_equal(rotations_np.quat_wxyz_to_xyzw(q), np.asarray(rotations.quat_wxyz_to_xyzw(q)))
+    a, b = rng.normal(size=(2, 20, 3))
+    np.testing.assert_allclose(rotations_np.skew(a), np.asarray(rotations.skew(a)), atol=0)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", rotations_np.skew(a), b), np.cross(a, b), atol=1e-14)
+    qa, qb = rotations_np.dcm_to_quat_wxyz(C[:20]), rotations_np.dcm_to_quat_wxyz(C[20:40])
+    np.testing.assert_allclose(
+        rotations_np.quat_wxyz_multiply(qa, qb), np.asarray(rotations.quat_wxyz_multiply(qa, qb)), atol=1e-15
+    )
+    np.testing.assert_allclose(rotations_np.quat_wxyz_to_dcm(rotations_np.quat_wxyz_multiply(qa, qb)),
+                               C[:20] @ C[20:40], atol=1e-13)  # fmt: skip
+    for axis in range(3):
+        e = np.zeros(3)
+        e[axis] = 0.7
+        np.testing.assert_allclose(rotations_np.rot_axis(axis, 0.7), rotations_np.so3_exp(e), atol=1e-15)

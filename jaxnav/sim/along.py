@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from jaxnav.camera import PinholeCamera
-from jaxnav.datasets._so3 import dcm_to_quat_wxyz, quat_wxyz_to_dcm
+from jaxnav.rotations_np import quat_wxyz_to_dcm
 from jaxnav.sim.world import _match_slots
 from jaxnav.types import GroundTruth
 
@@ -471,12 +471,6 @@ def _ground_band(camera: PinholeCamera, track: np.ndarray, ground_z: float) -> f
     return h * 0.5 * math.hypot(camera.width, camera.height) / min(camera.fx, camera.fy) + 0.5
 
 
-def quat_xyzw_from_dcm(C: np.ndarray) -> np.ndarray:
-    """``(N, 4)`` scalar-last quaternions (TUM order) of ``C_b^n (N, 3, 3)``."""
-    q = dcm_to_quat_wxyz(np.asarray(C, dtype=np.float64))
-    return np.concatenate([q[:, 1:], q[:, :1]], axis=1)
-
-
 __all__ = [
     "AlongTrack",
     "ScheduleInfo",
@@ -487,7 +481,6 @@ __all__ = [
     "id_loop_finder",
     "interpolate_truth",
     "observe_keyframes",
-    "quat_xyzw_from_dcm",
     "room_landmarks",
     "slerp_wxyz",
     "synthetic_along",

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxnav import rotations_np
 from jaxnav.camera import PinholeCamera, downward_camera_R_cb
 from jaxnav.rotations import euler_zyx_to_dcm, vee
 from jaxnav.sim.presets import SimConfig
@@ -339,53 +340,17 @@ def truth_by_discrete_mechanization(world: World) -> tuple[np.ndarray, np.ndarra
     v = np.zeros((n, 3))
     q = np.zeros((n, 4))
     p[0], v[0] = world.p[0], world.v[0]
-    q[0] = _dcm_to_quat_np(world.C[0])
+    q[0] = rotations_np.dcm_to_quat_wxyz(world.C[0])
     Cs = np.zeros((n, 3, 3))
-    Cs[0] = _quat_to_dcm_np(q[0])
+    Cs[0] = rotations_np.quat_wxyz_to_dcm(q[0])
     for j in range(n - 1):
         dt = world.t[j + 1] - world.t[j]
         rv = world.omega[j] * dt
         ang = np.linalg.norm(rv)
         dq = np.concatenate([[math.cos(ang / 2)], np.sinc(ang / 2 / math.pi) * rv / 2])
-        qn = _qmul_np(q[j], dq)
+        qn = rotations_np.quat_wxyz_multiply(q[j], dq)
         q[j + 1] = qn / np.linalg.norm(qn)
-        Cs[j + 1] = _quat_to_dcm_np(q[j + 1])
+        Cs[j + 1] = rotations_np.quat_wxyz_to_dcm(q[j + 1])
         v[j + 1] = v[j] + (0.5 * (Cs[j] + Cs[j + 1]) @ world.f[j] + g) * dt
         p[j + 1] = p[j] + 0.5 * (v[j] + v[j + 1]) * dt
     return p, v, Cs
-
-
-def _qmul_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return np.array([
-        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-    ])  # fmt: skip
-
-
-def _quat_to_dcm_np(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
-
-
-def _dcm_to_quat_np(C: np.ndarray) -> np.ndarray:
-    w = math.sqrt(max(0.0, 1.0 + np.trace(C))) / 2.0
-    if w > 1e-3:
-        return np.array([w, (C[2, 1] - C[1, 2]) / (4 * w), (C[0, 2] - C[2, 0]) / (4 * w),
-                         (C[1, 0] - C[0, 1]) / (4 * w)])  # fmt: skip
-    i = int(np.argmax(np.diag(C)))
-    j, k = (i + 1) % 3, (i + 2) % 3
-    s = math.sqrt(1.0 + C[i, i] - C[j, j] - C[k, k]) * 2.0
-    q = np.zeros(4)
-    q[0] = (C[k, j] - C[j, k]) / s
-    q[1 + i] = 0.25 * s
-    q[1 + j] = (C[j, i] + C[i, j]) / s
-    q[1 + k] = (C[k, i] + C[i, k]) / s
-    return q

@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from jaxnav.camera import PinholeCamera
+from jaxnav.rotations_np import rot_axis
 
 Intrinsics = PinholeCamera | tuple[float, float, float, float, int, int]
 Border = Literal["reflect", "wrap", "constant"]
@@ -188,14 +189,6 @@ def render_view(
     return img
 
 
-def _rot(axis: int, angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
 def downward_R_cn(yaw: float = 0.0, tilt_x: float = 0.0, tilt_y: float = 0.0) -> np.ndarray:
     """``C_c^n`` of a camera looking down, rad.
 
@@ -204,4 +197,4 @@ def downward_R_cn(yaw: float = 0.0, tilt_x: float = 0.0, tilt_y: float = 0.0) ->
     above, so the scene turns clockwise in the image); ``tilt_x``, ``tilt_y`` then rotate it
     about its own ``x_c`` and ``y_c`` axes:  ``C_c^n = Rz(yaw) · diag(1, −1, −1) · Rx(tilt_x) · Ry(tilt_y)``.
     """
-    return _rot(2, yaw) @ np.diag([1.0, -1.0, -1.0]) @ _rot(0, tilt_x) @ _rot(1, tilt_y)
+    return rot_axis(2, yaw) @ np.diag([1.0, -1.0, -1.0]) @ rot_axis(0, tilt_x) @ rot_axis(1, tilt_y)

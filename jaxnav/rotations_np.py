@@ -1,4 +1,6 @@
-"""Float64 NumPy twins of a few :mod:`jaxnav.rotations` helpers, for readers and metrics.
+"""Float64 NumPy twins of :mod:`jaxnav.rotations`, for readers, metrics, the simulator and tests.
+
+The one NumPy SO(3) implementation of the package (public: ``jaxnav.rotations_np``).
 
 The JAX versions compute in float32 unless the caller turned on JAX's 64-bit mode, and
 importing jaxnav never does that; file readers and trajectory metrics must not lose
@@ -6,7 +8,7 @@ precision silently, so they use these.  Same conventions as :mod:`jaxnav.rotatio
 (MATH.md §1.2): ``C_b^n`` maps body to navigation coordinates, Hamilton quaternions that
 rotate like their DCM, component order in the name (``wxyz`` scalar first, ``xyzw`` scalar
 last), aerospace z-y-x Euler angles ``C = Rz(yaw) Ry(pitch) Rx(roll)``.  Each function is
-tested against its JAX twin (``tests/test_readers_real.py``).
+tested against its JAX twin (``tests/test_readers_real.py``, ``tests/test_rotations.py``).
 """
 
 from __future__ import annotations
@@ -24,6 +26,24 @@ def quat_wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
     """Reorder ``(..., 4)`` ``(w, x, y, z) -> (x, y, z, w)`` (twin of ``rotations.quat_wxyz_to_xyzw``)."""
     q = np.asarray(q, dtype=np.float64)
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+def dcm_to_quat_xyzw(c: np.ndarray) -> np.ndarray:
+    """``(..., 3, 3)`` rotation matrix to scalar-last (TUM order) unit quaternions ``(..., 4)``."""
+    return quat_wxyz_to_xyzw(dcm_to_quat_wxyz(c))
+
+
+def quat_wxyz_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a ⊗ b`` of ``(..., 4)`` scalar-first quaternions (``C(a ⊗ b) = C(a) C(b)``)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    w1, x1, y1, z1 = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    w2, x2, y2, z2 = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ], axis=-1)  # fmt: skip
 
 
 def quat_wxyz_to_dcm(q: np.ndarray) -> np.ndarray:
@@ -77,6 +97,14 @@ def dcm_to_quat_wxyz(c: np.ndarray) -> np.ndarray:
     return q.reshape(*shape, 4)
 
 
+def skew(a: np.ndarray) -> np.ndarray:
+    """``(..., 3) -> (..., 3, 3)`` cross-product matrix: ``skew(a) @ b = a × b``."""
+    a = np.asarray(a, dtype=np.float64)
+    z = np.zeros(a.shape[:-1])
+    x, y, w = a[..., 0], a[..., 1], a[..., 2]
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2)
+
+
 def so3_exp(phi: np.ndarray) -> np.ndarray:
     """Rodrigues ``Exp(φ)``: ``(..., 3)`` rad -> ``(..., 3, 3)``."""
     phi = np.asarray(phi, dtype=np.float64)
@@ -115,7 +143,31 @@ def euler_zyx_to_dcm(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np
     )
 
 
+def rot_axis(axis: int, angle: float) -> np.ndarray:
+    """Rotation by ``angle`` rad about the coordinate axis ``axis`` (0 = x, 1 = y, 2 = z), ``(3, 3)``."""
+    c, s = np.cos(angle), np.sin(angle)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
 def rot_z(yaw: float) -> np.ndarray:
     """Rotation by ``yaw`` rad about z, ``(3, 3)``."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rot_axis(2, yaw)
+
+
+__all__ = [
+    "dcm_to_quat_wxyz",
+    "dcm_to_quat_xyzw",
+    "euler_zyx_to_dcm",
+    "quat_wxyz_multiply",
+    "quat_wxyz_to_dcm",
+    "quat_wxyz_to_xyzw",
+    "quat_xyzw_to_wxyz",
+    "rot_axis",
+    "rot_z",
+    "skew",
+    "so3_exp",
+    "so3_log",
+]

@@ -43,32 +43,12 @@ import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.stats import chi2
 
+from jaxnav.rotations_np import skew, so3_exp
+
 POSE = np.array([0, 1, 2, 6, 7, 8])
 _OTHER3 = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
-_SMALL = float(np.finfo(np.float64).eps) ** 0.5  # θ² threshold of jaxnav.rotations
 _I3 = np.eye(3)
 _Z3 = np.zeros((3, 3))
-
-
-# ---- rotations --------------------------------------------------------------------------------
-
-
-def skew(a: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-
-
-def so3_exp(phi: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula with the same branches and Taylor coefficients as ``jaxnav.rotations``."""
-    t2 = float(phi @ phi)
-    if t2 < _SMALL:
-        a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
-        b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
-    else:
-        t = math.sqrt(t2)
-        a = math.sin(t) / t
-        b = 2.0 * math.sin(0.5 * t) ** 2 / t2
-    k = skew(phi)
-    return _I3 + a * k + b * (k @ k)
 
 
 # ---- INS step -----------------------------------------------------------------------------------
