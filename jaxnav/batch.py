@@ -124,17 +124,15 @@ def configure_host_devices(n: int | None = None) -> bool:
     """
     n = n or os.cpu_count() or 1
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        flags += f" --xla_force_host_platform_device_count={n}"
     if "xla_cpu_multi_thread_eigen" not in flags:
-        flags += " --xla_cpu_multi_thread_eigen=false"
-    os.environ["XLA_FLAGS"] = flags.strip()
-    try:
-        from jax._src import xla_bridge
-
-        return not xla_bridge.backends_are_initialized()
-    except (ImportError, AttributeError):  # pragma: no cover - private API moved
+        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
+    if "xla_force_host_platform_device_count" in flags:
         return True
+    try:  # public since JAX 0.4.38; refuses once a backend has started
+        jax.config.update("jax_num_cpu_devices", int(n))
+    except RuntimeError:
+        return False
+    return True
 
 
 def batch_mesh(devices: Sequence[Any] | None = None) -> Mesh:

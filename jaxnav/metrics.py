@@ -297,7 +297,7 @@ def read_tum(path: str | Path, *, drop_bad_rows: bool = False) -> tuple[np.ndarr
     Malformed input raises :class:`jaxnav.datasets.DataError` naming the file and line
     (wrong column count, NaN, time not increasing, quaternion norm not 1 within 1e-2).
     """
-    from jaxnav.datasets._table import DataError, read_table
+    from jaxnav.datasets import DataError, read_table
 
     tab = read_table(path, columns=8, time_unit="s", delimiter=None, drop_bad_rows=drop_bad_rows,
                      what="TUM trajectory")  # fmt: skip

@@ -69,16 +69,16 @@ from jaxnav.run_data import (  # noqa: F401  (re-exported: the pipeline's public
     DATASETS,
     ImuIntervals,
     PipelineError,
-    _no_calibration,
     clean_imu,
     imu_intervals,
     load_dataset,
+    no_calibration_message,
 )
-from jaxnav.run_features import _image_triplets, _rendered_triplets, centre_loop_finder  # noqa: F401
+from jaxnav.run_features import centre_loop_finder, image_triplets, rendered_triplets  # noqa: F401
 from jaxnav.run_keyframes import (  # noqa: F401  (re-exported)
     KEYFRAME_SPACING_S,
     SFLY_CAMERA_RATE_HZ,
-    _blackout_mask,
+    blackout_mask,
     camera_times,
     default_keyframe_every,
     default_max_features,
@@ -257,7 +257,7 @@ def prepare(
         )
     kf_t = select_keyframes(cam_t, seq, every=every, start=start, duration=duration, num=num_keyframes)
     K = len(kf_t)
-    bl = _blackout_mask(kf_t, blackout)
+    bl = blackout_mask(kf_t, blackout)
     at = interpolate_truth(seq.truth, kf_t)
     if features in ("images", "rendered"):
         frontend = frontend or ("klt" if features == "images" else "sift")
@@ -287,7 +287,7 @@ def prepare(
                          "the mean specific force, no lever arm) over a floor field at z = 0")  # fmt: skip
         else:
             if seq.camera is None or seq.R_cb is None or seq.lever_arm is None:
-                raise PipelineError(_no_calibration(seq))
+                raise PipelineError(no_calibration_message(seq))
             from dataclasses import replace
 
             cam = replace(seq.camera, distortion=(0.0, 0.0, 0.0, 0.0))
@@ -315,10 +315,10 @@ def prepare(
 
         elif features == "images":
             assert frontend is not None
-            triplet, cam, R_cb, lever = _image_triplets(seq, kf_t, max_features, cache_dir, say, frontend)
+            triplet, cam, R_cb, lever = image_triplets(seq, kf_t, max_features, cache_dir, say, frontend)
         else:  # rendered
             assert frontend is not None
-            triplet, cam, R_cb, lever = _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say,
+            triplet, cam, R_cb, lever = rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say,
                                                            frontend)  # fmt: skip
         centres = at.p + np.einsum("kij,j->ki", at.C, np.asarray(lever))
         loop = None

@@ -22,7 +22,7 @@ class PipelineError(ValueError):
     """Unusable input for ``jaxnav run`` (the message says what and where)."""
 
 
-def _no_calibration(seq: Sequence) -> str:
+def no_calibration_message(seq: Sequence) -> str:
     """The error for a sequence without camera calibration, naming the file the reader looked
     for (its note, e.g. ``no camera calibration (<folder>/mav0/cam0/sensor.yaml absent)``)."""
     said = [n for n in seq.notes if "camera calibration" in n]

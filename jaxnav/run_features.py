@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxnav.run_data import PipelineError, _no_calibration
+from jaxnav.run_data import PipelineError, no_calibration_message
 
 
 def centre_loop_finder(
@@ -89,7 +89,7 @@ class _Progress:
             self.say(f"front end: {self.n}/{self.total} sequential triplets, {ms:.0f} ms each")
 
 
-def _image_triplets(seq, kf_t, max_features, cache_dir, say, frontend="klt"):  # noqa: ANN001, ANN202
+def image_triplets(seq, kf_t, max_features, cache_dir, say, frontend="klt"):  # noqa: ANN001, ANN202
     """Triplet function over an EuRoC ASL folder's cam0 images (:class:`jaxnav.vision.FrontEnd`).
 
     Sequential triplets ``(k-2, k-1, k)`` go through the ``frontend`` chosen; loop triplets
@@ -103,7 +103,7 @@ def _image_triplets(seq, kf_t, max_features, cache_dir, say, frontend="klt"):  #
     if not seq.image_files or seq.cam_t is None:
         raise PipelineError(f"{seq.name}: --features images needs an ASL folder with cam0/data.csv and images")
     if seq.camera is None or seq.R_cb is None or seq.lever_arm is None:
-        raise PipelineError(_no_calibration(seq))
+        raise PipelineError(no_calibration_message(seq))
     cam_t = np.asarray(seq.cam_t)
     frames = []
     for x in kf_t:
@@ -129,7 +129,7 @@ def _image_triplets(seq, kf_t, max_features, cache_dir, say, frontend="klt"):  #
     return triplet, replace(seq.camera, distortion=(0.0, 0.0, 0.0, 0.0)), seq.R_cb, seq.lever_arm
 
 
-def _rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say, frontend="sift"):  # noqa: ANN001, ANN202
+def rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say, frontend="sift"):  # noqa: ANN001, ANN202
     """Triplet function over rendered downward views of a textured floor along the truth."""
     from jaxnav.camera import PinholeCamera
     from jaxnav.sim.along import downward_R_cb, interpolate_truth

@@ -73,7 +73,7 @@ def motion_onset(truth, *, threshold: float = 0.15, window: float = 0.5) -> floa
     return float(t[int(np.argmax(ok))]) if ok.any() else float(t[0])
 
 
-def _blackout_mask(kf_t: np.ndarray, windows: list[tuple[float, float]] | None) -> np.ndarray | None:
+def blackout_mask(kf_t: np.ndarray, windows: list[tuple[float, float]] | None) -> np.ndarray | None:
     """Keyframes inside any ``(t0, t1)`` window (s after the first keyframe)."""
     if not windows:
         return None
@@ -120,6 +120,7 @@ def default_pixel_sigma(features: str, frontend: str | None = None) -> float:
 __all__ = [
     "KEYFRAME_SPACING_S",
     "SFLY_CAMERA_RATE_HZ",
+    "blackout_mask",
     "camera_times",
     "default_keyframe_every",
     "default_max_features",

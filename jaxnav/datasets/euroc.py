@@ -45,11 +45,13 @@ SHARED_EUROC = {
 
 def read_euroc_imu(path: str | Path, *, drop_bad_rows: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Read an EuRoC IMU CSV; returns ``(t (N,) s, gyro (N, 3) rad/s, accel (N, 3) m/s²)``."""
-    t, gyro, accel, _ = _read_imu(path, drop_bad_rows, "EuRoC IMU")
+    t, gyro, accel, _ = read_imu_csv(path, drop_bad_rows, "EuRoC IMU")
     return t, gyro, accel
 
 
-def _read_imu(path: str | Path, drop_bad_rows: bool, what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
+def read_imu_csv(
+    path: str | Path, drop_bad_rows: bool, what: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
     """EuRoC-format IMU CSV (``t [ns], w xyz, a xyz``) plus the list of dropped rows."""
     tab = read_table(path, columns=7, time_unit="ns", drop_bad_rows=drop_bad_rows, what=what)
     return _ns_to_s(tab.time), tab.values[:, 0:3], tab.values[:, 3:6], [f"dropped row {m}" for m in tab.dropped]
@@ -65,7 +67,7 @@ def _read_euroc_groundtruth(path: str | Path, drop_bad_rows: bool) -> tuple[Grou
                      what="EuRoC ground truth")  # fmt: skip
     v = tab.values
     gt = GroundTruth(
-        t=_ns_to_s(tab.time), p=v[:, 0:3], q_wxyz=_unit(v[:, 3:7], tab.path, tab.lines),
+        t=_ns_to_s(tab.time), p=v[:, 0:3], q_wxyz=unit_quaternions(v[:, 3:7], tab.path, tab.lines),
         v=v[:, 7:10], bg=v[:, 10:13], ba=v[:, 13:16], source=str(tab.path),
     )  # fmt: skip
     return gt, [f"dropped row {m}" for m in tab.dropped]
@@ -78,7 +80,8 @@ def read_openvins_groundtruth(path: str | Path, *, drop_bad_rows: bool = False) 
     v = tab.values
     q_xyzw = v[:, 3:7]
     q_wxyz = np.concatenate([q_xyzw[:, 3:], q_xyzw[:, :3]], axis=1)
-    return GroundTruth(t=tab.time, p=v[:, 0:3], q_wxyz=_unit(q_wxyz, tab.path, tab.lines), source=str(tab.path))
+    q_wxyz = unit_quaternions(q_wxyz, tab.path, tab.lines)
+    return GroundTruth(t=tab.time, p=v[:, 0:3], q_wxyz=q_wxyz, source=str(tab.path))
 
 
 def read_groundtruth(path: str | Path, *, drop_bad_rows: bool = False) -> GroundTruth:
@@ -97,11 +100,13 @@ def read_camera_times(path: str | Path, *, drop_bad_rows: bool = False) -> tuple
     mix of both), time not increasing and an empty file; ``drop_bad_rows=True`` drops such
     rows instead (with a warning each).
     """
-    t, names, _ = _read_camera_times(path, drop_bad_rows)
+    t, names, _ = read_camera_csv(path, drop_bad_rows)
     return t, names
 
 
-def _read_camera_times(path: str | Path, drop_bad_rows: bool) -> tuple[np.ndarray, list[str] | None, list[str]]:
+def read_camera_csv(path: str | Path, drop_bad_rows: bool) -> tuple[np.ndarray, list[str] | None, list[str]]:
+    """ASL camera ``data.csv`` (``t [ns]`` and optionally an image file name per row): times in s
+    ``(N,)``, the file names (``None`` for one column) and the dropped-row notes."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"camera times: file not found: {path}")
@@ -143,7 +148,9 @@ def _read_camera_times(path: str | Path, drop_bad_rows: bool) -> tuple[np.ndarra
     return _ns_to_s(np.asarray(times)), (names if ncols == 2 else None), [f"dropped row {m}" for m in dropped]
 
 
-def _load_yaml(path: Path) -> dict:
+def load_calibration_yaml(path: Path) -> dict:
+    """Top-level mapping of an ASL ``sensor.yaml`` (EuRoC, TUM-VI; an OpenCV ``%YAML`` header is
+    skipped); :class:`DataError` naming the file if it is absent, not YAML or not a mapping."""
     if not path.is_file():
         raise DataError(f"calibration: file not found: {path}")
     text = path.read_text()
@@ -171,7 +178,7 @@ def _field(data: dict, key: str, path: Path, length: int | None = None) -> Any:
 def read_euroc_camera_yaml(path: str | Path) -> tuple[PinholeCamera, np.ndarray, np.ndarray]:
     """Read ``cam0/sensor.yaml``: ``(camera, C_c^b (3, 3), lever arm ℓ^b (3,) m)``."""
     path = Path(path)
-    d = _load_yaml(path)
+    d = load_calibration_yaml(path)
     T = np.asarray(_field(d, "T_BS", path, 16)["data"], dtype=np.float64).reshape(4, 4)
     intr = [float(x) for x in _field(d, "intrinsics", path, 4)]
     res = [int(x) for x in _field(d, "resolution", path, 2)]
@@ -195,7 +202,7 @@ def read_euroc_camera_yaml(path: str | Path) -> tuple[PinholeCamera, np.ndarray,
 def read_euroc_imu_yaml(path: str | Path) -> ImuNoise:
     """Read ``imu0/sensor.yaml`` noise figures (Kalibr units, continuous time)."""
     path = Path(path)
-    d = _load_yaml(path)
+    d = load_calibration_yaml(path)
     return ImuNoise(
         sigma_a=float(_field(d, "accelerometer_noise_density", path)),
         sigma_g=float(_field(d, "gyroscope_noise_density", path)),
@@ -221,7 +228,7 @@ def read_euroc_asl(path: str | Path, *, name: str | None = None, drop_bad_rows: 
     imu_csv = mav0 / "imu0" / "data.csv"
     if not imu_csv.is_file():
         raise DataError(f"EuRoC ASL folder {root}: expected {imu_csv} (mav0/imu0/data.csv)")
-    t, gyro, accel, dropped = _read_imu(imu_csv, drop_bad_rows, "EuRoC IMU")
+    t, gyro, accel, dropped = read_imu_csv(imu_csv, drop_bad_rows, "EuRoC IMU")
     seq = Sequence(name=name or root.name, t=t, gyro=gyro, accel=accel, gravity=EUROC_GRAVITY)
     seq.notes.extend(dropped)
     gt_csv = mav0 / "state_groundtruth_estimate0" / "data.csv"
@@ -232,7 +239,7 @@ def read_euroc_asl(path: str | Path, *, name: str | None = None, drop_bad_rows: 
         seq.notes.append(f"no ground truth ({gt_csv} absent)")
     cam_csv = mav0 / "cam0" / "data.csv"
     if cam_csv.is_file():
-        seq.cam_t, names, dropped = _read_camera_times(cam_csv, drop_bad_rows)
+        seq.cam_t, names, dropped = read_camera_csv(cam_csv, drop_bad_rows)
         seq.notes.extend(dropped)
         if names is not None:
             seq.image_files = [str(mav0 / "cam0" / "data" / n) for n in names]
@@ -282,7 +289,9 @@ def load_shared_euroc(sequence: str = "V1_01", *, root: str | Path | None = None
     return seq
 
 
-def _unit(q: np.ndarray, path: Path, lines: np.ndarray | None = None) -> np.ndarray:
+def unit_quaternions(q: np.ndarray, path: Path, lines: np.ndarray | None = None) -> np.ndarray:
+    """Normalize ground-truth quaternions ``(N, 4)``; a norm off 1 by more than 1 % is a
+    :class:`DataError` naming ``path`` and the line."""
     n = np.linalg.norm(q, axis=1)
     bad = np.nonzero(np.abs(n - 1.0) > 1e-2)[0]
     if len(bad):

@@ -40,7 +40,7 @@ import numpy as np
 from jaxnav.camera import PinholeCamera
 from jaxnav.datasets._table import DataError, read_table
 from jaxnav.datasets._table import ns_to_s as _ns_to_s
-from jaxnav.datasets.euroc import _load_yaml, _read_camera_times, _read_imu, _unit
+from jaxnav.datasets.euroc import load_calibration_yaml, read_camera_csv, read_imu_csv, unit_quaternions
 from jaxnav.datasets.paths import data_root
 from jaxnav.ins import normal_gravity
 from jaxnav.types import GroundTruth, ImuNoise, Sequence
@@ -96,7 +96,7 @@ class KalibrCamera:
 def read_kalibr_camchain(path: str | Path, cam: str = "cam0") -> KalibrCamera:
     """Read camera ``cam`` of a Kalibr ``camchain`` YAML; :class:`DataError` names missing fields."""
     path = Path(path)
-    d = _load_yaml(path)
+    d = load_calibration_yaml(path)
     if cam not in d or not isinstance(d[cam], dict):
         raise DataError(f"calibration: {path}: missing camera {cam!r} (found {sorted(d)})")
     c = d[cam]
@@ -134,7 +134,7 @@ def read_kalibr_camchain(path: str | Path, cam: str = "cam0") -> KalibrCamera:
 def read_kalibr_imu(path: str | Path, imu: str = "imu0") -> ImuNoise:
     """IMU noise densities from a Kalibr ``imu_chain`` YAML (``imu0:`` block; Kalibr units)."""
     path = Path(path)
-    d = _load_yaml(path)
+    d = load_calibration_yaml(path)
     block = d.get(imu, d)  # also accept the flat Kalibr imu.yaml
     if not isinstance(block, dict):
         raise DataError(f"calibration: {path}: {imu!r} is not a mapping")
@@ -157,7 +157,7 @@ def read_tumvi_groundtruth(path: str | Path, *, drop_bad_rows: bool = False) -> 
 def _read_gt(path: str | Path, drop_bad_rows: bool) -> tuple[GroundTruth, list[str]]:
     tab = read_table(path, columns=8, time_unit="ns", drop_bad_rows=drop_bad_rows, what="TUM-VI ground truth")
     v = tab.values
-    gt = GroundTruth(t=_ns_to_s(tab.time), p=v[:, 0:3], q_wxyz=_unit(v[:, 3:7], tab.path, tab.lines),
+    gt = GroundTruth(t=_ns_to_s(tab.time), p=v[:, 0:3], q_wxyz=unit_quaternions(v[:, 3:7], tab.path, tab.lines),
                      source=str(tab.path))  # fmt: skip
     return gt, [f"dropped row {m}" for m in tab.dropped]
 
@@ -219,7 +219,7 @@ def read_tumvi(
     else:
         imu_csv = imu
         name = name or imu.stem
-    t, gyro, accel, dropped = _read_imu(imu_csv, drop_bad_rows, "TUM-VI IMU")
+    t, gyro, accel, dropped = read_imu_csv(imu_csv, drop_bad_rows, "TUM-VI IMU")
     seq = Sequence(name=name, t=t, gyro=gyro, accel=accel, gravity=TUMVI_GRAVITY)
     seq.notes.extend(dropped)
     seq.notes.append(f"gravity {TUMVI_GRAVITY:.4f} m/s² assumed (normal gravity at TUM Garching, 48.26° N, 480 m)")
@@ -237,7 +237,7 @@ def read_tumvi(
     else:
         seq.notes.append("no ground truth")
     if cam_times is not None:
-        seq.cam_t, _, dropped = _read_camera_times(cam_times, drop_bad_rows)
+        seq.cam_t, _, dropped = read_camera_csv(cam_times, drop_bad_rows)
         seq.notes.extend(dropped)
     if camchain is not None:
         kc = read_kalibr_camchain(camchain, "cam0")

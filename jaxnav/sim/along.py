@@ -27,7 +27,7 @@ Pipeline (all NumPy, nothing traced):
 4. :func:`build_schedule`: sequential triplets ``(k−2, k−1, k)`` over the keyframes and,
    optionally, loop triplets (a consecutive pair of keyframes at least ``loop_min_age`` s
    older, with the most landmarks in common with keyframe ``k``), matched by landmark id
-   with :func:`jaxnav.sim.world._match_slots`.  Triplets with fewer than ``min_triplets``
+   with :func:`jaxnav.sim.world.match_slots`.  Triplets with fewer than ``min_triplets``
    matches, or whose true camera baselines are shorter than ``min_baseline`` (degenerate
    geometry, MATH.md O19), are not scheduled, so the filter skips them.
 
@@ -46,7 +46,7 @@ import numpy as np
 
 from jaxnav.camera import PinholeCamera
 from jaxnav.rotations_np import quat_wxyz_to_dcm
-from jaxnav.sim.world import _match_slots
+from jaxnav.sim.world import match_slots
 from jaxnav.types import GroundTruth
 
 if TYPE_CHECKING:
@@ -448,7 +448,7 @@ def synthetic_along(
     centres = at.p + np.einsum("kij,j->ki", at.C, lever_arm)
 
     def triplet(i1: int, i2: int, k: int) -> np.ndarray:
-        slots, m = _match_slots(ids[i1], ids[i2], ids[k])
+        slots, m = match_slots(ids[i1], ids[i2], ids[k])
         s = slots[m]
         return np.stack([uv[i1, s[:, 0]], uv[i2, s[:, 1]], uv[k, s[:, 2]]], axis=1)
 

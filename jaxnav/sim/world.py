@@ -214,7 +214,7 @@ def _observe(
     return ids, uv, mask
 
 
-def _match_slots(ids_a: np.ndarray, ids_b: np.ndarray, ids_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def match_slots(ids_a: np.ndarray, ids_b: np.ndarray, ids_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each slot of frame c, the slots in a and b with the same landmark id."""
     M = len(ids_c)
     slots = np.zeros((M, 3), dtype=np.int32)
@@ -249,7 +249,7 @@ def _schedule(cfg: SimConfig, frame_imu: np.ndarray, t: np.ndarray, ids: np.ndar
     seq_slots = np.zeros((K, M, 3), dtype=np.int32)
     seq_mask = np.zeros((K, M), dtype=bool)
     for k in range(2, K):
-        s, m = _match_slots(kf_ids[k - 2], kf_ids[k - 1], kf_ids[k])
+        s, m = match_slots(kf_ids[k - 2], kf_ids[k - 1], kf_ids[k])
         seq_idx[k] = (k - 2, k - 1)
         if m.sum() >= cfg.min_triplets:
             seq_valid[k], seq_slots[k], seq_mask[k] = True, s, m
@@ -282,7 +282,7 @@ def _schedule(cfg: SimConfig, frame_imu: np.ndarray, t: np.ndarray, ids: np.ndar
                               np.linalg.norm(p[kf_imu[first[1:]]] - pk, axis=1))  # fmt: skip
             j = int(np.argmax(np.where(ok, dist, -1.0)))
             i1, i2 = int(first[j]), int(first[j + 1])
-            s, m = _match_slots(kf_ids[i1], kf_ids[i2], kf_ids[k])
+            s, m = match_slots(kf_ids[i1], kf_ids[i2], kf_ids[k])
             if m.sum() < cfg.min_triplets:
                 continue
             loop_valid[k], loop_idx[k], loop_slots[k], loop_mask[k] = True, (i1, i2), s, m
