@@ -35,7 +35,7 @@ jax.config.update("jax_enable_x64", True)
 from jaxnav.datasets import load_shared_euroc  # noqa: E402
 from jaxnav.filter import FilterConfig, run_filter  # noqa: E402
 from jaxnav.pipeline import motion_onset, prepare  # noqa: E402
-from jaxnav.tune import NoiseParams, TuneConfig, stack_inputs, tune  # noqa: E402
+from jaxnav.tune import DEFAULT_FIXED, NoiseParams, TuneConfig, stack_inputs, trainable_mask, tune  # noqa: E402
 from jaxnav.types import NavState  # noqa: E402
 
 K, L, M = 100, 44, 48  # 20 s of 0.2 s keyframes, IMU steps per interval, feature slots
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> None:
     tuned = {"datasheet": sheet}
     for loss in a.losses.split(","):
         tc = TuneConfig(loss=loss, steps=a.steps, learning_rate=0.15, batch_size=min(a.batch_size, len(train)),
-                        fixed=("log_P0_scale", "log_pixel_sigma"))  # fmt: skip
+                        trainable=trainable_mask(fixed=(*DEFAULT_FIXED, "log_pixel_sigma")))  # fmt: skip
         t1 = time.perf_counter()
         res = tune(sheet, inputs, FilterConfig(), tc, truth=truth)
         tuned[loss] = res.final

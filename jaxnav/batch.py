@@ -107,7 +107,7 @@ from jax import Array
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter
+from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter, validate
 
 AXIS = "batch"
 STRATEGIES = ("map", "vmap")
@@ -150,20 +150,6 @@ def _batch_size(tree: Any) -> int:
     if len(sizes) != 1:
         raise ValueError(f"every leaf of the inputs needs the same leading batch axis, got sizes {sorted(sizes)}")
     return sizes.pop()
-
-
-def _check_shapes(inputs: FilterInputs) -> None:
-    """:func:`run_filter`'s shape checks, on the batched inputs (before anything compiles)."""
-    K = inputs.schedule.do_seq.shape[1]
-    n = inputs.dts.shape[1]
-    if K < 2 or n % (K - 1):
-        raise ValueError(f"dts has {n} steps, which is not a whole number of steps per keyframe interval for K = {K}")
-    for name in ("gyro", "accel"):
-        shape = getattr(inputs, name).shape[1:]
-        if shape != (n, 3):
-            raise ValueError(f"inputs.{name} must have shape (B, {n}, 3) like dts, got {getattr(inputs, name).shape}")
-    if inputs.P0.shape[1:] != (15, 15):
-        raise ValueError(f"inputs.P0 must be (B, 15, 15), got {inputs.P0.shape}")
 
 
 _COMPILED: dict[tuple, Callable] = {}
@@ -227,7 +213,7 @@ def run_many(
     B = _batch_size(inputs)
     if B < 1:
         raise ValueError("need at least one sequence")
-    _check_shapes(inputs)
+    config = validate(inputs, config, noise, batched=True)
     multi = jax.process_count() > 1
     if mesh is None:  # fewer runs than devices: use only B of them (no padding runs)
         devs = jax.devices()
@@ -319,7 +305,7 @@ class WorkerPool:
     def run(self, inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -> FilterOutput:
         """Like :func:`run_many` (outputs as NumPy arrays)."""
         B = _batch_size(inputs)
-        _check_shapes(inputs)
+        config = validate(inputs, config, noise, batched=True)
         host = jax.tree.map(np.asarray, (inputs, noise))
         parts = [p for p in np.array_split(np.arange(B), min(self.workers, B)) if len(p)]
         futs = [

@@ -11,6 +11,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import math
 import sys
 import time
 from datetime import datetime
@@ -251,7 +252,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     cache = _configure_jax(args)
     from jaxnav import plots
     from jaxnav.experiments import filter_config, filter_noise, run_filter_seeds, simulated_batch
-    from jaxnav.tune import LOSSES, PHYSICAL_KEYS, NoiseParams, TuneConfig, tune
+    from jaxnav.tune import LOSSES, PHYSICAL_KEYS, NoiseParams, TuneConfig, trainable_mask, tune
 
     cfg = _preset(args.target, args.duration)
     for name, v in (("--steps", args.steps), ("--runs", args.runs), ("--holdout", args.holdout)):
@@ -261,15 +262,16 @@ def cmd_tune(args: argparse.Namespace) -> int:
         raise SystemExit("jaxnav: --init-scale must be positive")
     by_physical = {v: k for k, v in PHYSICAL_KEYS.items()}
     SHORT = {"log_accel_noise": "σa", "log_gyro_noise": "σg", "log_accel_bias_rw": "σba", "log_gyro_bias_rw": "σbg",
-             "log_pixel_sigma": "σpx", "log_P0_scale": "P0×"}  # fmt: skip
-    fixed = tuple(by_physical.get(f.strip(), f.strip()) for f in args.fixed.split(",") if f.strip())
+             "log_pixel_sigma": "σpx", "log_P0_scale": "P0×", "log_tau_a": "τa", "log_tau_g": "τg"}  # fmt: skip
     try:
-        tc = TuneConfig(loss=args.loss, steps=args.steps, learning_rate=args.lr, seed=args.seed, fixed=fixed,
+        mask = trainable_mask(fixed=tuple(f.strip() for f in args.fixed.split(",") if f.strip()))
+        tc = TuneConfig(loss=args.loss, steps=args.steps, learning_rate=args.lr, seed=args.seed, trainable=mask,
                         batch_size=args.batch_size)  # fmt: skip
     except ValueError as e:
         raise SystemExit(
             f"jaxnav: {e} (losses: {', '.join(LOSSES)}; names: {', '.join(PHYSICAL_KEYS.values())})"
         ) from None
+    fixed = tuple(k for k, on in tc.trainable._asdict().items() if not on)
     out = Path(args.out) if args.out else Path("runs") / f"tune-{cfg.name}-{datetime.now():%Y%m%d-%H%M%S}"
     _prepare_out(out, args.force)
 
@@ -307,7 +309,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     print("[jaxnav] held-out runs with the initial, tuned and true noise ...", flush=True)
     metrics = {"initial": held_out(start), "tuned": held_out(res.final), "true": held_out(true)}
-    hist = {PHYSICAL_KEYS[k]: np.exp(np.asarray(getattr(res.params, k))) for k in NoiseParams._fields}
+    hist = {PHYSICAL_KEYS[k]: np.exp(np.asarray(v)) for k, v in res.params._asdict().items() if v is not None}
     with open(out / "loss.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["step", "loss", "grad_norm", "finite", *hist])
@@ -330,7 +332,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         "initial_noise": start.physical(),
         "tuned_noise": res.final.physical(),
         "true_noise": true.physical(),
-        "tuned_over_true": {k: res.final.physical()[k] / v for k, v in true.physical().items()},
+        "tuned_over_true": {k: res.final.physical()[k] / v for k, v in true.physical().items() if math.isfinite(v)},
         "loss_initial": float(res.loss[0]),
         "loss_final": float(res.loss[-1]),
         "skipped_steps": res.skipped,
@@ -404,7 +406,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--holdout", type=int, default=4, help="held-out runs for the before/after metrics (default 4)")
     t.add_argument("--duration", type=float, default=20.0, help="seconds per run (default 20)")
     t.add_argument("--method", default="trifocal", choices=("epipolar", "threeview", "trifocal"), help="constraint")
-    t.add_argument("--fixed", default="initial_sigma_scale", help="comma list of parameters held fixed")
+    # jaxnav.tune.DEFAULT_FIXED by its physical names (not imported: --help starts no JAX)
+    t.add_argument("--fixed", default="initial_sigma_scale,accel_bias_correlation_time_s,gyro_bias_correlation_time_s",
+                   help="comma list of parameters held fixed (default: %(default)s)")  # fmt: skip
     t.add_argument("--batch-size", type=int, default=None, help="runs per step (default: all)")
     t.add_argument("--seed", type=int, default=0, help="first training seed (held-out seeds start at seed+10000)")
     t.add_argument("--out", default=None, help="output folder (default runs/tune-<preset>-<time>)")

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxnav.ins import DiscretizationMethod, InsCarry, ins_step_with_transition
+from jaxnav.ins import DiscretizationMethod, InsCarry, ins_step_with_transition, resolve_method
 from jaxnav.types import (
     METHODS,
     Camera,
@@ -49,7 +49,8 @@ from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, triplet_update_c
 
 __all__ = [
     "METHODS", "Camera", "FilterConfig", "FilterInputs", "FilterNoise", "FilterOutput", "FilterReference",
-    "FilterSchedule", "TripletUpdate", "make_schedule", "run_filter", "triplet_update", "with_independent_noise",
+    "FilterSchedule", "TripletUpdate", "make_schedule", "run_filter", "triplet_update", "validate",
+    "with_independent_noise",
 ]  # fmt: skip
 
 
@@ -165,28 +166,81 @@ def run_filter(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -
         :class:`FilterOutput`, one entry per keyframe.
 
     Raises:
-        ValueError: for inconsistent shapes (before anything is compiled).
+        ValueError: from :func:`validate` (before anything is compiled).
     """
-    K = inputs.schedule.do_seq.shape[0]
-    n = inputs.dts.shape[0]
+    config = validate(inputs, config, noise)
+    if config.jacobians_at != "truth":
+        inputs = inputs._replace(reference=None)  # not traced (and not needed) otherwise
+    return _run_filter(inputs, config, noise)
+
+
+def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, batched: bool = False) -> FilterConfig:
+    """Every check of the filter's inputs, before anything is traced; the config to run.
+
+    Every entry point calls it on what the user gave: :func:`run_filter` per sequence, and
+    the batched ones (``jaxnav.batch.run_many``, ``jaxnav.tune.tune``) once on the stacked
+    batch (``batched=True``: a leading axis ``B`` on every input leaf, each sequence checked),
+    since under their ``vmap``/``lax.map``/``jit`` the values are tracers.  Checked: the
+    shapes, that sequential triplets are ``(k-2, k-1, k)``, that loop triplets come with
+    ``updates="loop"``/``"both"``, that ``jacobians_at="truth"`` has a reference, that the
+    noise densities are positive and finite (the correlation times positive, ``inf`` for a
+    random walk) — each only where the values are concrete.
+
+    Returns ``config`` with ``discretization="auto"`` resolved from the noise
+    (:func:`jaxnav.ins.resolve_method`): the closed form when both correlation times are a
+    concrete ``inf`` (random walks; ``jaxnav.tune.NoiseParams`` keeps them out of the traced
+    leaves, so this holds under ``jax.grad``), else the series, which is right for any
+    ``τ``.  ``"closed_form"`` with a finite correlation time is an error, since the closed
+    form assumes random walks.
+
+    Raises:
+        ValueError: naming the field and what was expected.
+    """
+    b = 1 if batched else 0
+    sched = inputs.schedule
+    K = sched.do_seq.shape[b]
+    n = inputs.dts.shape[b]
+    lead = "(B, " if batched else "("
     if K < 2 or n % (K - 1):
         raise ValueError(f"dts has {n} steps, which is not a whole number of steps per keyframe interval for K = {K}")
     for name in ("gyro", "accel"):
         shape = getattr(inputs, name).shape
-        if shape != (n, 3):
-            raise ValueError(f"inputs.{name} must have shape ({n}, 3) like dts, got {shape}")
-    if inputs.P0.shape != (15, 15):
-        raise ValueError(f"inputs.P0 must be (15, 15), got {inputs.P0.shape}")
-    _check_sequential_triplets(inputs.schedule)
-    _check_loop_triplets(inputs.schedule, config)
+        if shape[b:] != (n, 3):
+            raise ValueError(f"inputs.{name} must have shape {lead}{n}, 3) like dts, got {shape}")
+    if inputs.P0.shape[b:] != (15, 15):
+        raise ValueError(f"inputs.P0 must be {lead}15, 15), got {inputs.P0.shape}")
+    if _concrete(sched.do_seq, sched.seq_idx):
+        do, idx = np.asarray(sched.do_seq, dtype=bool), np.asarray(sched.seq_idx)
+        for i in range(do.shape[0]) if batched else [None]:
+            _check_sequential_triplets(do if i is None else do[i], idx if i is None else idx[i], i)
+    _check_loop_triplets(sched, config)
     if config.jacobians_at == "truth" and inputs.reference is None:
         raise ValueError(
             "FilterConfig.jacobians_at='truth' needs FilterInputs.reference (true keyframe poses and noise-free "
             "pixels); jaxnav.experiments.filter_inputs(..., reference=True) builds it for a simulation"
         )
-    if config.jacobians_at != "truth":
-        inputs = inputs._replace(reference=None)  # not traced (and not needed) otherwise
-    return _run_filter(inputs, config, noise)
+    _check_noise(noise)
+    return config.replace(discretization=resolve_method(noise.imu, config.discretization))
+
+
+def _concrete(*xs: object) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def _check_noise(noise: FilterNoise) -> None:
+    """Densities and the image σ positive and finite, correlation times positive (``inf`` allowed)."""
+    imu = noise.imu
+    fields = [("imu.sigma_a", imu.sigma_a), ("imu.sigma_g", imu.sigma_g), ("imu.sigma_ba", imu.sigma_ba),
+              ("imu.sigma_bg", imu.sigma_bg), ("pixel_sigma", noise.pixel_sigma), ("P0_scale", noise.P0_scale),
+              ("imu.tau_a", imu.tau_a), ("imu.tau_g", imu.tau_g)]  # fmt: skip
+    for name, x in fields:
+        if not _concrete(x):
+            continue
+        a = np.asarray(x, dtype=float)
+        ok = (a > 0) & (np.isfinite(a) | name.startswith("imu.tau"))
+        if not np.all(ok):
+            what = "positive (inf for a random walk)" if name.startswith("imu.tau") else "positive and finite"
+            raise ValueError(f"FilterNoise.{name} = {float(a.reshape(-1)[~ok.reshape(-1)][0])!r}: expected {what}")
 
 
 def _check_loop_triplets(sched: FilterSchedule, cfg: FilterConfig) -> None:
@@ -202,21 +256,16 @@ def _check_loop_triplets(sched: FilterSchedule, cfg: FilterConfig) -> None:
         )
 
 
-def _check_sequential_triplets(sched: FilterSchedule) -> None:
+def _check_sequential_triplets(do: np.ndarray, idx: np.ndarray, seq: int | None) -> None:
     """Sequential triplets must be ``(k-2, k-1, k)`` (the clones and the 3-slot keyframe
-    buffer rely on it); checked when the schedule is concrete (not under an outer jit)."""
-    if isinstance(sched.do_seq, jax.core.Tracer) or isinstance(sched.seq_idx, jax.core.Tracer):
-        return
-    do = np.asarray(sched.do_seq, dtype=bool)
-    if do.ndim != 1:  # a batch (e.g. inside lax.map) is checked per sequence elsewhere
-        return
-    idx = np.asarray(sched.seq_idx)
+    buffer rely on it); ``do (K,)``, ``idx (K, 2)`` of one sequence (``seq``: its batch index)."""
     k = np.flatnonzero(do)
     bad = k[(idx[k, 0] != k - 2) | (idx[k, 1] != k - 1)]
     if len(bad):
         j = int(bad[0])
+        where = f"schedule.seq_idx[{j}]" if seq is None else f"sequence {seq}: schedule.seq_idx[{j}]"
         raise ValueError(
-            f"schedule.seq_idx[{j}] = {idx[j].tolist()}: a sequential triplet ending at keyframe {j} must use "
+            f"{where} = {idx[j].tolist()}: a sequential triplet ending at keyframe {j} must use "
             f"keyframes ({j - 2}, {j - 1}); put other pairs in the loop part of the schedule"
         )
 
@@ -224,6 +273,7 @@ def _check_sequential_triplets(sched: FilterSchedule) -> None:
 @partial(jax.jit, static_argnames=("cfg",))
 def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> FilterOutput:
     nav0, P0, dts, gyro, accel, g_n, cam, sched, ref = inputs
+    P0 = P0 * jnp.square(jnp.asarray(noise.P0_scale, dtype=P0.dtype))  # exact for the default 1
     K = sched.do_seq.shape[0]
     L = dts.shape[0] // (K - 1)
     R = K if cfg.updates != "sequential" else min(K, 3)

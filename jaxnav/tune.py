@@ -41,7 +41,7 @@ import numpy as np
 import optax
 from jax import Array
 
-from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter
+from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter, validate
 from jaxnav.ins import nav_error
 from jaxnav.types import ImuNoise, NavState
 
@@ -49,7 +49,12 @@ LOSSES = ("nll", "position", "nees")
 
 
 class NoiseParams(NamedTuple):
-    """Unconstrained noise parameters: natural logarithms of standard deviations.
+    """Unconstrained noise parameters: natural logarithms of standard deviations and times.
+
+    Lossless against :class:`~jaxnav.filter.FilterNoise`: ``NoiseParams.from_noise(n).to_noise()``
+    gives ``n`` back (every field, the ``P0`` scale and correlation times included), so a
+    tuned model is evaluated on held-out data through the same :func:`jaxnav.filter.run_filter`
+    path it was tuned on.
 
     Attributes (each a scalar; ``exp`` gives the physical value):
         log_accel_noise: accelerometer white-noise density ``σ_a``, m/s²/√Hz.
@@ -59,6 +64,12 @@ class NoiseParams(NamedTuple):
         log_pixel_sigma: image noise ``σ_px``, px (1σ per coordinate).
         log_P0_scale: scale ``s`` of the initial standard deviations (``P0 → s² P0``),
             dimensionless; ``0`` keeps the given ``P0``.
+        log_tau_a, log_tau_g: bias correlation times, s; ``None`` (the default) for a random
+            walk (``tau = inf``), which is then no traced leaf, so that the filter keeps the
+            closed-form discretization under ``jax.grad`` (:func:`jaxnav.filter.validate`).
+
+    Which of them :func:`tune` moves is a mask of the same structure
+    (:func:`trainable_mask`, :data:`DEFAULT_TRAINABLE`), as dynamax's ``ParameterProperties``.
     """
 
     log_accel_noise: Array
@@ -67,41 +78,60 @@ class NoiseParams(NamedTuple):
     log_gyro_bias_rw: Array
     log_pixel_sigma: Array
     log_P0_scale: Array
+    log_tau_a: Array | None = None
+    log_tau_g: Array | None = None
 
     @classmethod
-    def from_noise(cls, noise: FilterNoise, P0_scale: float = 1.0) -> NoiseParams:
+    def from_noise(cls, noise: FilterNoise) -> NoiseParams:
         """From the filter's :class:`~jaxnav.filter.FilterNoise` (physical units)."""
         f = lambda x: jnp.log(jnp.asarray(x, dtype=jnp.result_type(float)))  # noqa: E731
         imu = noise.imu
         return cls(f(imu.sigma_a), f(imu.sigma_g), f(imu.sigma_ba), f(imu.sigma_bg), f(noise.pixel_sigma),
-                   f(P0_scale))  # fmt: skip
+                   f(noise.P0_scale), _log_tau(imu.tau_a), _log_tau(imu.tau_g))  # fmt: skip
 
-    def to_noise(self, tau_a: float = math.inf, tau_g: float = math.inf) -> FilterNoise:
+    def to_noise(self) -> FilterNoise:
         """The :class:`~jaxnav.filter.FilterNoise` these parameters stand for (differentiable)."""
         e = jnp.exp
+        tau = lambda x: math.inf if x is None else e(x)  # noqa: E731
         imu = ImuNoise(e(self.log_accel_noise), e(self.log_gyro_noise), e(self.log_accel_bias_rw),
-                       e(self.log_gyro_bias_rw), tau_a, tau_g)  # fmt: skip
-        return FilterNoise(imu, e(self.log_pixel_sigma))
+                       e(self.log_gyro_bias_rw), tau(self.log_tau_a), tau(self.log_tau_g))  # fmt: skip
+        return FilterNoise(imu, e(self.log_pixel_sigma), e(self.log_P0_scale))
 
     def physical(self) -> dict[str, float]:
         """Physical values, keyed by :data:`PHYSICAL_KEYS` (units in the names)."""
-        return {PHYSICAL_KEYS[k]: float(np.exp(np.asarray(v))) for k, v in self._asdict().items()}
+        return {PHYSICAL_KEYS[k]: math.inf if v is None else float(np.exp(np.asarray(v)))
+                for k, v in self._asdict().items()}  # fmt: skip
 
     @classmethod
     def from_physical(cls, values: dict[str, float]) -> NoiseParams:
-        """Inverse of :meth:`physical`; a missing key raises ``KeyError`` naming it."""
+        """Inverse of :meth:`physical`; a missing key raises ``KeyError`` naming it (the
+        correlation times may be absent: random walks)."""
         out = {}
         for k, name in PHYSICAL_KEYS.items():
             if name not in values:
+                if k in ("log_tau_a", "log_tau_g"):
+                    continue
                 raise KeyError(f"noise value {name!r} missing (expected keys: {sorted(PHYSICAL_KEYS.values())})")
-            out[k] = jnp.log(jnp.asarray(float(values[name]), dtype=jnp.result_type(float)))
-        return cls(**out)
+            v = float(values[name])
+            out[k] = _log_tau(v) if k.startswith("log_tau") else jnp.log(jnp.asarray(v, dtype=jnp.result_type(float)))
+        return cls(**out)  # type: ignore[arg-type]
 
     def scaled(self, factor: float, *, names: tuple[str, ...] | None = None) -> NoiseParams:
-        """Every (or the named) standard deviation multiplied by ``factor`` (``P0`` scale kept)."""
-        names = tuple(k for k in self._fields if k != "log_P0_scale") if names is None else names
+        """Every (or the named) standard deviation multiplied by ``factor`` (``P0`` scale and
+        correlation times kept)."""
+        names = SIGMAS if names is None else names
         return self._replace(**{k: getattr(self, k) + math.log(factor) for k in names})
 
+
+def _log_tau(tau: object) -> Array | None:
+    """``log τ``, or ``None`` for a concrete ``τ = inf`` (random walk)."""
+    if not isinstance(tau, jax.core.Tracer) and np.all(np.isinf(np.asarray(tau))):
+        return None
+    return jnp.log(jnp.asarray(tau, dtype=jnp.result_type(float)))
+
+
+#: the five noise standard deviations (what ``scaled`` and the default tuning move)
+SIGMAS = ("log_accel_noise", "log_gyro_noise", "log_accel_bias_rw", "log_gyro_bias_rw", "log_pixel_sigma")
 
 PHYSICAL_KEYS: dict[str, str] = {
     "log_accel_noise": "accel_noise_density_m_s2_per_sqrt_hz",
@@ -110,14 +140,35 @@ PHYSICAL_KEYS: dict[str, str] = {
     "log_gyro_bias_rw": "gyro_bias_random_walk_rad_s2_per_sqrt_hz",
     "log_pixel_sigma": "pixel_sigma_px",
     "log_P0_scale": "initial_sigma_scale",
+    "log_tau_a": "accel_bias_correlation_time_s",
+    "log_tau_g": "gyro_bias_correlation_time_s",
 }
 
 
+#: what :func:`trainable_mask` holds fixed by default: the ``P0`` scale and the correlation times
+DEFAULT_FIXED = ("log_P0_scale", "log_tau_a", "log_tau_g")
+
+
+def trainable_mask(*, fixed: tuple[str, ...] = DEFAULT_FIXED) -> NoiseParams:
+    """A :class:`NoiseParams` of Python bools: ``False`` for the parameters named in ``fixed``
+    (field names or :data:`PHYSICAL_KEYS` values), ``True`` for the rest.  The default moves
+    the five standard deviations (:data:`SIGMAS`)."""
+    by_physical = {v: k for k, v in PHYSICAL_KEYS.items()}
+    names = {by_physical.get(f, f) for f in fixed}
+    unknown = sorted(names - set(NoiseParams._fields))
+    if unknown:
+        raise ValueError(f"fixed: unknown parameter {unknown[0]!r}; choose from {NoiseParams._fields}")
+    return NoiseParams(*(k not in names for k in NoiseParams._fields))  # type: ignore[arg-type]
+
+
+#: the default of :attr:`TuneConfig.trainable`: the five standard deviations
+DEFAULT_TRAINABLE = trainable_mask()
+
+
 def filter_with(params: NoiseParams, inputs: FilterInputs, cfg: FilterConfig) -> FilterOutput:
-    """:func:`~jaxnav.filter.run_filter` of one sequence with the noise ``params`` (the ``P0``
-    scale applied to ``inputs.P0``); differentiable in ``params``."""
-    s = jnp.exp(params.log_P0_scale)
-    return run_filter(inputs._replace(P0=inputs.P0 * (s * s)), cfg, params.to_noise())
+    """:func:`~jaxnav.filter.run_filter` of one sequence with the noise ``params``;
+    differentiable in ``params``."""
+    return run_filter(inputs, cfg, params.to_noise())
 
 
 def loss_terms(name: str, out: FilterOutput, truth: NavState | None = None) -> tuple[Array, Array]:
@@ -201,7 +252,9 @@ class TuneConfig:
         clip_norm: global-norm clipping of the gradient.
         batch_size: sequences per step (``None``: all of them every step); drawn with ``seed``.
         seed: seed of the minibatch draws (the run is reproducible from it).
-        fixed: parameter names held at their initial values (default: the ``P0`` scale).
+        trainable: which parameters move, a :class:`NoiseParams` of bools
+            (:func:`trainable_mask`; default :data:`DEFAULT_TRAINABLE`, the five standard
+            deviations); the others are held at their initial values.
         max_consecutive_errors: stop after this many non-finite steps in a row (each one is
             skipped: parameters and optimizer state unchanged).
     """
@@ -213,7 +266,7 @@ class TuneConfig:
     clip_norm: float = 1.0
     batch_size: int | None = None
     seed: int = 0
-    fixed: tuple[str, ...] = ("log_P0_scale",)
+    trainable: NoiseParams = DEFAULT_TRAINABLE
     max_consecutive_errors: int = 10
 
     def __post_init__(self) -> None:
@@ -221,9 +274,8 @@ class TuneConfig:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
-        for name in self.fixed:
-            if name not in NoiseParams._fields:
-                raise ValueError(f"fixed: unknown parameter {name!r}; choose from {NoiseParams._fields}")
+        if not isinstance(self.trainable, NoiseParams) or not all(isinstance(b, bool) for b in self.trainable):
+            raise ValueError(f"trainable must be a NoiseParams of bools (trainable_mask()), got {self.trainable!r}")
 
 
 class TuneResult(NamedTuple):
@@ -255,7 +307,7 @@ def optimizer(tc: TuneConfig) -> optax.GradientTransformation:
 def _opt_key(tc: TuneConfig) -> TuneConfig:
     """The fields of ``tc`` that the compiled step depends on (the others do not recompile)."""
     return TuneConfig(loss=tc.loss, steps=tc.steps, learning_rate=tc.learning_rate,
-                      final_lr_fraction=tc.final_lr_fraction, clip_norm=tc.clip_norm, fixed=())  # fmt: skip
+                      final_lr_fraction=tc.final_lr_fraction, clip_norm=tc.clip_norm)  # fmt: skip
 
 
 @partial(jax.jit, static_argnames=("cfg", "tc"))
@@ -299,9 +351,14 @@ def tune(
     if tc.loss == "nll":
         cfg = dataclasses.replace(cfg, gate_probability=None)
         truth = None
+    for k, on in tc.trainable._asdict().items():
+        if on and getattr(params0, k) is None:
+            raise ValueError(f"trainable {k}: a random walk (tau = inf) has no correlation time to tune; "
+                             "start from a finite one")  # fmt: skip
+    cfg = validate(inputs, cfg, params0.to_noise(), batched=True)
     B = int(inputs.dts.shape[0])
     bs = B if tc.batch_size is None else min(int(tc.batch_size), B)
-    free = NoiseParams(*(jnp.asarray(k not in tc.fixed) for k in NoiseParams._fields))
+    free = NoiseParams(*(None if x is None else jnp.asarray(on) for x, on in zip(params0, tc.trainable, strict=True)))  # type: ignore[arg-type]
     key = _opt_key(tc)
     rng = np.random.default_rng(tc.seed)
     # strong float dtype on every leaf: a weakly typed leaf would compile another program
@@ -325,7 +382,10 @@ def tune(
             progress(i, losses[-1], params)
         if bad >= tc.max_consecutive_errors:
             break
-    stacked = NoiseParams._make(np.asarray([float(getattr(h, k)) for h in hist]) for k in NoiseParams._fields)
+    stacked = NoiseParams._make(
+        None if getattr(params0, k) is None else np.asarray([float(getattr(h, k)) for h in hist])
+        for k in NoiseParams._fields
+    )
     finite = np.asarray(oks)
     return TuneResult(params, np.asarray(losses), np.asarray(norms), finite, stacked,
                       [int(i) for i in np.flatnonzero(~finite)])  # fmt: skip

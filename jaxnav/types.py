@@ -220,7 +220,9 @@ class FilterConfig:
             (:func:`jaxnav.linearize.second_order_noise`); ``None``: only for ``rows=4``, whose
             fourth row has nearly no first-order noise.
         discretization: ``Φ``/``Q_d`` per IMU step (:func:`jaxnav.ins.step_transition`):
-            ``"closed_form"`` (exact for random-walk biases, the default), ``"series"`` or
+            ``"auto"`` (default: chosen from the noise by :func:`jaxnav.filter.validate`, the
+            closed form for random-walk biases, else the series), ``"closed_form"`` (exact for
+            random-walk biases; refused with a finite correlation time), ``"series"`` or
             ``"van_loan"`` (Gauss-Markov biases).  Static, because the noise pytree is traced.
         checkpoint: wrap the camera-interval body in ``jax.checkpoint`` (memory of
             ``jax.grad`` ∝ keyframes, not IMU steps); no effect on a forward-only run.
@@ -258,7 +260,7 @@ class FilterConfig:
     iterations: int = 2
     normalize_scale: bool = True
     second_order_noise: bool | None = None
-    discretization: str = "closed_form"
+    discretization: str = "auto"
     checkpoint: bool = True
     consensus: int = 2
     image_points: str = "sampson"
@@ -281,7 +283,7 @@ class FilterConfig:
         _choice("rows", self.rows, (3, 4))
         _choice("mode", self.mode, ("clone", "paper"))
         _choice("updates", self.updates, ("sequential", "loop", "both"))
-        _choice("discretization", self.discretization, ("closed_form", "series", "van_loan"))
+        _choice("discretization", self.discretization, ("auto", "closed_form", "series", "van_loan"))
         _choice("image_points", self.image_points, ("sampson", "measured"))
         _choice("coordinates", self.coordinates, ("invariant", "standard"))
         _choice("jacobians_at", self.jacobians_at, ("estimate", "truth"))
@@ -317,11 +319,15 @@ class Camera(NamedTuple):
 
 class FilterNoise(NamedTuple):
     """The noise parameters of :func:`jaxnav.filter.run_filter`, a pytree (differentiable):
-    the IMU's continuous-time densities (:class:`ImuNoise`, MATH.md §4.3 units) and the
-    image noise ``pixel_sigma`` (px, 1σ per coordinate)."""
+    the IMU's continuous-time densities and bias correlation times (:class:`ImuNoise`,
+    MATH.md §4.3 units), the image noise ``pixel_sigma`` (px, 1σ per coordinate) and
+    ``P0_scale``, a dimensionless factor on the initial standard deviations
+    (``P0 → P0_scale² · P0``; default 1).  Everything :class:`jaxnav.tune.NoiseParams` tunes
+    is here, so a tuned noise model round-trips without loss."""
 
     imu: ImuNoise
     pixel_sigma: Array
+    P0_scale: Array | float = 1.0
 
 
 class FilterSchedule(NamedTuple):

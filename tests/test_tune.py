@@ -13,7 +13,18 @@ import pytest
 from jaxnav.experiments import filter_noise, simulated_batch
 from jaxnav.filter import FilterConfig
 from jaxnav.sim import get_preset
-from jaxnav.tune import LOSSES, NoiseParams, TuneConfig, filter_with, finish_loss, loss_terms, nll_loss, tune
+from jaxnav.tune import (
+    LOSSES,
+    SIGMAS,
+    NoiseParams,
+    TuneConfig,
+    filter_with,
+    finish_loss,
+    loss_terms,
+    nll_loss,
+    trainable_mask,
+    tune,
+)
 
 from .conftest import require_data
 
@@ -70,22 +81,41 @@ def recovery_run():
 
 
 def test_noise_params_round_trip():
-    noise = filter_noise(MEMS)
-    p = NoiseParams.from_noise(noise)
-    back = p.to_noise()
-    for a, b in zip(list(back.imu[:4]) + [back.pixel_sigma], list(noise.imu[:4]) + [noise.pixel_sigma], strict=True):
+    """Lossless (issue 16): every field of FilterNoise comes back, the P0 scale and finite
+    correlation times included."""
+    base = filter_noise(MEMS)
+    noise = base._replace(imu=base.imu._replace(tau_a=300.0, tau_g=jnp.asarray(120.0)), P0_scale=1.7)
+    back = NoiseParams.from_noise(noise).to_noise()
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(noise), strict=True):
         assert float(a) == pytest.approx(float(b), rel=1e-12)
+    p = NoiseParams.from_noise(base)
+    assert p.log_tau_a is None and np.isinf(p.to_noise().imu.tau_a) and float(p.to_noise().P0_scale) == 1.0
     phys = p.physical()
     assert phys["pixel_sigma_px"] == pytest.approx(0.5)
     assert phys["accel_noise_density_m_s2_per_sqrt_hz"] == pytest.approx(6.0e-3)
     q = NoiseParams.from_physical(phys)
-    assert all(float(a) == pytest.approx(float(b), abs=1e-12) for a, b in zip(p, q, strict=True))
-    del phys["pixel_sigma_px"]
-    with pytest.raises(KeyError, match="pixel_sigma_px"):
-        NoiseParams.from_physical(phys)
+    assert all(float(a) == pytest.approx(float(b), abs=1e-12) for a, b in zip(p, q, strict=True) if a is not None)
+    assert q.log_tau_a is None and q.log_tau_g is None  # random walks: no traced leaf
     s = p.scaled(5.0)
     assert math.exp(float(s.log_gyro_noise - p.log_gyro_noise)) == pytest.approx(5.0)
     assert float(s.log_P0_scale) == float(p.log_P0_scale)
+    assert s.log_tau_a is None
+    del phys["accel_bias_correlation_time_s"]  # optional: a random walk
+    assert NoiseParams.from_physical(phys).log_tau_a is None
+    del phys["pixel_sigma_px"]
+    with pytest.raises(KeyError, match="pixel_sigma_px"):
+        NoiseParams.from_physical(phys)
+
+
+def test_trainable_mask():
+    m = trainable_mask()
+    assert [k for k, on in m._asdict().items() if on] == list(SIGMAS)
+    m = trainable_mask(fixed=("pixel_sigma_px", "log_tau_a"))  # physical or field names
+    assert not m.log_pixel_sigma and not m.log_tau_a and m.log_tau_g and m.log_P0_scale
+    with pytest.raises(ValueError, match="unknown parameter 'sigma'"):
+        trainable_mask(fixed=("sigma",))
+    with pytest.raises(ValueError, match="NoiseParams of bools"):
+        TuneConfig(trainable=("log_pixel_sigma",))  # type: ignore[arg-type]
 
 
 def _gradient_check() -> None:
@@ -118,15 +148,15 @@ def _gradient_check() -> None:
     vjp = jax.jit(lambda q, w: jax.vjp(losses, q)[1](w)[0])
     eps = 1e-4
     for _ in range(2):
-        v = NoiseParams._make(jnp.asarray(x) for x in rng.standard_normal(6))
+        v = NoiseParams(*(jnp.asarray(x) for x in rng.standard_normal(6)))  # random walks: no tau leaves
         # forward mode against central differences along v, check_grads' "fwd" criterion
         # (one compiled JVP shared with the reverse-mode check below)
-        shift = lambda k: NoiseParams._make(a + k * eps * b for a, b in zip(p, v, strict=True))  # noqa: B023, E731
+        shift = lambda k: jax.tree.map(lambda a, b: a + k * eps * b, p, v)  # noqa: B023, E731
         fd = (np.asarray(losses(shift(1.0))) - np.asarray(losses(shift(-1.0)))) / (2 * eps)
         np.testing.assert_allclose(np.asarray(jvp(p, v)), fd, rtol=1e-5, atol=1e-6)
         w = jnp.asarray(rng.standard_normal(3))
         lhs = float(jnp.dot(w, jvp(p, v)))
-        rhs = float(sum(a * b for a, b in zip(vjp(p, w), v, strict=True)))
+        rhs = float(sum(a * b for a, b in zip(jax.tree.leaves(vjp(p, w)), jax.tree.leaves(v), strict=True)))
         # the two evaluate one derivative through different orders of operations on covariances
         # spanning 1e-10 to 1e2 (condition ~1e12): rounding reaches ~1e-9 relative (measured
         # 1.0e-9); 1e-6 is far below the O(1) error of a wrong derivative
@@ -157,7 +187,7 @@ def test_nll_is_lowest_near_the_true_pixel_noise(tiny):
 
 def _check_recovery(inputs, true) -> None:  # noqa: ANN001
     res = tune(true.scaled(5.0), inputs, FilterConfig(), RECOVERY)
-    ratio = dict(zip(NoiseParams._fields, np.exp(np.asarray(res.final) - np.asarray(true)), strict=True))
+    ratio = {k: float(np.exp(res.final[i] - true[i])) for i, k in enumerate(NoiseParams._fields) if true[i] is not None}
     print("tuned / true:", {k: round(float(v), 3) for k, v in ratio.items()})
     assert not res.skipped and len(res.loss) == RECOVERY.steps
     for k in ("log_pixel_sigma", "log_gyro_noise", "log_accel_bias_rw"):
@@ -170,10 +200,12 @@ def _check_recovery(inputs, true) -> None:  # noqa: ANN001
 
 def _check_non_finite(inputs, true) -> None:  # noqa: ANN001
     p = true.scaled(5.0)._replace(log_P0_scale=jnp.asarray(400.0))
-    tc = TuneConfig(steps=RECOVERY.steps, learning_rate=RECOVERY.learning_rate, fixed=(), max_consecutive_errors=3)
+    everything = trainable_mask(fixed=("log_tau_a", "log_tau_g"))  # the P0 scale moves too
+    tc = TuneConfig(steps=RECOVERY.steps, learning_rate=RECOVERY.learning_rate, trainable=everything,
+                    max_consecutive_errors=3)  # fmt: skip
     res = tune(p, inputs, FilterConfig(), tc)
     assert res.skipped == [0, 1, 2] and not res.finite.any() and len(res.loss) == 3
-    assert all(float(a) == float(b) for a, b in zip(res.final, p, strict=True))
+    assert all(float(a) == float(b) for a, b in zip(jax.tree.leaves(res.final), jax.tree.leaves(p), strict=True))
 
 
 def test_nll_tuning_recovers_the_true_noise(recovery_run):

@@ -273,9 +273,9 @@ def _check_config(config: object) -> object:
 
         config = FilterConfig()
     want = dict(method="trifocal", rows=3, mode="clone", updates="sequential", normalize_scale=True,
-                discretization="closed_form", jacobians_at="estimate")  # fmt: skip
+                discretization=("closed_form", "auto"), jacobians_at="estimate")  # fmt: skip
     for k, v in want.items():
-        if getattr(config, k) != v:
+        if getattr(config, k) not in (v if isinstance(v, tuple) else (v,)):
             raise NotImplementedError(f"numpy_filter covers {k}={v!r} only, got {getattr(config, k)!r}")
     if config.uses_second_order_noise:  # type: ignore[attr-defined]
         raise NotImplementedError("second-order image noise is not in the NumPy reference")
@@ -318,7 +318,7 @@ def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # no
     a = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
     nav = [a(inputs.nav0.p).copy(), a(inputs.nav0.v).copy(), a(inputs.nav0.C).copy(), a(inputs.nav0.ba).copy(),
            a(inputs.nav0.bg).copy()]  # fmt: skip
-    P_ll = a(inputs.P0).copy()
+    P_ll = a(inputs.P0) * float(noise.P0_scale) ** 2
     dts, gyro, accel, g = a(inputs.dts), a(inputs.gyro), a(inputs.accel), a(inputs.g_n)
     cam = inputs.camera
     fx, fy, cx, cy = float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy)

@@ -1,0 +1,104 @@
+"""One validation for every entry point (issue 16): :func:`jaxnav.filter.validate` on single and
+batched inputs, the discretization chosen from the noise, and the lossless noise round trip
+(the ``P0`` scale reaches the filter)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxnav.batch import run_many
+from jaxnav.experiments import filter_inputs, filter_noise
+from jaxnav.filter import FilterConfig, run_filter, validate
+from jaxnav.sim import cached_world, get_preset, simulate_run
+from jaxnav.tune import NoiseParams, TuneConfig, filter_with, stack_inputs, tune
+
+CFG = get_preset("paper-loop").replace(duration=3.0, max_features=16)
+
+
+@pytest.fixture(scope="module")
+def small():
+    w, arrays = cached_world(CFG)
+    run = jax.jit(simulate_run, static_argnames="cfg")(arrays, jax.random.key(0), cfg=CFG)
+    return filter_inputs(w, arrays, run, "sequential"), filter_noise(CFG)
+
+
+def _with_tau(noise, tau_a, tau_g=math.inf):  # noqa: ANN001, ANN202
+    return noise._replace(imu=noise.imu._replace(tau_a=tau_a, tau_g=tau_g))
+
+
+def test_discretization_is_chosen_from_the_noise(small):
+    inputs, noise = small
+    assert FilterConfig().discretization == "auto"
+    assert validate(inputs, FilterConfig(), noise).discretization == "closed_form"
+    assert validate(inputs, FilterConfig(), _with_tau(noise, 300.0)).discretization == "series"
+    assert validate(inputs, FilterConfig(discretization="van_loan"), _with_tau(noise, 300.0)).discretization == (
+        "van_loan"
+    )
+    with pytest.raises(ValueError, match="closed_form.*random-walk"):
+        validate(inputs, FilterConfig(discretization="closed_form"), _with_tau(noise, 300.0))
+    # under jit a traced (unknown) tau takes the series, which is right for any tau
+    seen = []
+    jax.jit(lambda t: seen.append(validate(inputs, FilterConfig(), _with_tau(noise, t))) or t)(1.0)
+    assert seen[0].discretization == "series"
+    # random walks as NoiseParams hold them (no tau leaf) stay concrete under jax.grad
+    p = NoiseParams.from_noise(noise)
+    jax.grad(lambda q: seen.append(validate(inputs, FilterConfig(), q.to_noise())) or q.log_pixel_sigma)(p)
+    assert seen[1].discretization == "closed_form"
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("pixel_sigma", -1.0, r"FilterNoise.pixel_sigma = -1.0: expected positive and finite"),
+        ("pixel_sigma", math.nan, r"FilterNoise.pixel_sigma = nan"),
+        ("P0_scale", 0.0, r"FilterNoise.P0_scale = 0.0"),
+        ("tau_a", -5.0, r"FilterNoise.imu.tau_a = -5.0: expected positive \(inf for a random walk\)"),
+        ("sigma_g", math.inf, r"FilterNoise.imu.sigma_g = inf"),
+    ],
+)
+def test_bad_noise_is_named(small, field, value, match):
+    inputs, noise = small
+    if field in ("tau_a", "sigma_g"):
+        noise = noise._replace(imu=noise.imu._replace(**{field: value}))
+    else:
+        noise = noise._replace(**{field: value})
+    with pytest.raises(ValueError, match=match):
+        run_filter(inputs, FilterConfig(), noise)
+
+
+def test_default_config_and_p0_scale_reach_the_same_program(small):
+    """``"auto"`` runs the closed-form program bit for bit; ``P0_scale = s`` equals ``s² P0``
+    given directly (the scale is applied, not dropped on the way)."""
+    inputs, noise = small
+    ref = run_filter(inputs, FilterConfig(discretization="closed_form"), noise)
+    out = run_filter(inputs, FilterConfig(), noise)
+    np.testing.assert_array_equal(np.asarray(out.nav.p), np.asarray(ref.nav.p))
+    scaled = run_filter(inputs, FilterConfig(), noise._replace(P0_scale=2.0))
+    direct = run_filter(inputs._replace(P0=inputs.P0 * 4.0), FilterConfig(), noise)
+    np.testing.assert_array_equal(np.asarray(scaled.P), np.asarray(direct.P))
+    assert not np.array_equal(np.asarray(scaled.P), np.asarray(ref.P))
+    # the tuning path (NoiseParams -> FilterNoise) carries the scale to the same numbers
+    via = filter_with(NoiseParams.from_noise(noise._replace(P0_scale=2.0)), inputs, FilterConfig())
+    np.testing.assert_allclose(np.asarray(via.P), np.asarray(direct.P), rtol=1e-12, atol=0)
+
+
+def test_batched_entry_points_check_every_sequence(small):
+    """``run_many`` and ``tune`` see tracers inside their programs, so they validate the stacked
+    batch first: a bad triplet in sequence 1 is named before anything compiles."""
+    inputs, noise = small
+    sch = inputs.schedule
+    k = int(np.flatnonzero(np.asarray(sch.do_seq))[0])
+    bad = inputs._replace(schedule=sch._replace(seq_idx=sch.seq_idx.at[k, 0].set(0 if k != 2 else 1)))
+    batch = stack_inputs([inputs, bad])
+    want = rf"sequence 1: schedule.seq_idx\[{k}\]"
+    with pytest.raises(ValueError, match=want):
+        run_many(batch, FilterConfig(), noise)
+    with pytest.raises(ValueError, match=want):
+        tune(NoiseParams.from_noise(noise), batch, FilterConfig(), TuneConfig(steps=1))
+    with pytest.raises(ValueError, match=r"inputs.P0 must be \(B, 15, 15\)"):
+        run_many(batch._replace(P0=jnp.zeros((2, 14, 14))), FilterConfig(), noise)
