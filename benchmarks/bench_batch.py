@@ -185,7 +185,7 @@ def main() -> None:
             cpu = 100 * r["cpu_s"] / r["run_s"]
             rows.append((name, str(B), f"{r['compile_s']:.1f}", f"{r['run_s']:.2f}", f"{rate:.2f}",
                          f"{rate * r['steps']:.3g}", f"{sp:.2f}x", f"{cpu:.0f}", f"{r['load']:.1f}"))  # fmt: skip
-    from jaxnav._cli_util import print_table  # here: the child processes set XLA_FLAGS before importing jax
+    from jaxnav.cli.common import print_table  # here: the child processes set XLA_FLAGS before importing jax
 
     print()
     print_table(rows)

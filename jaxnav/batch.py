@@ -67,8 +67,8 @@ On a GPU cluster the same code runs with one process per GPU (or per host); drop
 
 The ``jaxnav batch`` command
 ----------------------------
-``jaxnav batch MANIFEST --out DIR`` (in :mod:`jaxnav.batch_manifest`: ``cmd_batch``,
-``run_manifest``) filters every sequence of a manifest and writes
+``jaxnav batch MANIFEST --out DIR`` (:mod:`jaxnav.cli.batch`, running
+:func:`jaxnav.batch_manifest.run_manifest`) filters every sequence of a manifest and writes
 ``DIR/sequences/<name>.json`` per sequence (atomically: a temporary file renamed into
 place, marked ``"complete": true``) and
 ``DIR/summary.csv`` / ``DIR/summary.md`` with each sequence's ATE (position RMSE over the

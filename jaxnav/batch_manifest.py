@@ -5,14 +5,12 @@ sequence written atomically, resumable (the manifest format and the outputs are 
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import hashlib
 import json
 import os
 import re
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -23,7 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from jaxnav.batch import WorkerPool, configure_host_devices, run_many, to_host
+from jaxnav.batch import WorkerPool, run_many, to_host
 from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput
 
 
@@ -63,6 +61,11 @@ def register_dataset(name: str, loader: DatasetLoader) -> None:
     """Register the loader of real-data manifest entries ``{"dataset": name, ...}``: it gets the
     entry (with ``name``) and returns a :class:`LoadedSequence` (inputs, truth, config, noise)."""
     _DATASETS[name] = loader
+
+
+def registered_datasets() -> tuple[str, ...]:
+    """The names :func:`register_dataset` has registered."""
+    return tuple(_DATASETS)
 
 
 _SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "filter", "independent_noise"}
@@ -354,50 +357,3 @@ def _run_manifest(
     write_summary(out, rows)
     say(f"[jaxnav] wrote {out / 'summary.csv'} and {out / 'summary.md'} ({time.perf_counter() - t0:.1f} s)")
     return rows
-
-
-def add_batch_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """``jaxnav batch MANIFEST --out DIR`` (wire into ``jaxnav.cli``)."""
-    b = subparsers.add_parser("batch", help="filter every sequence of a manifest (resumable), sharded over all devices")
-    b.add_argument("manifest", help="manifest JSON file, or a folder (its manifest.json, else every *.json)")
-    b.add_argument("--out", required=True, help="output folder; sequences already reported there are skipped")
-    b.add_argument("--batch-size", type=int, default=None, help="sequences per sharded call (default: devices)")
-    b.add_argument("--devices", type=int, default=None,
-                   help="CPU host devices (default: every core; only before JAX has started)")  # fmt: skip
-    b.add_argument("--workers", type=int, default=None,
-                   help="N worker processes of one device each (0: devices; default: one per core on a "
-                        "CPU-only machine, where workers measured ~10%% faster, else devices)")  # fmt: skip
-    from jaxnav._cli_util import add_cache_argument
-
-    add_cache_argument(b)
-    b.set_defaults(func=cmd_batch)
-    return b
-
-
-def cmd_batch(args: argparse.Namespace) -> int:
-    """Run ``jaxnav batch``; returns the exit code."""
-    configure_host_devices(getattr(args, "devices", None))
-    from jaxnav._cli_util import configure_jax
-
-    configure_jax(args)
-    if args.batch_size is not None and args.batch_size < 1:
-        raise SystemExit("jaxnav: --batch-size must be at least 1")
-    workers = getattr(args, "workers", None)
-    if workers is None:  # the faster of the two on CPU (module docstring), devices elsewhere
-        cores = os.cpu_count() or 1
-        workers = cores if cores > 1 and jax.default_backend() == "cpu" else 0
-    if workers < 0:
-        raise SystemExit("jaxnav: --workers must be 0 (devices) or more")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise SystemExit(f"jaxnav: --out {out} exists and is not a folder")
-    try:
-        entries = read_manifest(args.manifest)
-        for e in entries:  # fail on unsupported entries before anything runs
-            if "dataset" in e and e["dataset"] not in _DATASETS:
-                load_sequence(e)
-        run_manifest(entries, out, batch_size=args.batch_size, workers=workers)
-    except (ValueError, TypeError) as e:
-        raise SystemExit(f"jaxnav: {e}") from None
-    sys.stdout.flush()
-    return 0

@@ -53,55 +53,6 @@ def plot_top_view(
     return path
 
 
-def plot_position_error(
-    path: str | Path,
-    t: np.ndarray,
-    err: np.ndarray,
-    sigma: np.ndarray,
-    title: str = "Position error",
-    label: str = "error",
-) -> Path:
-    """Per-axis position error ``(N, 3)`` m against time with the ±3σ envelope ``(N, 3)``."""
-    path = Path(path)
-    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
-    for i, (ax, name) in enumerate(zip(axes, ("x (east)", "y (north)", "z (up)"), strict=True)):
-        ax.plot(t, err[:, i], lw=1.0, label=label)
-        ax.plot(t, 3 * sigma[:, i], "r--", lw=0.8, label="±3σ")
-        ax.plot(t, -3 * sigma[:, i], "r--", lw=0.8)
-        ax.set_ylabel(f"{name} [m]")
-        ax.grid(alpha=0.3)
-    axes[0].set_title(title)
-    axes[0].legend(loc="upper left", fontsize=8)
-    axes[-1].set_xlabel("time [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
-def plot_rms_vs_sigma(
-    path: str | Path,
-    t: np.ndarray,
-    rms: np.ndarray,
-    sigma: np.ndarray,
-    title: str = "Monte Carlo RMS error and filter σ",
-) -> Path:
-    """Norm-wise position RMS over runs ``(N,)`` against the mean filter σ ``(N,)``."""
-    path = Path(path)
-    fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(t, rms, lw=1.2, label="Monte Carlo RMS |δp|")
-    ax.plot(t, sigma, "r--", lw=1.0, label="filter sqrt(tr P_pp)")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("[m]")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
 _GROUPS = (
     ("position [m]", slice(0, 3), 1.0),
     ("velocity [m/s]", slice(3, 6), 1.0),
@@ -217,6 +168,57 @@ def plot_nees(
                 ax.plot(t, blocks[name] / runs, color=f"C{k}", lw=1.0, label=method)
         ax.set_ylabel(f"{name}")
     return _finish_log_panels(fig, axes, title, path, ncol=3)
+
+
+def plot_run_figures(out: Path, name: str, features: str, t: np.ndarray, results: dict[str, Any]) -> list[Path]:
+    """Figures like the paper's 5-7 of ``jaxnav run`` in folder ``out``: matched features per
+    update (``features_per_update.png``), time per update (``update_time.png``) and the
+    position error against time (``position_error.png``) for each method.
+
+    ``t (K,)`` keyframe times from the first, s; ``results`` by method name, each with the
+    ``jaxnav.pipeline.MethodResult`` fields ``ran``, ``features``, ``used``, ``update_k``,
+    ``update_ms``, ``pos_err`` (m) and ``finite``; ``features`` names the feature source.
+    """
+    out = Path(out)
+    col = {"ins": "C0", "epipolar": "C1", "threeview": "C2", "trifocal": "C3"}
+    paths = []
+    aided = [m for m in ("threeview", "trifocal", "epipolar") if m in results]
+
+    def finish(fig, ax, ylabel: str, title: str, file: str, legend: int | None, grid: str = "major") -> None:  # noqa: ANN001
+        """Labels, grid, legend (font size ``legend``; ``None``: no legend), save ``out/file``."""
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{name}: {title}")
+        ax.grid(alpha=0.3, which=grid)
+        if legend is not None:
+            ax.legend(fontsize=legend)
+        fig.tight_layout()
+        paths.append(out / file)
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for m in aided:
+        r = results[m]
+        ax.plot(t[r.ran], r.features[r.ran], ".", ms=4, color=col[m], label=f"{m}: handed in")
+        ax.plot(t[r.ran], r.used[r.ran], "-", lw=0.8, color=col[m], label=f"{m}: passed the gate")
+    finish(fig, ax, "features per update", f"matched features per update ({features})", "features_per_update.png",
+           7 if aided else None)  # fmt: skip
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for m in aided:
+        r = results[m]
+        if len(r.update_ms):
+            ax.plot(t[r.update_k], r.update_ms, ".", ms=4, color=col[m], label=m)
+    finish(fig, ax, "update time [ms]", "computation time per update (one jitted update, CPU)", "update_time.png",
+           8 if any(len(results[m].update_ms) for m in aided) else None)  # fmt: skip
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for meth in ("ins", "epipolar", "threeview", "trifocal"):
+        if meth in results and results[meth].finite:
+            ax.semilogy(t, np.maximum(results[meth].pos_err, 1e-4), lw=1.2, color=col[meth], label=meth)
+    finish(fig, ax, "position error [m]", "position error (no alignment)", "position_error.png", 8, grid="both")
+    return paths
 
 
 def _finish_log_panels(fig: Any, axes: Any, title: str, path: Path, ncol: int) -> Path:

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jaxnav._cli_util import json_default as _json_default
+from jaxnav.reports import json_default as _json_default
 
 if TYPE_CHECKING:
     from jaxnav.pipeline import MethodResult, Prepared
@@ -68,50 +68,7 @@ def write_outputs(out: Path, prep: Prepared, results: dict[str, MethodResult]) -
 
 
 def plot_figures(out: Path, prep: Prepared, results: dict[str, MethodResult]) -> list[Path]:
-    """Figures like the paper's 5-7: matched features per update, time per update, and the
-    position error against time for INS only, three-view and trifocal (and epipolar)."""
-    import matplotlib
+    """Figures like the paper's 5-7 (:func:`jaxnav.plots.plot_run_figures`)."""
+    from jaxnav.plots import plot_run_figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t = prep.kf_t - prep.kf_t[0]
-    col = {"ins": "C0", "epipolar": "C1", "threeview": "C2", "trifocal": "C3"}
-    paths = []
-    aided = [m for m in ("threeview", "trifocal", "epipolar") if m in results]
-
-    def finish(fig, ax, ylabel: str, title: str, name: str, legend: int | None, grid: str = "major") -> None:  # noqa: ANN001
-        """Labels, grid, legend (font size ``legend``; ``None``: no legend), save ``out/name``."""
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel(ylabel)
-        ax.set_title(f"{prep.name}: {title}")
-        ax.grid(alpha=0.3, which=grid)
-        if legend is not None:
-            ax.legend(fontsize=legend)
-        fig.tight_layout()
-        paths.append(out / name)
-        fig.savefig(paths[-1], dpi=110)
-        plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(8, 4))
-    for m in aided:
-        r = results[m]
-        ax.plot(t[r.ran], r.features[r.ran], ".", ms=4, color=col[m], label=f"{m}: handed in")
-        ax.plot(t[r.ran], r.used[r.ran], "-", lw=0.8, color=col[m], label=f"{m}: passed the gate")
-    finish(fig, ax, "features per update", f"matched features per update ({prep.features})", "features_per_update.png",
-           7 if aided else None)  # fmt: skip
-
-    fig, ax = plt.subplots(figsize=(8, 4))
-    for m in aided:
-        r = results[m]
-        if len(r.update_ms):
-            ax.plot(t[r.update_k], r.update_ms, ".", ms=4, color=col[m], label=m)
-    finish(fig, ax, "update time [ms]", "computation time per update (one jitted update, CPU)", "update_time.png",
-           8 if any(len(results[m].update_ms) for m in aided) else None)  # fmt: skip
-
-    fig, ax = plt.subplots(figsize=(8, 4))
-    for name in ("ins", "epipolar", "threeview", "trifocal"):
-        if name in results and results[name].finite:
-            ax.semilogy(t, np.maximum(results[name].pos_err, 1e-4), lw=1.2, color=col[name], label=name)
-    finish(fig, ax, "position error [m]", "position error (no alignment)", "position_error.png", 8, grid="both")
-    return paths
+    return plot_run_figures(out, prep.name, prep.features, prep.kf_t - prep.kf_t[0], results)

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from jaxnav import batch, batch_manifest
+from jaxnav.cli import batch as cli_batch
 from jaxnav.experiments import filter_noise, simulated_batch
 from jaxnav.filter import FilterConfig, run_filter
 from jaxnav.sim import get_preset
@@ -221,7 +222,7 @@ def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pyte
 
     monkeypatch.setattr(batch_manifest, "_default_runner", counting)
     args = argparse.Namespace(manifest=str(manifest), out=str(out), batch_size=2, devices=None, workers=0)
-    assert batch_manifest.cmd_batch(args) == 0
+    assert cli_batch.cmd_batch(args) == 0
     assert sorted(calls) == ["pl-1", "pl-2"]  # pl-0 was not redone
     rows = list(__import__("csv").DictReader(open(out / "summary.csv")))
     assert [r["name"] for r in rows] == ["pl-0", "pl-1", "pl-2"]
@@ -232,10 +233,10 @@ def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pyte
 
     # a third call does nothing; a truncated report is redone
     calls.clear()
-    assert batch_manifest.cmd_batch(args) == 0
+    assert cli_batch.cmd_batch(args) == 0
     assert calls == []
     (out / "sequences" / "pl-1.json").write_text('{"name": "pl-1", "comp')
-    assert batch_manifest.cmd_batch(args) == 0
+    assert cli_batch.cmd_batch(args) == 0
     assert calls == ["pl-1"]
 
 
@@ -258,7 +259,7 @@ def test_manifest_real_data_hook_and_validation(tmp_path: Path, reference) -> No
     m.write_text(json.dumps([{"name": "e", "dataset": "euroc", "path": "x"}]))
     with pytest.raises(SystemExit, match="not supported yet"):
         args = argparse.Namespace(manifest=str(m), out=str(tmp_path / "o"), batch_size=None, devices=None)
-        batch_manifest.cmd_batch(args)
+        cli_batch.cmd_batch(args)
     with pytest.raises(ValueError, match="same leading batch axis"):
         batch.run_many(reference[0]._replace(P0=reference[0].P0[:1]), FCFG, filter_noise(CFG))
 

@@ -20,29 +20,35 @@ def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
 
 
 def test_simulate_end_to_end(tmp_path):
+    """``--method ins`` writes the same report schema as any filter method (issue 16):
+    ``modes.<mode>.ins``, the trajectory CSV at the keyframes, the top view and the
+    Monte Carlo figure."""
     out = tmp_path / "demo"
-    r = _run(["simulate", "--method", "ins", "--duration", "8", "--runs", "3", "--batch-size", "2",
+    r = _run(["simulate", "--method", "ins", "--mode", "sequential", "--duration", "8", "--runs", "3",
               "--seed", "5", "--out", str(out)], tmp_path)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "runs 3/3" in r.stdout and "final pos err" in r.stdout
     rep = json.loads((out / "report.json").read_text())
     assert rep["preset"] == "paper-loop" and rep["runs"] == 3 and rep["seed"] == 5
-    ins = rep["methods"]["ins"]
-    assert ins["all_finite"] is True
+    assert set(rep["modes"]) == {"sequential"} and set(rep["modes"]["sequential"]) == {"ins"}
+    ins = rep["modes"]["sequential"]["ins"]
+    assert ins["all_finite"] is True and ins["runs"] == 3 and ins["updates"] == 0
     assert 0 < ins["final_position_error_m"] < 100 and 0 < ins["position_rmse_m"] < 100
-    for f in ("top_view.png", "position_error_ins.png", "rms_vs_sigma_ins.png"):
+    for f in ("top_view.png", "monte_carlo_sequential.png"):
+        assert f in rep["files"]
         data = (out / f).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
-    rows = np.genfromtxt(out / "trajectory_ins.csv", delimiter=",", names=True)
-    assert len(rows) == 8 * 20 + 1 and np.all(rows["sigma_x_m"] > 0)
+    rows = np.genfromtxt(out / "trajectory_sequential_ins.csv", delimiter=",", names=True)
+    assert len(rows) == rep["keyframes"] and np.all(rows["sigma_x_m"] > 0)
     err = np.hypot(rows["est_x_m"] - rows["true_x_m"], rows["est_y_m"] - rows["true_y_m"])
     assert err[0] < 1.0  # starts within the initial σ of 0.1 m (a few σ at most)
 
     # a second run into the same folder refuses, unless --force
-    r2 = _run(["simulate", "--method", "ins", "--duration", "8", "--runs", "1", "--out", str(out)], tmp_path)
+    r2 = _run(["simulate", "--method", "ins", "--mode", "sequential", "--duration", "8", "--runs", "1",
+               "--out", str(out)], tmp_path)  # fmt: skip
     assert r2.returncode != 0 and "not empty" in r2.stderr
-    r3 = _run(["simulate", "--method", "ins", "--duration", "8", "--runs", "1", "--out", str(out), "--force"],
-              tmp_path)  # fmt: skip
+    r3 = _run(["simulate", "--method", "ins", "--mode", "sequential", "--duration", "8", "--runs", "1",
+               "--out", str(out), "--force"], tmp_path)  # fmt: skip
     assert r3.returncode == 0, r3.stderr
     assert json.loads((out / "report.json").read_text())["runs"] == 1
 

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from jaxnav import pipeline as pl
-from jaxnav import run_cli, run_outputs
+from jaxnav import run_outputs
+from jaxnav.cli import run as run_cli
 from jaxnav.sim import along
 
 from .conftest import require_data
@@ -272,7 +273,7 @@ def test_eqvio_real_tracks_run_finite_and_beat_ins():
 def _args(**kw) -> argparse.Namespace:
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="command")
-    run_cli.add_run_parser(sub)
+    run_cli.add_parser(sub)
     argv = ["run", kw.pop("dataset"), kw.pop("path")]
     for k, v in kw.items():
         argv += [f"--{k}"] if v is True else [f"--{k}", str(v)]

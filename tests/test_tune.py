@@ -51,6 +51,8 @@ def _fresh_process(code: str, timeout: float = 900):  # noqa: ANN202
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
+    # float64 and the shared compilation cache, as in conftest.py
+    code = "from jaxnav.jax_setup import configure_jax\nconfigure_jax()\n" + code
     return subprocess.run([sys.executable, "-c", code], cwd=root, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"),
                           capture_output=True, text=True, timeout=timeout)  # fmt: skip
 
@@ -161,6 +163,67 @@ def _gradient_check() -> None:
         # spanning 1e-10 to 1e2 (condition ~1e12): rounding reaches ~1e-9 relative (measured
         # 1.0e-9); 1e-6 is far below the O(1) error of a wrong derivative
         assert rhs == pytest.approx(lhs, rel=1e-6), (lhs, rhs)
+
+
+def _gated_gradient_check() -> None:
+    """The configuration tuned with a truth loss (``FilterConfig()``: χ² gate, two consensus
+    rounds and the joint NIS test on; ``tune`` keeps them for ``"position"`` and ``"nees"``).
+
+    Gating makes the losses piecewise in the set of features used, so the derivative is
+    checked at a point where that set, and every update's response, is the same at
+    ``p ± eps v`` (asserted), like :func:`_gradient_check`: the JVP against central
+    differences (rtol 1e-5, the same truncation bound).
+
+    Then ``jax.grad`` with the camera-interval body checkpointed equals ``jax.grad`` without:
+    the checkpoint recomputes the same forward operations in the backward pass, so the two
+    differ by rounding only (measured 3e-12 relative; rtol 1e-9, while a dropped or wrongly
+    saved residual is an O(1) error).  This part uses the cheapest update (epipolar, one
+    iteration, no consensus, gate on): a reverse-mode program of the default update compiles
+    in 80-120 s, this one in 45-60 s, and the checkpoint wraps the same body either way.
+    """
+    _, inputs, truth = simulated_batch(MEMS.replace(duration=3.0, max_features=12), [3])
+    inp, tr = jax.tree.map(lambda x: x[0], (inputs, truth))
+    # every σ 30 % low: the gate rejects one of the 20 features of the two updates
+    p = NoiseParams.from_noise(filter_noise(MEMS)).scaled(0.7)
+    names = ("position", "nees")
+
+    def losses(q: NoiseParams, cfg: FilterConfig) -> jax.Array:
+        out = filter_with(q, inp, cfg)
+        return jnp.stack([finish_loss(n, jnp.divide(*loss_terms(n, out, tr))) for n in names])
+
+    cfg = FilterConfig()
+    fwd = jax.jit(lambda q: (losses(q, cfg), filter_with(q, inp, cfg)))
+    jvp = jax.jit(lambda q, v: jax.jvp(lambda x: losses(x, cfg), (q,), (v,))[1])
+    eps = 1e-4
+    v = NoiseParams(*(jnp.asarray(x) for x in np.random.default_rng(1).standard_normal(6)))
+    vals = {}
+    for k in (0.0, -1.0, 1.0):
+        val, out = fwd(jax.tree.map(lambda a, b, k=k: a + k * eps * b, p, v))
+        vals[k] = np.asarray(val)
+        if k == 0.0:
+            used0, resp0 = np.asarray(out.feature_used), np.asarray(out.response)
+            rejected = np.asarray(inp.schedule.seq_mask) & ~used0[:, 0]
+            assert used0.sum() >= 10 and rejected.any()  # updates ran, and the gate did reject
+        else:
+            np.testing.assert_array_equal(np.asarray(out.feature_used), used0)
+            np.testing.assert_array_equal(np.asarray(out.response), resp0)
+    fd = (vals[1.0] - vals[-1.0]) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(jvp(p, v)), fd, rtol=1e-5, atol=1e-8)
+
+    cheap = dict(method="epipolar", iterations=1, consensus=0, joint_gate_probability=None)
+    g = {
+        c: jax.jit(jax.grad(lambda q, c=c: jnp.sum(losses(q, FilterConfig(checkpoint=c, **cheap)))))(p)
+        for c in (True, False)
+    }
+    for a, b in zip(jax.tree.leaves(g[True]), jax.tree.leaves(g[False]), strict=True):
+        assert float(a) == pytest.approx(float(b), rel=1e-9, abs=1e-15), (float(a), float(b))
+    assert max(abs(float(a)) for a in jax.tree.leaves(g[True])) > 1e-3  # not a vacuous zero
+
+
+def test_gated_config_gradients_and_checkpoint():
+    """:func:`_gated_gradient_check` in a fresh process (see :func:`_fresh_process`)."""
+    r = _fresh_process("from tests.test_tune import _gated_gradient_check\n_gated_gradient_check()\nprint('GATED OK')")
+    assert r.returncode == 0 and "GATED OK" in r.stdout, r.stderr[-3000:]
 
 
 def test_loss_gradients_match_finite_differences():

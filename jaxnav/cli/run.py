@@ -8,15 +8,15 @@ import sys
 import time
 from pathlib import Path
 
-from jaxnav._cli_util import add_cache_argument, configure_jax, prepare_out, print_table
+from jaxnav.cli.common import add_cache_argument, configure_jax, prepare_out, print_table
 from jaxnav.pipeline import FEATURES, METHODS, prepare, run_pipeline
 from jaxnav.run_data import DATASETS, load_dataset
 from jaxnav.run_features import FRONTENDS
 from jaxnav.run_outputs import write_outputs
 
 
-def add_run_parser(subparsers) -> argparse.ArgumentParser:  # noqa: ANN001
-    """Add ``run`` to a ``jaxnav`` sub-command parser set."""
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``run`` to the ``jaxnav`` sub-commands."""
     r = subparsers.add_parser("run", help="run every method on a real sequence (real IMU and ground truth)")
     r.add_argument("dataset", choices=DATASETS, help="euroc, tumvi, sfly or eqvio")
     r.add_argument("path", help="dataset folder or file, or 'shared' (euroc/tumvi: also V1_01, room1, ...)")

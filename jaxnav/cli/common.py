@@ -1,12 +1,13 @@
-"""Helpers shared by the command-line entry points (``jaxnav.cli``, ``jaxnav.pipeline``,
-``jaxnav.batch``): JAX set-up, the output folder rule, JSON encoding, tables."""
+"""Helpers shared by the ``jaxnav`` commands: JAX set-up, the output folder rule, presets,
+tables."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-import numpy as np
+from jaxnav.reports import json_default  # noqa: F401  (the commands' JSON encoder)
 
 
 def configure_jax(args: object | None = None) -> str | None:
@@ -39,17 +40,6 @@ def prepare_out(out: Path, force: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def json_default(o: object) -> object:
-    """``json.dump(default=...)``: NumPy scalars and arrays, tuples; anything else as text."""
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, tuple | list):
-        return list(o)
-    return str(o)
-
-
 def print_table(rows: Sequence[Sequence[str]]) -> None:
     """Print rows as an aligned text table, the first row as its header."""
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
@@ -57,3 +47,36 @@ def print_table(rows: Sequence[Sequence[str]]) -> None:
         print("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))
         if k == 0:
             print("  ".join("-" * w for w in widths))
+
+
+def preset(name: str, duration: float | None) -> Any:
+    """The :class:`~jaxnav.sim.SimConfig` preset ``name`` with ``--duration`` applied; a clear
+    exit on bad values."""
+    from jaxnav.sim import get_preset
+
+    try:
+        cfg = get_preset(name)
+    except ValueError as e:
+        raise SystemExit(f"jaxnav: {e}") from None
+    if duration is not None:
+        if duration <= 0:
+            raise SystemExit("jaxnav: --duration must be positive")
+        cfg = cfg.replace(duration=duration)
+    return cfg
+
+
+def build_world(cfg: Any) -> Any:
+    """The preset's :class:`~jaxnav.sim.World` (cached); a clear exit if it cannot be built."""
+    from jaxnav.sim import cached_world
+
+    try:
+        return cached_world(cfg)[0]
+    except ValueError as e:
+        raise SystemExit(f"jaxnav: {e}") from None
+
+
+def preset_names() -> str:
+    """The registered presets, for help texts (``jaxnav.sim.presets.PRESETS``)."""
+    from jaxnav.sim.presets import PRESETS
+
+    return ", ".join(PRESETS)

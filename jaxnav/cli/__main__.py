@@ -1,0 +1,5 @@
+"""``python -m jaxnav.cli``."""
+
+from jaxnav.cli import main
+
+raise SystemExit(main())
