@@ -30,61 +30,18 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from jaxnav import measurement_jacobians, trifocal_residual  # noqa: E402
 from jaxnav.constraints import residual_and_jacobians  # noqa: E402
 from tests.geometry import config  # noqa: E402
+from tests.reference.numpy_filter import trifocal4  # noqa: E402
 
 
 def numpy_trifocal(p, C, y, R_cb, lever, rows):
-    """Vectorized NumPy: residual (N, 4) and analytic H1..H3 (N, 4, 15), D (N, 4, 6)."""
+    """Vectorized NumPy: residual (N, 4) and analytic H1..H3 (N, 4, 15), D (N, 4, 6) of the
+    test oracle (``tests.reference.numpy_filter.trifocal4``); ``rows=3`` projects with the SVD."""
     R = C @ R_cb
     c = p + np.einsum("kij,j->ki", C, lever)
-    Cl = C @ lever
-    n = y.shape[0]
-    xh = np.concatenate([y, np.ones((n, 3, 1))], axis=-1)
-    d = xh[:, 0] @ R[0].T  # (N, 3)
-    l2 = np.zeros((n, 2, 3))
-    l2[:, 0, 0] = 1
-    l2[:, 1, 1] = 1
-    l2[:, :, 2] = -xh[:, 1, :2]
-    l3 = np.zeros((n, 2, 3))
-    l3[:, 0, 0] = 1
-    l3[:, 1, 1] = 1
-    l3[:, :, 2] = -xh[:, 2, :2]
-    m = l2 @ R[1].T  # (N, 2, 3)
-    nn = l3 @ R[2].T
-    b12, b13 = c[0] - c[1], c[0] - c[2]
-    md = np.einsum("nai,ni->na", m, d)
-    mb = m @ b12
-    nd = np.einsum("nbi,ni->nb", nn, d)
-    nb = nn @ b13
-    h = (md[:, :, None] * nb[:, None, :] - mb[:, :, None] * nd[:, None, :]).reshape(n, 4)
-    M = np.repeat(m, 2, axis=1)  # rows (a,b) = (0,0),(0,1),(1,0),(1,1)
-    N_ = np.tile(nn, (1, 2, 1))
-    mdr, mbr = np.repeat(md, 2, 1), np.repeat(mb, 2, 1)
-    ndr, nbr = np.tile(nd, (1, 2)), np.tile(nb, (1, 2))
-    g_d = nbr[..., None] * M - mbr[..., None] * N_
-    g_m = nbr[..., None] * d[:, None] - ndr[..., None] * b12
-    g_n = mdr[..., None] * b13 - mbr[..., None] * d[:, None]
-    g_c = [mdr[..., None] * N_ - ndr[..., None] * M, ndr[..., None] * M, -mdr[..., None] * N_]
-    dirs = [np.broadcast_to(d[:, None], M.shape), M, N_]
-    gdir = [g_d, g_m, g_n]
-    Hs = []
-    for k in range(3):
-        H = np.zeros((n, 4, 15))
-        H[..., 0:3] = g_c[k]
-        H[..., 6:9] = np.cross(dirs[k], gdir[k]) + np.cross(Cl[k], g_c[k])
-        Hs.append(H)
-    D = np.zeros((n, 4, 6))
-    D[..., 0] = g_d @ R[0][:, 0]
-    D[..., 1] = g_d @ R[0][:, 1]
-    a_idx = np.array([0, 0, 1, 1])
-    b_idx = np.array([0, 1, 0, 1])
-    gm3 = -(g_m @ R[1][:, 2])
-    gn3 = -(g_n @ R[2][:, 2])
-    D[:, np.arange(4), 2 + a_idx] = gm3
-    D[:, np.arange(4), 4 + b_idx] = gn3
+    h, Hs, D = trifocal4(R, c, C @ lever, y)
     if rows == 3:
         u, _, _ = np.linalg.svd(D, full_matrices=False)
-        Q = u[..., :3]
-        QT = np.swapaxes(Q, 1, 2)
+        QT = np.swapaxes(u[..., :3], 1, 2)
         return QT @ h[..., None], [QT @ H for H in Hs], QT @ D
     return h, Hs, D
 

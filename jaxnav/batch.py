@@ -3,14 +3,12 @@
 :func:`run_many` filters a stacked batch of equal-shape sequences (leading axis ``B``) with
 :func:`jaxnav.filter.run_filter`'s program.  The batch is split over a 1-D device mesh
 (``jax.sharding.Mesh`` with axis ``"batch"``) with ``jax.shard_map``; **each device filters
-its own slice one run after another with ``lax.map`` — there is no ``vmap``.**  Measured on
-this 2-core machine (215 s ``paper-loop``, trifocal, sequential updates, B = 8): one device
-3.55 s with ``lax.map`` against 5.26 s with ``vmap`` (batched 27×27 ``eigh``/``cholesky`` are
-slower than one at a time); two host devices with ``lax.map`` 1.87 s, 1.9× one device,
-while ``vmap`` on two host devices hung (no CPU progress for minutes, even with
-``--xla_cpu_multi_thread_eigen=false``) in the one try made.  ``vmap`` stays available as
-``strategy="vmap"`` (for accelerators, where it may pay).  A batch of one on one device keeps
-the plain unbatched :func:`~jaxnav.filter.run_filter` path.
+its own slice one run after another with ``lax.map`` — there is no ``vmap``** by default: on
+CPU, batched small ``eigh``/``cholesky`` kernels are slower than one at a time, and ``vmap``
+over two host devices was seen to hang (README, "Many sequences", for the figures and
+``benchmarks/bench_batch.py``).  ``vmap`` stays available as ``strategy="vmap"`` (for
+accelerators, where it may pay).  A batch of one on one device keeps the plain unbatched
+:func:`~jaxnav.filter.run_filter` path.
 
 Nothing here is CPU-specific: the mesh is made of ``jax.devices()`` whatever their platform
 (CPU host devices, GPUs, TPUs); only :func:`configure_host_devices` is about the CPU, and it
@@ -288,9 +286,9 @@ class WorkerPool:
     contiguous parts, one per worker, and filters them at the same time (each worker
     compiles once per shape and keeps its compiled programs between calls).
 
-    On this 2-core machine two workers measured ~10 % faster than two host devices at
-    B = 8 and 32 (``benchmarks/bench_batch.py``); host devices compile once in one process
-    and also run on accelerators, so :func:`run_many` keeps using devices.
+    On a CPU-only machine workers were faster than host devices (README, "Many sequences";
+    ``benchmarks/bench_batch.py``); host devices compile once in one process and also run on
+    accelerators, so :func:`run_many` keeps using devices.
     """
 
     def __init__(self, workers: int | None = None) -> None:

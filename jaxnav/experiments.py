@@ -358,11 +358,12 @@ def monte_carlo_filter(
     independent_noise: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict[tuple[str, str], FilterStats]:
-    """Monte Carlo of the filter over ``seeds`` in ``workers`` processes (both cores here).
+    """Monte Carlo of the filter over ``seeds`` in ``workers`` processes.
 
     Each worker process compiles every configuration once and filters its chunks of seeds
     one run at a time (no ``vmap``: a single run keeps the unbatched path, and batched LAPACK
-    under ``vmap`` was seen to deadlock on this machine).  ``workers=1`` runs in this process.
+    under ``vmap`` was seen to deadlock on small CPU machines, README "Notes").  ``workers=1``
+    runs in this process.
     """
     seeds = np.asarray(seeds, dtype=np.int64)
     if len(seeds) < 1:

@@ -10,10 +10,9 @@ Cache folder: ``$JAXNAV_CACHE_DIR`` if set (``off`` or an empty value disables t
 else ``$XDG_CACHE_HOME/jaxnav/xla`` (default ``~/.cache/jaxnav/xla``).  The folder is shared
 safely by concurrent processes (worker pools, pytest-xdist workers): a size limit is set,
 which makes JAX guard every read and write with a file lock (``filelock``).  Every program is
-cached, however fast it compiled (JAX's default keeps only those over 1 s): a 30 s trifocal
-``jaxnav simulate`` compiles 87 small programs (eager ``jnp`` calls, the schedule's helpers)
-of 10-100 ms each, 4.7 s together, and with them cached its warm run went from 14.7 to 9.9 s
-(one-off measurement; 172 cache files, 1.4 MB).
+cached, however fast it compiled (JAX's default keeps only those over 1 s): a command also
+compiles many small programs (eager ``jnp`` calls, the schedule's helpers), and together they
+cost seconds on every warm run otherwise (README, issue 15's goal table).
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="CPU host devices (default: every core; only before JAX has started)")  # fmt: skip
     b.add_argument("--workers", type=int, default=None,
                    help="N worker processes of one device each (0: devices; default: one per core on a "
-                        "CPU-only machine, where workers measured ~10%% faster, else devices)")  # fmt: skip
+                        "CPU-only machine, where workers were faster, else devices)")  # fmt: skip
     add_cache_argument(b)
     b.set_defaults(func=cmd_batch)
     return b

@@ -14,7 +14,7 @@ What it computes, one step at a time in NumPy (float64), nothing traced or compi
   terms ``P_lc ← Φ P_lc``.
 * Clone bookkeeping of the two last keyframe poses (δp, φ) exactly as in ``_run_filter``.
 * The trifocal residual of MATH.md §6.2 with the **analytic** Jacobians of MATH.md §11
-  (``H1..H3``, ``D``; the four-row part follows ``bench_constraints.numpy_trifocal``),
+  (``H1..H3``, ``D``; the four rows in :func:`trifocal4`),
   the rows=3 projection with the same deterministic basis ``Q`` as
   ``jaxnav.constraints.trifocal.project_rows`` (adjugate left null vector + Householder
   complement, held constant) and the scale normalization ``h / s`` with its analytic
@@ -112,9 +112,9 @@ def inject(nav: list, dx: np.ndarray) -> list:
 # ---- trifocal residual (rows=3, scale-normalized) with analytic Jacobians --------------------------
 
 
-def _trifocal4(R: np.ndarray, c: np.ndarray, Cl: np.ndarray, y: np.ndarray) -> tuple:
+def trifocal4(R: np.ndarray, c: np.ndarray, Cl: np.ndarray, y: np.ndarray) -> tuple:
     """The four rows ``h_ab`` of MATH.md §6.2 and their analytic ``H1..H3`` (N, 4, 15), ``D`` (N, 4, 6)
-    (MATH.md §11; as in ``bench_constraints.numpy_trifocal``)."""
+    (MATH.md §11; ``benchmarks/bench_constraints.py`` times it)."""
     n = y.shape[0]
     xh = np.concatenate([y, np.ones((n, 3, 1))], axis=-1)
     d = xh[:, 0] @ R[0].T  # (N, 3)
@@ -192,7 +192,7 @@ def trifocal_rows3_normalized(
     R = C @ R_cb
     Cl = C @ lever
     c = p + Cl
-    h, Hs, D4 = _trifocal4(R, c, Cl, y)
+    h, Hs, D4 = trifocal4(R, c, Cl, y)
     Q = _projection_basis(D4)
     QT = np.swapaxes(Q, 1, 2)
     diff = c[1:] - c[:1]
