@@ -83,10 +83,15 @@ A simulated entry::
 
 optional keys: ``"sim"`` (other :class:`~jaxnav.sim.SimConfig` fields, e.g.
 ``{"max_features": 32}``), ``"filter"`` (other :class:`~jaxnav.filter.FilterConfig`
-fields), ``"independent_noise"`` (bool, default false).  A real-data entry
-``{"name": ..., "dataset": "euroc", "path": ...}`` goes to the loader registered with
-:func:`jaxnav.batch_manifest.register_dataset`; none is registered yet, so it raises
-:class:`~jaxnav.batch_manifest.NotSupportedError`.
+fields), ``"independent_noise"`` (bool, default false).  A real-data entry, e.g.
+
+    {"name": "v101", "dataset": "euroc", "path": "V1_01", "duration": 30, "method": "trifocal"}
+
+goes through :func:`jaxnav.episode.real_episode` (``jaxnav run``'s readers and defaults; the
+keys ``features``, ``start``, ``updates``, ``seed``, ``imu_noise_scale``, ``max_features``,
+``pixel_sigma``, ``keyframe_every``, ``frontend`` and ``filter`` as there).  Other dataset
+names need a loader registered with :func:`jaxnav.batch_manifest.register_dataset`, else
+they raise :class:`~jaxnav.batch_manifest.NotSupportedError`.
 """
 
 from __future__ import annotations

@@ -1,7 +1,9 @@
 """``jaxnav batch MANIFEST --out DIR``: every sequence of a manifest through
 :func:`jaxnav.batch.run_many` (or a :class:`jaxnav.batch.WorkerPool`), one report per
 sequence written atomically, resumable (the manifest format and the outputs are described in
-:mod:`jaxnav.batch`).  Datasets are added with :func:`register_dataset`."""
+:mod:`jaxnav.batch`).  Every entry becomes an :class:`~jaxnav.episode.Episode`: simulated
+(``"preset"``) or real (``"dataset"``: ``jaxnav run``'s readers); other datasets are added
+with :func:`register_dataset`."""
 
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import jax
 import numpy as np
 
 from jaxnav.batch import WorkerPool, run_many, to_host
+from jaxnav.episode import Episode, simulated_episode
 from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput
 
 
@@ -32,7 +35,8 @@ class NotSupportedError(ValueError):
 @dataclass
 class LoadedSequence:
     """One manifest entry made ready to filter: unbatched ``inputs``, keyframe truth positions
-    ``true_p (K, 3)``, keyframe times ``kf_t (K,)``, and the filter's ``config`` and ``noise``."""
+    ``true_p (K, 3)`` (valid where ``truth_valid``), keyframe times ``kf_t (K,)``, and the
+    filter's ``config`` and ``noise`` (:meth:`from_episode`: from a :class:`~jaxnav.episode.Episode`)."""
 
     name: str
     entry: dict
@@ -41,6 +45,14 @@ class LoadedSequence:
     kf_t: np.ndarray
     config: FilterConfig
     noise: FilterNoise
+    truth_valid: np.ndarray | None = None
+    provenance: dict | None = None
+
+    @classmethod
+    def from_episode(cls, entry: dict, ep: Episode, config: FilterConfig) -> LoadedSequence:
+        """The entry's :class:`~jaxnav.episode.Episode` with the filter configuration to run."""
+        return cls(entry["name"], entry, ep.inputs, ep.truth_p, ep.kf_t, config, ep.noise, ep.truth_valid,
+                   ep.provenance)  # fmt: skip
 
     @property
     def imu_steps(self) -> int:
@@ -63,8 +75,17 @@ def register_dataset(name: str, loader: DatasetLoader) -> None:
     _DATASETS[name] = loader
 
 
+def _register_real_datasets() -> None:
+    from jaxnav.run_data import DATASETS
+
+    for name in DATASETS:
+        _DATASETS.setdefault(name, _real_sequence)
+
+
 def registered_datasets() -> tuple[str, ...]:
-    """The names :func:`register_dataset` has registered."""
+    """The dataset names manifest entries may use: ``jaxnav run``'s readers and whatever
+    :func:`register_dataset` added."""
+    _register_real_datasets()
     return tuple(_DATASETS)
 
 
@@ -72,19 +93,8 @@ _SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
-_SIMULATE: list[Callable] = []
-
-
-def _simulate(arrays: Any, seed: int, cfg: Any) -> Any:
-    from jaxnav.sim import simulate_run
-
-    if not _SIMULATE:
-        _SIMULATE.append(jax.jit(simulate_run, static_argnames="cfg"))
-    return _SIMULATE[0](arrays, jax.random.key(seed), cfg=cfg)
-
-
 def _sim_sequence(entry: dict) -> LoadedSequence:
-    from jaxnav.experiments import filter_config, filter_inputs, filter_noise, keyframe_truth
+    from jaxnav.experiments import filter_config
     from jaxnav.sim import get_preset
 
     extra = set(entry) - _SIM_KEYS
@@ -99,16 +109,35 @@ def _sim_sequence(entry: dict) -> LoadedSequence:
     cfg = cfg.replace(**changes) if changes else cfg
     method, updates = entry.get("method", "trifocal"), entry.get("updates", "sequential")
     fcfg = filter_config(method, updates, **entry.get("filter", {}))
-    from jaxnav.sim import cached_world
+    indep = bool(entry.get("independent_noise", False))
+    ep = simulated_episode(cfg, int(entry.get("seed", 0)), fcfg.updates, independent_noise=indep, name=entry["name"])
+    return LoadedSequence.from_episode(entry, ep, fcfg)
 
-    world, arrays = cached_world(cfg)
-    seed = int(entry.get("seed", 0))
-    run = _simulate(arrays, seed, cfg)
-    key = jax.random.fold_in(jax.random.key(seed), 1) if entry.get("independent_noise", False) else None
-    inputs = filter_inputs(world, arrays, run, fcfg.updates, fresh_noise_key=key)
-    truth = keyframe_truth(world, arrays, run)
-    return LoadedSequence(entry["name"], entry, inputs, np.asarray(truth.p), np.asarray(world.schedule.kf_t),
-                          fcfg, filter_noise(cfg))  # fmt: skip
+
+#: what a real-data entry may hold besides ``name``, ``dataset`` and ``path``: ``method`` and
+#: ``filter`` (the :class:`FilterConfig`), the rest :func:`jaxnav.pipeline.prepare`'s arguments
+_REAL_KEYS = {"name", "dataset", "path", "method", "filter", "features", "duration", "start", "updates", "seed",
+              "imu_noise_scale", "max_features", "pixel_sigma", "keyframe_every", "frontend"}  # fmt: skip
+
+
+def _real_sequence(entry: dict) -> LoadedSequence:
+    """A real-data entry ``{"dataset": "euroc", "path": "MH_05", ...}`` through
+    :func:`jaxnav.episode.real_episode`."""
+    from jaxnav.episode import real_episode
+    from jaxnav.experiments import filter_config
+
+    extra = set(entry) - _REAL_KEYS
+    if extra:
+        raise ValueError(f"entry {entry['name']!r}: unknown keys {sorted(extra)}; real-data entries take "
+                         f"{sorted(_REAL_KEYS)}")  # fmt: skip
+    if "path" not in entry:
+        raise ValueError(f"entry {entry['name']!r}: a real-data entry needs a 'path' (a folder, file or 'shared')")
+    kw = {k: entry[k] for k in _REAL_KEYS - {"name", "dataset", "path", "method", "filter"} if k in entry}
+    if kw.get("start") == "auto":
+        kw["start"] = None
+    fcfg = filter_config(entry.get("method", "trifocal"), entry.get("updates", "sequential"), **entry.get("filter", {}))
+    ep = real_episode(entry["dataset"], str(entry["path"]), name=entry["name"], **kw)
+    return LoadedSequence.from_episode(entry, ep, fcfg)
 
 
 def load_sequence(entry: dict) -> LoadedSequence:
@@ -116,6 +145,7 @@ def load_sequence(entry: dict) -> LoadedSequence:
     (``"dataset"``, through :func:`register_dataset`)."""
     if "dataset" in entry:
         ds = entry["dataset"]
+        _register_real_datasets()
         if ds not in _DATASETS:
             raise NotSupportedError(
                 f"entry {entry.get('name')!r}: real-data entries (dataset {ds!r}) are not supported yet; "
@@ -209,7 +239,8 @@ def _default_runner(seqs: list[LoadedSequence]) -> list[FilterOutput]:
 
 def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: int) -> dict:
     est = np.asarray(out.nav.p)
-    err = np.linalg.norm(est - s.true_p, axis=-1)
+    valid = np.ones(len(est), dtype=bool) if s.truth_valid is None else np.asarray(s.truth_valid, dtype=bool)
+    err = np.linalg.norm(est - s.true_p, axis=-1)[valid]
     dof = np.asarray(out.dof)
     return {
         "name": s.name,

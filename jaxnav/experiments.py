@@ -317,6 +317,12 @@ def run_filter_seeds(
 _SIM = jax.jit(simulate_run, static_argnames="cfg")
 
 
+def simulate_once(arrays: WorldArrays, seed: int, cfg: SimConfig) -> SimRun:
+    """Run ``seed`` of a world (its arrays from :func:`jaxnav.sim.cached_world`): the one jitted
+    simulator the Monte Carlos, episodes and manifests share (compiled once per preset)."""
+    return _SIM(arrays, jax.random.key(int(seed)), cfg=cfg)
+
+
 def simulated_batch(
     cfg: SimConfig, seeds: list[int] | np.ndarray, updates: str = "sequential", *, independent_noise: bool = True
 ) -> tuple[World, FilterInputs, NavState]:

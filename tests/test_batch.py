@@ -20,6 +20,7 @@ from jaxnav import batch, batch_manifest
 from jaxnav.cli import batch as cli_batch
 from jaxnav.experiments import filter_noise, simulated_batch
 from jaxnav.filter import FilterConfig, run_filter
+from jaxnav.run_data import PipelineError
 from jaxnav.sim import get_preset
 
 # tiny shapes keep the compiles short; the epipolar filter uses the same update code
@@ -242,7 +243,11 @@ def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pyte
 
 def test_manifest_real_data_hook_and_validation(tmp_path: Path, reference) -> None:  # noqa: ANN001
     with pytest.raises(batch_manifest.NotSupportedError, match="not supported yet"):
+        batch_manifest.load_sequence({"name": "k00", "dataset": "kitti", "path": "/data/00"})
+    with pytest.raises(PipelineError, match="/data/MH_01 does not exist"):  # a real entry reaches the reader
         batch_manifest.load_sequence({"name": "mh01", "dataset": "euroc", "path": "/data/MH_01"})
+    with pytest.raises(ValueError, match="unknown keys"):
+        batch_manifest.load_sequence({"name": "mh01", "dataset": "euroc", "path": "V1_01", "durtion": 5})
     d = tmp_path / "m"
     d.mkdir()
     (d / "a.json").write_text(json.dumps({"preset": "paper-loop", "seed": 1}))
@@ -256,7 +261,7 @@ def test_manifest_real_data_hook_and_validation(tmp_path: Path, reference) -> No
     with pytest.raises(ValueError, match="unknown keys"):
         batch_manifest.load_sequence({"name": "z", "preset": "paper-loop", "sede": 3})
     m = tmp_path / "bad.json"
-    m.write_text(json.dumps([{"name": "e", "dataset": "euroc", "path": "x"}]))
+    m.write_text(json.dumps([{"name": "e", "dataset": "kitti", "path": "x"}]))
     with pytest.raises(SystemExit, match="not supported yet"):
         args = argparse.Namespace(manifest=str(m), out=str(tmp_path / "o"), batch_size=None, devices=None)
         cli_batch.cmd_batch(args)
@@ -282,3 +287,24 @@ def test_worker_pool_matches_single_runs(reference) -> None:  # noqa: ANN001
         out = pool.run(jax.tree.map(lambda x: x[:2], inputs), FCFG, filter_noise(CFG))
     np.testing.assert_allclose(out.nav.p, ref.nav.p[:2], rtol=0, atol=1e-12)
     np.testing.assert_allclose(out.P, ref.P[:2], rtol=0, atol=1e-12)
+
+
+def test_manifest_real_data_entries(tmp_path: Path) -> None:
+    """Real-data manifest entries go through :func:`jaxnav.episode.real_episode` (issue 16):
+    6 s of the shared EuRoC V1_01 (real IMU and ground truth, synthetic features along it),
+    INS only and trifocal; the report holds the real keyframes, and the trifocal filter ends
+    below INS only's ATE."""
+    from .conftest import require_data
+
+    require_data()
+    m = tmp_path / "real.json"
+    base = {"dataset": "euroc", "path": "V1_01", "duration": 6}
+    m.write_text(json.dumps([{"name": "v101-ins", "method": "ins", **base}, {"name": "v101-tri", **base}]))
+    args = argparse.Namespace(manifest=str(m), out=str(tmp_path / "o"), batch_size=None, devices=None, workers=0)
+    assert cli_batch.cmd_batch(args) == 0
+    rep = {n: json.loads((tmp_path / "o" / "sequences" / f"{n}.json").read_text()) for n in ("v101-ins", "v101-tri")}
+    for r in rep.values():
+        assert r["complete"] and r["all_finite"] and r["keyframes"] >= 10
+        assert r["trajectory"]["t_s"][-1] - r["trajectory"]["t_s"][0] == pytest.approx(6.0, abs=0.3)
+    assert rep["v101-ins"]["updates"] == 0 and rep["v101-tri"]["updates"] >= 5
+    assert rep["v101-tri"]["ate_m"] < rep["v101-ins"]["ate_m"], (rep["v101-tri"]["ate_m"], rep["v101-ins"]["ate_m"])

@@ -1,0 +1,99 @@
+"""One sequence ready to filter, whatever its source (issue 16): :class:`Episode`.
+
+An episode holds the filter's :class:`~jaxnav.filter.FilterInputs` (initial state and
+covariance, IMU, camera, schedule of triplets), its :class:`~jaxnav.filter.FilterNoise`, the
+truth at the keyframes (interpolated once, where the source has it) and where it came from.
+Two builders make one:
+
+* :func:`simulated_episode`: a preset of :mod:`jaxnav.sim`, one seed (the truth is exact);
+* :func:`real_episode`: a real dataset through :func:`jaxnav.pipeline.prepare` (real IMU and
+  ground truth; synthetic features along the real trajectory, real tracks or real images).
+
+``jaxnav batch`` builds its manifest entries through these two (simulated ``"preset"``
+entries and real ``"dataset"`` entries alike).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import numpy as np
+
+from jaxnav.filter import FilterInputs, FilterNoise
+
+
+@dataclass
+class Episode:
+    """One sequence ready to filter.
+
+    Attributes:
+        name: a label (file names, reports).
+        inputs: the unbatched :class:`~jaxnav.filter.FilterInputs` (``K`` keyframes).
+        noise: the filter's :class:`~jaxnav.filter.FilterNoise`.
+        kf_t: ``(K,)`` keyframe times, s (the source's clock).
+        truth_p: ``(K, 3)`` true IMU positions at the keyframes in the navigation frame, m.
+        truth_valid: ``(K,)`` where ``truth_p`` holds (real ground truth has gaps).
+        provenance: what built it (``source`` ``"simulated"`` or ``"real"``, preset and seed or
+            dataset, path and feature source, notes).
+    """
+
+    name: str
+    inputs: FilterInputs
+    noise: FilterNoise
+    kf_t: np.ndarray
+    truth_p: np.ndarray
+    truth_valid: np.ndarray
+    provenance: dict = field(default_factory=dict)
+
+    @property
+    def imu_steps(self) -> int:
+        """IMU steps of the sequence."""
+        return int(self.inputs.dts.shape[0])
+
+
+def simulated_episode(
+    cfg: Any, seed: int, updates: str = "sequential", *, independent_noise: bool = False, name: str | None = None
+) -> Episode:
+    """Run ``seed`` of the simulation preset ``cfg`` (:class:`~jaxnav.sim.SimConfig`) with the
+    triplets of ``updates`` (``"sequential"``, ``"loop"`` or ``"both"``); ``independent_noise``:
+    every update gets its own image noise (:func:`jaxnav.filter.with_independent_noise`)."""
+    from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth, simulate_once
+    from jaxnav.sim import cached_world
+
+    world, arrays = cached_world(cfg)
+    run = simulate_once(arrays, int(seed), cfg)
+    key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
+    inputs = filter_inputs(world, arrays, run, updates, fresh_noise_key=key)
+    truth = keyframe_truth(world, arrays, run)
+    K = int(truth.p.shape[0])
+    prov = {"source": "simulated", "preset": cfg.name, "seed": int(seed), "duration_s": cfg.duration,
+            "updates": updates, "independent_noise": independent_noise}  # fmt: skip
+    return Episode(name or f"{cfg.name}-{seed}", inputs, filter_noise(cfg), np.asarray(world.schedule.kf_t),
+                   np.asarray(truth.p), np.ones(K, dtype=bool), prov)  # fmt: skip
+
+
+def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_kw: Any) -> Episode:
+    """Load ``dataset`` (``euroc``, ``tumvi``, ``sfly`` or ``eqvio``) at ``path`` (a folder or
+    file, or ``shared``/a shared sequence name) and prepare it with
+    :func:`jaxnav.pipeline.prepare` (``prepare_kw``: ``features``, ``duration``, ``start``,
+    ``updates``, ``imu_noise_scale``, ...), on ``jaxnav run``'s defaults: ``start`` 0.25 s
+    before the motion onset (``None``; a number is seconds after the beginning), features
+    synthetic (EqVIO: its tracks).  Raises :class:`jaxnav.pipeline.PipelineError` naming the
+    file or field for unusable input."""
+    from jaxnav.pipeline import prepare
+    from jaxnav.run_data import load_dataset
+
+    prepare_kw.setdefault("start", None)
+    prepare_kw.setdefault("features", "tracks" if dataset == "eqvio" else "synthetic")
+
+    seq, tracks = load_dataset(dataset, path)
+    prep = prepare(dataset, seq, tracks=tracks, **prepare_kw)
+    prov = {"source": "real", "dataset": dataset, "path": str(path), "sequence": prep.name,
+            "features": prep.features, "notes": list(prep.notes), **prep.extra}  # fmt: skip
+    return Episode(name or prep.name, prep.inputs, prep.noise, np.asarray(prep.kf_t), np.asarray(prep.truth_p),
+                   np.asarray(prep.truth_valid, dtype=bool), prov)  # fmt: skip
+
+
+__all__ = ["Episode", "real_episode", "simulated_episode"]
