@@ -41,7 +41,9 @@ def _child(args: argparse.Namespace) -> None:
     )
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    from jaxnav.jax_setup import configure_jax
+
+    configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
     from jaxnav.batch import run_many
     from jaxnav.experiments import filter_noise, simulated_batch
     from jaxnav.filter import FilterConfig

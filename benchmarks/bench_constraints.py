@@ -22,7 +22,9 @@ if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
 
 import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+from jaxnav.jax_setup import configure_jax  # noqa: E402
+
+configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 

@@ -39,7 +39,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+from jaxnav.jax_setup import configure_jax  # noqa: E402
+
+configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

@@ -36,7 +36,9 @@ def _variant(which: str, duration: float) -> dict:
     import jax
     import numpy as np
 
-    jax.config.update("jax_enable_x64", True)
+    from jaxnav.jax_setup import configure_jax
+
+    configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
     from jaxnav.experiments import filter_noise, simulated_batch
     from jaxnav.filter import FilterConfig
     from jaxnav.sim import get_preset
@@ -84,7 +86,9 @@ def _crb() -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    jax.config.update("jax_enable_x64", True)
+    from jaxnav.jax_setup import configure_jax
+
+    configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
     from jaxnav.experiments import filter_noise, simulated_batch
     from jaxnav.filter import FilterConfig, run_filter
     from jaxnav.sim import get_preset

@@ -33,7 +33,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+from jaxnav.jax_setup import configure_jax  # noqa: E402
+
+configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import pipeline as pl  # noqa: E402
 

@@ -26,11 +26,12 @@ from pathlib import Path
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
-import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+from jaxnav.jax_setup import configure_jax  # noqa: E402
+
+configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav.datasets import load_shared_euroc  # noqa: E402
 from jaxnav.filter import FilterConfig, run_filter  # noqa: E402

@@ -25,9 +25,10 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
-import jax  # noqa: E402
 
-jax.config.update("jax_enable_x64", True)
+from jaxnav.jax_setup import configure_jax  # noqa: E402
+
+configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds  # noqa: E402
 from jaxnav import pipeline as pl  # noqa: E402

@@ -292,19 +292,23 @@ def test_worker_pool_matches_single_runs(reference) -> None:  # noqa: ANN001
 def test_manifest_real_data_entries(tmp_path: Path) -> None:
     """Real-data manifest entries go through :func:`jaxnav.episode.real_episode` (issue 16):
     6 s of the shared EuRoC V1_01 (real IMU and ground truth, synthetic features along it),
-    INS only and trifocal; the report holds the real keyframes, and the trifocal filter ends
-    below INS only's ATE."""
+    trifocal; the report holds the real keyframes, updates ran, and the filter ends below the
+    ATE of INS only on the same episode."""
+    from jaxnav.episode import real_episode
+
     from .conftest import require_data
 
     require_data()
     m = tmp_path / "real.json"
-    base = {"dataset": "euroc", "path": "V1_01", "duration": 6}
-    m.write_text(json.dumps([{"name": "v101-ins", "method": "ins", **base}, {"name": "v101-tri", **base}]))
+    entry = {"name": "v101", "dataset": "euroc", "path": "V1_01", "duration": 6}
+    m.write_text(json.dumps([entry]))
     args = argparse.Namespace(manifest=str(m), out=str(tmp_path / "o"), batch_size=None, devices=None, workers=0)
     assert cli_batch.cmd_batch(args) == 0
-    rep = {n: json.loads((tmp_path / "o" / "sequences" / f"{n}.json").read_text()) for n in ("v101-ins", "v101-tri")}
-    for r in rep.values():
-        assert r["complete"] and r["all_finite"] and r["keyframes"] >= 10
-        assert r["trajectory"]["t_s"][-1] - r["trajectory"]["t_s"][0] == pytest.approx(6.0, abs=0.3)
-    assert rep["v101-ins"]["updates"] == 0 and rep["v101-tri"]["updates"] >= 5
-    assert rep["v101-tri"]["ate_m"] < rep["v101-ins"]["ate_m"], (rep["v101-tri"]["ate_m"], rep["v101-ins"]["ate_m"])
+    r = json.loads((tmp_path / "o" / "sequences" / "v101.json").read_text())
+    assert r["complete"] and r["all_finite"] and r["keyframes"] >= 10 and r["updates"] >= 5
+    assert r["trajectory"]["t_s"][-1] - r["trajectory"]["t_s"][0] == pytest.approx(6.0, abs=0.3)
+    ep = real_episode("euroc", "V1_01", duration=6)
+    assert ep.provenance["source"] == "real" and len(ep.kf_t) == r["keyframes"]
+    ins = np.asarray(run_filter(ep.inputs, FilterConfig(method="ins"), ep.noise).nav.p)
+    ate_ins = float(np.sqrt(np.mean(np.sum((ins - ep.truth_p) ** 2, axis=1)[ep.truth_valid])))
+    assert r["ate_m"] < ate_ins, (r["ate_m"], ate_ins)

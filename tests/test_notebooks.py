@@ -48,8 +48,8 @@ def test_paper_simulation_notebook_runs():
 _NB_STEPS = 8  # Adam steps of the notebook's simulated tuning (lr 0.15) in the test
 _TUNING_SUMMARY = """
 import json, numpy as np
-import jax
-jax.config.update("jax_enable_x64", True)
+from jaxnav.jax_setup import configure_jax
+configure_jax()  # float64 and the shared compilation cache, as in conftest.py
 from tests.test_notebooks import _run
 ns = _run("noise_tuning.ipynb", {"JAXNAV_NB_RUNS": "1", "JAXNAV_NB_DURATION": "6", "JAXNAV_NB_STEPS": "@STEPS@",
                                  "JAXNAV_NB_HELD_OUT": "1", "JAXNAV_NB_EUROC_STEPS": "3",
