@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import jax
 import numpy as np
 
 from jaxnav.filter import FilterInputs, FilterNoise
@@ -59,14 +58,11 @@ def simulated_episode(
     """Run ``seed`` of the simulation preset ``cfg`` (:class:`~jaxnav.sim.SimConfig`) with the
     triplets of ``updates`` (``"sequential"``, ``"loop"`` or ``"both"``); ``independent_noise``:
     every update gets its own image noise (:func:`jaxnav.filter.with_independent_noise`)."""
-    from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth, simulate_once
+    from jaxnav.experiments import filter_noise, simulated_inputs
     from jaxnav.sim import cached_world
 
-    world, arrays = cached_world(cfg)
-    run = simulate_once(arrays, int(seed), cfg)
-    key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
-    inputs = filter_inputs(world, arrays, run, updates, fresh_noise_key=key)
-    truth = keyframe_truth(world, arrays, run)
+    world, _ = cached_world(cfg)
+    inputs, truth = simulated_inputs(cfg, int(seed), updates, independent_noise=independent_noise)
     K = int(truth.p.shape[0])
     prov = {"source": "simulated", "preset": cfg.name, "seed": int(seed), "duration_s": cfg.duration,
             "updates": updates, "independent_noise": independent_noise}  # fmt: skip

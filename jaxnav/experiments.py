@@ -331,15 +331,21 @@ def simulated_batch(
     ``independent_noise``: every update gets its own pixel noise (the filter's own model,
     :func:`filter_inputs`).  Returns ``(world, inputs (B, ...), truth (B, K, ...))``.
     """
+    world, _ = cached_world(cfg)
+    ins, trs = zip(*(simulated_inputs(cfg, int(s), updates, independent_noise=independent_noise) for s in seeds),
+                   strict=True)  # fmt: skip
+    return world, stack_inputs(list(ins)), stack_inputs(list(trs))
+
+
+def simulated_inputs(
+    cfg: SimConfig, seed: int, updates: str = "sequential", *, independent_noise: bool = False
+) -> tuple[FilterInputs, NavState]:
+    """Run ``seed`` of the world of ``cfg``: its filter inputs (the triplets of ``updates``;
+    ``independent_noise``: every update its own pixel noise) and its keyframe truth."""
     world, arrays = cached_world(cfg)
-    sim = _SIM
-    ins, trs = [], []
-    for seed in seeds:
-        run = sim(arrays, jax.random.key(int(seed)), cfg=cfg)
-        key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
-        ins.append(filter_inputs(world, arrays, run, updates, fresh_noise_key=key))
-        trs.append(keyframe_truth(world, arrays, run))
-    return world, stack_inputs(ins), stack_inputs(trs)
+    run = simulate_once(arrays, seed, cfg)
+    key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
+    return filter_inputs(world, arrays, run, updates, fresh_noise_key=key), keyframe_truth(world, arrays, run)
 
 
 def _worker(args: tuple) -> dict:
