@@ -14,11 +14,13 @@ A triplet ``(t1, t2, t3)`` with ``t3`` the current keyframe is fused in six step
    ``D R_y Dᵀ`` of every feature at the image points' linearization point: the measured
    pixels, their Sampson correction (Gauss-Helmert, MATH.md §9.7; default) or, for the
    simulation reference, the true states and pixels;
-4. **solve**: the structured information-form update (:func:`jaxnav.iekf.structured_update`)
-   with the per-feature χ² gate, iterated Gauss-Newton from the prior;
-5. **consensus and joint test**: data snooping (one worst feature per round, leave-one-out
-   NIS), then a joint NIS test of the whole update against ``χ²(dof)`` with a defined,
-   reported response (:data:`RESPONSES`): inflate the image noise or skip the update;
+4. **solve** (:func:`solve`): the structured information-form update
+   (:func:`jaxnav.iekf.structured_update`) with the per-feature χ² gate, iterated
+   Gauss-Newton from the prior;
+5. **consensus and joint test** (:func:`solve`, :func:`joint_test`): data snooping (one worst
+   feature per round, leave-one-out NIS), then a joint NIS test of the whole update against
+   ``χ²(dof)`` with a defined, reported response (:data:`RESPONSES`): inflate the image noise
+   or skip the update;
 6. **inject** (:func:`inject_joint`): apply the correction to the live state and the poses
    (the invariant retraction ``p ← Exp(φ) p + δp′`` in invariant coordinates), and bring the
    posterior back to the coordinates of MATH.md §2.2 with ``T`` at the posterior estimates.
@@ -29,6 +31,7 @@ Everything is a pure function of arrays; :func:`triplet_update_carry` is what
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 from typing import NamedTuple
 
@@ -68,10 +71,11 @@ RESPONSES = {RESPONSE_NONE: "accepted", RESPONSE_INFLATED: "inflated", RESPONSE_
 class Carry(NamedTuple):
     """The filter's state between keyframes (the ``lax.scan`` carry).
 
-    Keyframe records live in ``R`` ring slots, keyframe ``k`` in slot ``k % R`` (``R = K``
-    with loop updates, else 3: sequential triplets ``(k−2, k−1, k)`` need only the last two;
-    a small carry also keeps the memory of ``jax.grad``, which saves the carry of every
-    checkpointed interval).
+    Keyframe records live in ``R`` ring slots, keyframe ``k`` in slot ``k % R``: 3 for
+    sequential triplets ``(k−2, k−1, k)``, with loop updates ``FilterConfig.ring_slots``
+    (derived from the schedule's longest loop lag by :func:`jaxnav.filter.ring_slots`).  A
+    small carry also keeps the memory of ``jax.grad``, which saves the carry of every
+    checkpointed interval.
     """
 
     nav: NavState
@@ -109,7 +113,7 @@ class UpdateInfo(NamedTuple):
 
 
 class _Loop(NamedTuple):
-    """The state of an update's iteration loop (:func:`triplet_update_carry`, steps 4-5a): the
+    """The state of an update's iteration loop (:func:`solve`, steps 4-5a): the
     features in the solve, each feature's linearization point ``dd (M, n)``, the current
     correction and posterior, the last linear problem (``H``, ``R``, post-fit residuals ``e``),
     the NIS and ``log det S`` at the prior linearization, the iteration within the current
@@ -208,6 +212,38 @@ def joint_gate_table(cfg: FilterConfig, rows: int, M: int) -> Array | None:
     return jnp.asarray(chi2_quantile_table(cfg.joint_gate_probability, rows, M))
 
 
+class Layout(NamedTuple):
+    """Where things are in one update's joint error state (static offsets, traced ring slots):
+    ``o`` the offset of pose(t2) (15, or 27 when the live clones ride along: a loop update in
+    clone mode), ``n = o + 12`` its size, the ring slots ``i1``, ``i2`` of the triplet's past
+    keyframes and ``sa``, ``sb`` of the live clones (keyframes ``k − 1``, ``k − 2``)."""
+
+    o: int
+    n: int
+    with_clones: bool
+    i1: Array
+    i2: Array
+    sa: Array | int
+    sb: Array | int
+
+    @property
+    def offsets(self) -> list[int]:
+        """Offsets of the pose blocks: live, [clone k−1, clone k−2], t2, t1."""
+        return _pose_offsets(self.o, self.with_clones)
+
+
+class JointTest(NamedTuple):
+    """Step 5b's outcome: the correction and posterior to inject (inflated when the test
+    failed and ``on_inconsistent="inflate"``), the response code, the inflation factor, and
+    whether to apply the update at all (``False`` for a skipped one)."""
+
+    dx: Array
+    P: Array
+    response: Array
+    inflation: Array
+    apply: Array
+
+
 def triplet_update_carry(
     cfg: FilterConfig,
     cam: Camera,
@@ -223,7 +259,9 @@ def triplet_update_carry(
     """One triplet update of the current state (keyframe ``k``) with past keyframes
     ``idx = (i1, i2)``; ``uv (M, 3, 2)`` the triplet's pixels, ``mask (M,)`` the valid features.
 
-    See the module docstring for the steps.  With ``cfg.iterations > 1`` this is the
+    The steps of the module docstring in order: :func:`joint_prior` (and :func:`invariant_map`),
+    the linearization (:func:`jaxnav.linearize.linearize_features`), :func:`solve`,
+    :func:`joint_test` and :func:`inject_joint`.  With ``cfg.iterations > 1`` this is the
     iterated (Gauss-Newton) form of the implicit update: iterate ``j`` re-linearizes ``h``
     at ``x̂ ⊕ δ_j`` and solves with the pseudo-measurement ``z_j = −h(x̂ ⊕ δ_j) + H_j δ_j``
     against the same prior; the gate and the reported NIS are those of the first
@@ -232,25 +270,24 @@ def triplet_update_carry(
     ``H T⁻¹ · T P Tᵀ · T⁻ᵀ Hᵀ = H P Hᵀ``).
     """
     slots = c.buf_p.shape[0]  # keyframe k is stored in slot k % slots
-    i1, i2 = idx[0] % slots, idx[1] % slots
+    with_clones = cfg.mode == "clone" and loop
+    o = 27 if with_clones else 15
+    # live clones' slots: used by a loop update in clone mode
+    lay = Layout(o, o + 12, with_clones, idx[0] % slots, idx[1] % slots, (k - 1) % slots, (k - 2) % slots)
+    i1, i2, n = lay.i1, lay.i2, lay.n
     y = jnp.stack([(uv[..., 0] - cam.cx) / cam.fx, (uv[..., 1] - cam.cy) / cam.fy], axis=-1)
     y = jnp.where(mask[:, None, None], y, 0.0)
     p0 = jnp.stack([c.buf_p[i1], c.buf_p[i2], c.nav.p])
     C0 = jnp.stack([c.buf_C[i1], c.buf_C[i2], c.nav.C])
     sig = jnp.stack([pixel_sigma / cam.fx, pixel_sigma / cam.fy] * 3)
     invariant = cfg.coordinates == "invariant"
-
-    with_clones = cfg.mode == "clone" and loop
-    o = 27 if with_clones else 15  # offset of pose(t2) in the joint error state
-    n = o + 12
-    sa, sb = (k - 1) % slots, (k - 2) % slots  # live clones' slots (loop update in clone mode)
-    offsets = _pose_offsets(o, with_clones)
-    prior_positions = [c.nav.p, *([c.buf_p[sa], c.buf_p[sb]] if with_clones else []), c.buf_p[i2], c.buf_p[i1]]
+    prior_positions = [c.nav.p, *([c.buf_p[lay.sa], c.buf_p[lay.sb]] if with_clones else []), c.buf_p[i2], c.buf_p[i1]]
+    loo_points = cfg.mean_jacobian == "leave_one_out" and truth is None
 
     # 1-2. joint prior, in invariant coordinates on request
     P = joint_prior(cfg, c, i1, i2, loop)
     if invariant:
-        T = jnp.eye(n, dtype=P.dtype) + invariant_map(n, list(zip(offsets, prior_positions, strict=True)), c.nav.v)
+        T = jnp.eye(n, dtype=P.dtype) + invariant_map(n, list(zip(lay.offsets, prior_positions, strict=True)), c.nav.v)
         P = T @ P @ T.T
 
     # 3. linearization of every feature at its own joint correction dd (M, n) (views t1, t2,
@@ -287,31 +324,51 @@ def triplet_update_carry(
         R = jnp.where(mask[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
         return feats.r, joint_jacobian(feats, o, invariant), R
 
+    # 4-5a. the iterated solve and the consensus rounds; 5b. the joint test
+    L = solve(cfg, P, linearize, mask, loo_points)
+    test = joint_test(cfg, P, L, mask)
+    # 6. inject into the live state and the poses, and return to the coordinates of §2.2
+    new = inject_joint(cfg, c, lay, test, loop, invariant)
+    rows = residual_rows(cfg)
+    info = UpdateInfo(L.nis, (rows * jnp.sum(L.used)).astype(L.nis.dtype), L.logdet, L.used, test.response,
+                      test.inflation)  # fmt: skip
+    return new, info
+
+
+def solve(
+    cfg: FilterConfig,
+    P: Array,
+    linearize: Callable[[Array], tuple[Array, Array, Array]],
+    mask: Array,
+    loo_points: bool,
+) -> _Loop:
+    """Steps 4-5a: the iterated solve and the consensus rounds, one ``fori_loop`` around one
+    traced linearization (issue 15: program size).
+
+    ``P (n, n)`` is the joint prior; ``linearize(dd)`` gives ``(r (M, rows), H (M, rows, n),
+    R (M, rows, rows))`` of every feature at its row of the joint corrections ``dd (M, n)``.
+    A solve is ``cfg.iterations`` linearizations from the prior with a fixed feature set: the
+    first at the prior (its per-feature NIS gates, its NIS and log det S are reported), every
+    later one at the points that ``mean_jacobian`` chooses (MATH.md §9.8, docs/consistency.md):
+
+    * ``"leave_one_out"`` (default, ``loo_points``): feature i at the iterate without its own
+      influence, δ_j − P⁺ H̃_iᵀ (I − G_i)⁻¹ ẽ_i
+      (:func:`~jaxnav.iekf.leave_one_out_corrections`), so that its Jacobian is independent
+      of its own image noise (which would bias the mean: an errors-in-variables effect in the
+      state) while it still follows the nonlinearity;
+    * ``"iterate"``: every feature at the Gauss-Newton iterate δ_j (the iterated EKF).
+
+    The covariance is that of the last linearization.  At the end of a solve the consensus
+    re-gate (data snooping, Baarda) tests the used features by the leave-one-out NIS of their
+    post-fit residuals in that last linear problem (exact for it, so χ²(rows) for a feature
+    that agrees with the rest); the single worst above the gate is dropped (one at a time: one
+    gross error inflates the others' post-fit residuals) and the solve restarts from the
+    prior, at most ``cfg.consensus`` times.
+    """
     rows = residual_rows(cfg)
     gate = None if cfg.gate_probability is None else chi2_quantile(cfg.gate_probability, rows)
     rounds = cfg.consensus if gate is not None else 0
-    loo_points = cfg.mean_jacobian == "leave_one_out" and truth is None
-    one = jnp.ones((), dtype=P.dtype)
-
-    # 4-5a. the iterated solve and the consensus rounds, one loop around one traced
-    # linearization (issue 15: program size).  A solve is ``cfg.iterations`` linearizations
-    # from the prior with a fixed feature set: the first at the prior (its per-feature NIS
-    # gates, its NIS and log det S are reported), every later one at the points that
-    # ``mean_jacobian`` chooses (MATH.md §9.8, docs/consistency.md):
-    #
-    # * ``"leave_one_out"`` (default): feature i at the iterate without its own influence,
-    #   δ_j − P⁺ H̃_iᵀ (I − G_i)⁻¹ ẽ_i (:func:`~jaxnav.iekf.leave_one_out_corrections`), so
-    #   that its Jacobian is independent of its own image noise (which would bias the mean: an
-    #   errors-in-variables effect in the state) while it still follows the nonlinearity;
-    # * ``"iterate"``: every feature at the Gauss-Newton iterate δ_j (the iterated EKF).
-    #
-    # The covariance is that of the last linearization.  At the end of a solve the consensus
-    # re-gate (data snooping, Baarda) tests the used features by the leave-one-out NIS of
-    # their post-fit residuals in that last linear problem (exact for it, so χ²(rows) for a
-    # feature that agrees with the rest); the single worst above the gate is dropped (one at a
-    # time: one gross error inflates the others' post-fit residuals) and the solve restarts
-    # from the prior, at most ``cfg.consensus`` times.
-    M = mask.shape[0]
+    M, n = mask.shape[0], P.shape[0]
     zero_pts = jnp.zeros((M, n), P.dtype)
     zf = jnp.zeros((), P.dtype)
     init = _Loop(
@@ -357,62 +414,77 @@ def triplet_update_carry(
 
         return jax.lax.cond(L.done, lambda: L, work)
 
-    L = jax.lax.fori_loop(0, cfg.iterations * (rounds + 1), step, init)
-    first_dof = rows * jnp.sum(L.used)
+    return jax.lax.fori_loop(0, cfg.iterations * (rounds + 1), step, init)
 
-    # 5b. joint NIS test of the accepted features, with a defined response
+
+def joint_test(cfg: FilterConfig, P: Array, L: _Loop, mask: Array) -> JointTest:
+    """Step 5b: the joint NIS test of the accepted features against ``χ²(dof)`` at
+    ``cfg.joint_gate_probability``, with a defined response (``cfg.on_inconsistent``):
+    ``"inflate"`` solves the last linear problem again with the image noise scaled by
+    ``λ = NIS/dof`` (covariance matching), ``"skip"`` leaves the state as it was.  ``P`` is
+    the joint prior, ``L`` the solve's final state."""
+    rows = residual_rows(cfg)
     dx, P_post = L.dx, L.P
     response = jnp.asarray(RESPONSE_NONE, dtype=jnp.int32)
-    inflation = one
+    inflation = jnp.ones((), dtype=P.dtype)
     apply = jnp.asarray(True)
-    table = joint_gate_table(cfg, rows, M)
-    if table is not None:
-        n_used = jnp.sum(L.used)
-        fails = (n_used > 0) & (L.nis > table[n_used])
-        if cfg.on_inconsistent == "inflate":
-            # covariance matching: the image noise that explains the observed NIS, λ = NIS/dof,
-            # applied to the last linear problem (z = e + H δx⁺)
-            lam = jnp.where(fails, L.nis / jnp.maximum(first_dof, 1), 1.0)
+    table = joint_gate_table(cfg, rows, mask.shape[0])
+    if table is None:
+        return JointTest(dx, P_post, response, inflation, apply)
+    n_used = jnp.sum(L.used)
+    fails = (n_used > 0) & (L.nis > table[n_used])
+    if cfg.on_inconsistent == "inflate":
+        # covariance matching: the image noise that explains the observed NIS, λ = NIS/dof,
+        # applied to the last linear problem (z = e + H δx⁺)
+        lam = jnp.where(fails, L.nis / jnp.maximum(rows * n_used, 1), 1.0)
 
-            def inflate() -> tuple[Array, Array]:
-                z = L.e + jnp.einsum("frn,n->fr", L.H, dx)
-                res = structured_update(P, L.H, z, jnp.where(mask[:, None, None], lam * L.R, L.R), mask=L.used)
-                return res.dx, res.P
+        def inflate() -> tuple[Array, Array]:
+            z = L.e + jnp.einsum("frn,n->fr", L.H, dx)
+            res = structured_update(P, L.H, z, jnp.where(mask[:, None, None], lam * L.R, L.R), mask=L.used)
+            return res.dx, res.P
 
-            dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))
-            response = jnp.where(fails, RESPONSE_INFLATED, RESPONSE_NONE).astype(jnp.int32)
-            inflation = lam
-        else:  # skip
-            response = jnp.where(fails, RESPONSE_SKIPPED, RESPONSE_NONE).astype(jnp.int32)
-            apply = ~fails
+        dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))
+        response = jnp.where(fails, RESPONSE_INFLATED, RESPONSE_NONE).astype(jnp.int32)
+        inflation = lam
+    else:  # skip
+        response = jnp.where(fails, RESPONSE_SKIPPED, RESPONSE_NONE).astype(jnp.int32)
+        apply = ~fails
+    return JointTest(dx, P_post, response, inflation, apply)
 
-    # 6. inject into the live state and the poses, and return to the coordinates of §2.2
+
+def inject_joint(cfg: FilterConfig, c: Carry, lay: Layout, test: JointTest, loop: bool, invariant: bool) -> Carry:
+    """Step 6: apply the correction ``test.dx (n,)`` to the live state and the triplet's poses
+    (the invariant retraction ``p ← Exp(φ) p + δp′`` in invariant coordinates, MATH.md §9.6),
+    bring the posterior back to the coordinates of §2.2 with ``T`` at the posterior estimates,
+    and keep the clone bookkeeping: a sequential update in clone mode corrects the stored
+    poses of ``t1``, ``t2`` and keeps their joint covariance; a loop update in clone mode
+    corrects the live clones and drops the old poses' part (their stored records stay as they
+    are, MATH.md §9.3).  A skipped update returns ``c`` unchanged."""
+    o, n, dx, P_post = lay.o, lay.n, test.dx, test.P
+    i1, i2, sa, sb = lay.i1, lay.i2, lay.sa, lay.sb
     nav = inject_live(c.nav, dx[:15], invariant)
     pose_p = []
-    for off, slot in ((o, i2), (o + 6, i1), *(((15, sa), (21, sb)) if with_clones else ())):
+    for off, slot in ((o, i2), (o + 6, i1), *(((15, sa), (21, sb)) if lay.with_clones else ())):
         pose_p.append(retract_pose(c.buf_p[slot], c.buf_C[slot], dx[off : off + 3], dx[off + 3 : off + 6], invariant))
     if invariant:
-        post_positions = [nav.p, *([pose_p[2][0], pose_p[3][0]] if with_clones else []), pose_p[0][0], pose_p[1][0]]
-        Ti = jnp.eye(n, dtype=P.dtype) - invariant_map(n, list(zip(offsets, post_positions, strict=True)), nav.v)
+        post_positions = [nav.p, *([pose_p[2][0], pose_p[3][0]] if lay.with_clones else []), pose_p[0][0], pose_p[1][0]]
+        post = list(zip(lay.offsets, post_positions, strict=True))
+        Ti = jnp.eye(n, dtype=P_post.dtype) - invariant_map(n, post, nav.v)
         P_post = Ti @ P_post @ Ti.T
     P_post = 0.5 * (P_post + P_post.T)
     new = c._replace(nav=nav, P_ll=P_post[:15, :15])
     if cfg.mode == "clone" and not loop:
-        # apply the clones' corrections to the stored poses and keep the joint covariance
         (p2, C2), (p1, C1) = pose_p[0], pose_p[1]
         new = new._replace(
             P_lc=P_post[:15, 15:], P_cc=P_post[15:, 15:],
             buf_p=c.buf_p.at[i2].set(p2).at[i1].set(p1), buf_C=c.buf_C.at[i2].set(C2).at[i1].set(C1),
         )  # fmt: skip
-    elif with_clones:
-        # the live clones' corrections and joint covariance; the old poses' part is dropped
-        # (their stored records stay as they are, MATH.md §9.3)
+    elif lay.with_clones:
         (pa, Ca), (pb, Cb) = pose_p[2], pose_p[3]
         new = new._replace(
             P_lc=P_post[:15, 15:27], P_cc=P_post[15:27, 15:27],
             buf_p=c.buf_p.at[sa].set(pa).at[sb].set(pb), buf_C=c.buf_C.at[sa].set(Ca).at[sb].set(Cb),
         )  # fmt: skip
-    if table is not None and cfg.on_inconsistent == "skip":
-        new = jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, c)
-    info = UpdateInfo(L.nis, first_dof.astype(L.nis.dtype), L.logdet, L.used, response, inflation)
-    return new, info
+    if cfg.joint_gate_probability is not None and cfg.on_inconsistent == "skip":
+        new = jax.tree.map(lambda a, b: jnp.where(test.apply, a, b), new, c)
+    return new
