@@ -49,7 +49,7 @@ from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, triplet_update_c
 
 __all__ = [
     "METHODS", "Camera", "FilterConfig", "FilterInputs", "FilterNoise", "FilterOutput", "FilterReference",
-    "FilterSchedule", "TripletUpdate", "make_schedule", "run_filter", "triplet_update", "validate",
+    "FilterSchedule", "TripletUpdate", "make_schedule", "ring_slots", "run_filter", "triplet_update", "validate",
     "with_independent_noise",
 ]  # fmt: skip
 
@@ -220,7 +220,42 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
             "pixels); jaxnav.experiments.filter_inputs(..., reference=True) builds it for a simulation"
         )
     _check_noise(noise)
+    config = config.replace(ring_slots=ring_slots(sched, config, batched=batched))
     return config.replace(discretization=resolve_method(noise.imu, config.discretization))
+
+
+def ring_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = False) -> int | None:
+    """The keyframe ring's size for loop triplets (``FilterConfig.ring_slots``), from the schedule.
+
+    Keyframe ``k`` is stored in slot ``k % R``, so a loop triplet ``(i1, i2, k)`` finds its
+    records while ``k − i1 < R``: ``R = max(k − i1) + 1`` over the triplets that run, rounded
+    up to a multiple of 8 (so that schedules of similar lags share a program), at least 3 (the
+    live clones) and at most ``K``.  ``None`` (the run uses ``K``) with ``updates="sequential"``
+    (which keeps 3) or a traced schedule.  A given ``config.ring_slots`` is checked against
+    the schedule and kept.
+
+    Raises:
+        ValueError: ``config.ring_slots`` is smaller than the schedule's longest loop lag needs.
+    """
+    if config.updates == "sequential" or not _concrete(sched.do_loop, sched.loop_idx):
+        return config.ring_slots
+    b = 1 if batched else 0
+    K = sched.do_loop.shape[b]
+    do = np.asarray(sched.do_loop, dtype=bool).reshape(-1, K)
+    idx = np.asarray(sched.loop_idx).reshape(-1, K, 2)
+    k = np.broadcast_to(np.arange(K), do.shape)
+    lag = int(np.max(np.where(do, k - np.min(idx, axis=-1), 0), initial=0))
+    need = lag + 1
+    if config.ring_slots is not None:
+        if config.ring_slots < need:
+            s, j = (int(v[0]) for v in np.nonzero(do & (k - np.min(idx, axis=-1) == lag)))
+            where = f"schedule.loop_idx[{j}]" if not batched else f"sequence {s}: schedule.loop_idx[{j}]"
+            raise ValueError(
+                f"FilterConfig.ring_slots = {config.ring_slots} is too small: {where} = {idx[s, j].tolist()} reaches "
+                f"{lag} keyframes back, which needs ring_slots >= {need} (or None, derived from the schedule)"
+            )
+        return config.ring_slots
+    return int(min(K, max(3, -(-need // 8) * 8)))
 
 
 def _concrete(*xs: object) -> bool:
@@ -245,14 +280,27 @@ def _check_noise(noise: FilterNoise) -> None:
 
 def _check_loop_triplets(sched: FilterSchedule, cfg: FilterConfig) -> None:
     """Loop triplets need ``updates="loop"`` or ``"both"``: with ``"sequential"`` only the last
-    three keyframes are kept (ring buffer of 3), so a loop pair's poses would not be there."""
-    if cfg.updates != "sequential" or isinstance(sched.do_loop, jax.core.Tracer):
+    three keyframes are kept (ring buffer of 3), so a loop pair's poses would not be there.
+    Each loop triplet ``(i1, i2, k)`` must use two earlier keyframes, ``0 <= i1, i2 < k``."""
+    if not _concrete(sched.do_loop, sched.loop_idx):
         return
-    if np.any(np.asarray(sched.do_loop)):
-        k = int(np.flatnonzero(np.asarray(sched.do_loop).reshape(-1))[0])
+    do, idx = np.asarray(sched.do_loop, dtype=bool), np.asarray(sched.loop_idx)
+    K = do.shape[-1]
+    do, idx = do.reshape(-1, K), idx.reshape(-1, K, 2)
+    kk = np.arange(K)[None, :, None]
+    bad = do & np.any((idx < 0) | (idx >= kk), axis=-1)
+    if bad.any():
+        s, j = (int(v[0]) for v in np.nonzero(bad))
+        where = f"schedule.loop_idx[{j}]" if bad.shape[0] == 1 else f"sequence {s}: schedule.loop_idx[{j}]"
+        raise ValueError(f"{where} = {idx[s, j].tolist()}: a loop triplet ending at keyframe {j} must use two "
+                         f"earlier keyframes (0 <= index < {j})")  # fmt: skip
+    if cfg.updates != "sequential":
+        return
+    if np.any(do):
+        first = int(np.flatnonzero(do.reshape(-1))[0])
         raise ValueError(
-            f"schedule.do_loop is set (first at flat index {k}) but FilterConfig.updates = 'sequential', which keeps "
-            "no keyframes for loop triplets; use updates='both' (or 'loop'), or clear do_loop"
+            f"schedule.do_loop is set (first at flat index {first}) but FilterConfig.updates = 'sequential', which "
+            "keeps no keyframes for loop triplets; use updates='both' (or 'loop'), or clear do_loop"
         )
 
 
@@ -260,7 +308,7 @@ def _check_sequential_triplets(do: np.ndarray, idx: np.ndarray, seq: int | None)
     """Sequential triplets must be ``(k-2, k-1, k)`` (the clones and the 3-slot keyframe
     buffer rely on it); ``do (K,)``, ``idx (K, 2)`` of one sequence (``seq``: its batch index)."""
     k = np.flatnonzero(do)
-    bad = k[(idx[k, 0] != k - 2) | (idx[k, 1] != k - 1)]
+    bad = k[(k < 2) | (idx[k, 0] != k - 2) | (idx[k, 1] != k - 1)]
     if len(bad):
         j = int(bad[0])
         where = f"schedule.seq_idx[{j}]" if seq is None else f"sequence {seq}: schedule.seq_idx[{j}]"
@@ -276,7 +324,9 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
     P0 = P0 * jnp.square(jnp.asarray(noise.P0_scale, dtype=P0.dtype))  # exact for the default 1
     K = sched.do_seq.shape[0]
     L = dts.shape[0] // (K - 1)
-    R = K if cfg.updates != "sequential" else min(K, 3)
+    # keyframe records: the last 3 for sequential triplets, else the ring that validate derived
+    # from the schedule's loop lags (FilterConfig.ring_slots; all K when it is not known)
+    R = min(K, 3) if cfg.updates == "sequential" else min(K, cfg.ring_slots or K)
     method: DiscretizationMethod = cfg.discretization  # type: ignore[assignment]
     dtype = P0.dtype
     z6 = jnp.zeros((6, 6), dtype=dtype)
@@ -299,12 +349,14 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
         (ins, Phi), _ = jax.lax.scan(step, (InsCarry(c.nav, c.P_ll), jnp.eye(15, dtype=dtype)), xs)
         return c._replace(nav=ins.nav, P_ll=ins.P, P_lc=Phi @ c.P_lc, Phi=Phi)
 
-    def at_keyframe(c: Carry, k: Array) -> tuple[Carry, tuple]:
+    def at_keyframe(c: Carry, k: Array, first: bool = False) -> tuple[Carry, tuple]:
         nav_prior = c.nav
         M = sched.seq_mask.shape[1]
         none = _no_update(M, dtype)
         infos = {"seq": none, "loop": none}
-        if cfg.method != "ins":
+        # no triplet ends at keyframe 0 (validate refuses one), so its step traces no update:
+        # a second traced copy of the update would double the program (issue 15)
+        if cfg.method != "ins" and not first:
             # loop update first (it resets the error to the first-pass level), then sequential;
             # with updates="sequential" the loop branch is not traced at all (no loop triplets
             # can run: run_filter refuses a schedule that has them)
@@ -347,7 +399,7 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
         fin = jnp.all(jnp.isfinite(c.P_ll)) & jnp.all(jnp.isfinite(c.nav.p))
         return c, (nav_prior, c.nav, c.P_ll, info, fin)
 
-    c, out0 = at_keyframe(c0, jnp.asarray(0))
+    c, out0 = at_keyframe(c0, jnp.asarray(0), first=True)
 
     def body(c: Carry, xs: tuple) -> tuple[Carry, tuple]:
         k, imu_k = xs

@@ -250,6 +250,12 @@ class FilterConfig:
         state_second_order: add the Gaussian second-order filter's state term
             ``½ tr(A P A P)`` to each feature's noise (:func:`jaxnav.linearize.state_second_order_noise`;
             off by default: measured to change little, MATH.md §9.8).
+        ring_slots: keyframe records kept for loop triplets (``updates`` ``"loop"`` or
+            ``"both"``; sequential triplets keep 3).  ``None`` (default):
+            :func:`jaxnav.filter.validate` derives it from the schedule, the longest loop lag
+            ``k − i1`` plus one rounded up to a multiple of 8 (fewer programs), at most ``K``;
+            ``K`` when the schedule is traced.  A smaller ring is a smaller scan carry, which
+            ``jax.grad`` saves once per checkpointed camera interval.
     """
 
     method: str = "trifocal"
@@ -270,6 +276,7 @@ class FilterConfig:
     on_inconsistent: str = "inflate"
     mean_jacobian: str = "leave_one_out"
     state_second_order: bool = False
+    ring_slots: int | None = None
 
     @property
     def uses_second_order_noise(self) -> bool:
@@ -293,6 +300,8 @@ class FilterConfig:
             raise ValueError(f"consensus must be an int >= 0 (rounds of the re-gate), got {self.consensus!r}")
         if self.iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+        if self.ring_slots is not None and (not isinstance(self.ring_slots, int) or self.ring_slots < 3):
+            raise ValueError(f"ring_slots must be None or an int >= 3, got {self.ring_slots!r}")
         for name in ("gate_probability", "joint_gate_probability"):
             p = getattr(self, name)
             if p is not None and not 0.0 < p < 1.0:

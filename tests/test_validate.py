@@ -102,3 +102,54 @@ def test_batched_entry_points_check_every_sequence(small):
         tune(NoiseParams.from_noise(noise), batch, FilterConfig(), TuneConfig(steps=1))
     with pytest.raises(ValueError, match=r"inputs.P0 must be \(B, 15, 15\)"):
         run_many(batch._replace(P0=jnp.zeros((2, 14, 14))), FilterConfig(), noise)
+
+
+def _as_loop(inputs, lag: int):  # noqa: ANN001, ANN202
+    """The sequential triplets of ``inputs`` moved to the loop part of the schedule, each one
+    ``(k - lag, k - lag + 1, k)`` (the pixels are those of ``(k-2, k-1, k)``: right only for
+    ``lag = 2``; enough to compare ring sizes, which must not change a single bit)."""
+    s = inputs.schedule
+    K = s.do_seq.shape[0]
+    k = np.arange(K)
+    do = np.asarray(s.do_seq) & (k >= lag)
+    idx = np.stack([np.maximum(k - lag, 0), np.maximum(k - lag + 1, 0)], axis=1)
+    sched = s._replace(do_seq=jnp.zeros_like(s.do_seq), do_loop=jnp.asarray(do), loop_idx=jnp.asarray(idx),
+                       loop_uv=s.seq_uv, loop_mask=s.seq_mask)  # fmt: skip
+    return inputs._replace(schedule=sched)
+
+
+def test_ring_size_is_derived_from_the_schedule():
+    """``FilterConfig.ring_slots`` (issue 16): the longest loop lag plus one, rounded up to 8 and
+    at most K; with a smaller ring the filter is bit for bit the one that keeps all K records,
+    and a given ring too small for the schedule is refused, naming the triplet (12 s: K = 25)."""
+    cfg = CFG.replace(duration=12.0)
+    w, arrays = cached_world(cfg)
+    run = jax.jit(simulate_run, static_argnames="cfg")(arrays, jax.random.key(0), cfg=cfg)
+    inputs, noise = filter_inputs(w, arrays, run, "sequential"), filter_noise(cfg)
+    K = int(inputs.schedule.do_seq.shape[0])
+    assert K > 16
+    assert validate(inputs, FilterConfig(), noise).ring_slots is None  # sequential: 3 slots
+    both = FilterConfig(method="epipolar", iterations=1, consensus=0, updates="both")
+    loop = _as_loop(inputs, 2)
+    assert validate(loop, both, noise).ring_slots == 8 < K
+    assert validate(_as_loop(inputs, 9), both, noise).ring_slots == 16
+    assert validate(_as_loop(inputs, K - 1), both, noise).ring_slots == K
+    out = run_filter(loop, both, noise)
+    assert int(np.sum(np.asarray(out.dof)[:, 1] > 0)) >= 3  # loop updates ran
+    full = run_filter(loop, both.replace(ring_slots=K), noise)
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(full), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(
+        ValueError, match=r"ring_slots = 4 is too small: schedule.loop_idx\[\d+\] .* needs ring_slots >= 10"
+    ):
+        validate(_as_loop(inputs, 9), both.replace(ring_slots=4), noise)
+    batched = stack_inputs([loop, _as_loop(inputs, 9)])
+    assert validate(batched, both, noise, batched=True).ring_slots == 16  # the longest lag of the batch
+    with pytest.raises(ValueError, match="sequence 1: schedule.loop_idx"):
+        validate(batched, both.replace(ring_slots=8), noise, batched=True)
+    # a loop triplet must use two earlier keyframes (the filter traces no update at keyframe 0)
+    bad = loop.schedule._replace(loop_idx=loop.schedule.loop_idx.at[5].set(jnp.array([3, 5])))
+    with pytest.raises(ValueError, match=r"schedule.loop_idx\[5\] = \[3, 5\]: .* two earlier keyframes"):
+        validate(loop._replace(schedule=bad), both, noise)
+    with pytest.raises(ValueError, match="ring_slots must be None or an int >= 3"):
+        FilterConfig(ring_slots=2)
