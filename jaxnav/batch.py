@@ -98,9 +98,7 @@ from __future__ import annotations
 
 import os
 import re
-import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -387,70 +385,10 @@ def position_ate(est_p: np.ndarray, true_p: np.ndarray, mask: np.ndarray | None 
     return np.sqrt(np.sum(np.where(mask, sq, 0.0), axis=-1) / np.sum(mask, axis=-1))
 
 
-@dataclass
-class MonteCarloResult:
-    """Output of :func:`monte_carlo`: ``output`` (B, K, ...) as NumPy, ``truth`` the keyframe
-    truth (B, K, ...), ``ate_m`` (B,) per-run ATE, ``seeds``, ``world``, ``run_s`` wall time of
-    the filtering (compile included)."""
-
-    seeds: np.ndarray
-    output: FilterOutput
-    truth: Any
-    ate_m: np.ndarray
-    world: Any
-    run_s: float
-
-    def stats(self):  # noqa: ANN201
-        """The runs as one :class:`jaxnav.experiments.FilterStats` (NEES, NIS, RMSE, ...)."""
-        from jaxnav.experiments import FilterStats
-        from jaxnav.ins import nav_error
-
-        st = FilterStats()
-        err = np.asarray(nav_error(self.truth, self.output.nav))
-        for b in range(len(self.seeds)):
-            st.add(err[b], np.asarray(self.output.P[b]), jax.tree.map(lambda x: x[b], self.output))  # noqa: B023
-        return st
-
-
-def monte_carlo(
-    preset: str | Any,
-    seeds: Sequence[int] | np.ndarray,
-    config: FilterConfig,
-    noise: FilterNoise | None = None,
-    *,
-    independent_noise: bool = False,
-    mesh: Mesh | None = None,
-    strategy: str = "map",
-) -> MonteCarloResult:
-    """Simulate one world (a preset name or a :class:`~jaxnav.sim.SimConfig`), one run per
-    seed, and filter all of them with :func:`run_many` (sharded over every device).
-
-    ``noise``: the filter's noise model (default: the simulation's true noise).
-    ``independent_noise``: every update gets its own pixel noise (see
-    ``experiments.filter_inputs``).
-    """
-    from jaxnav.experiments import filter_noise, simulated_batch
-    from jaxnav.sim import get_preset
-
-    cfg = get_preset(preset) if isinstance(preset, str) else preset
-    seeds = np.asarray(seeds, dtype=np.int64)
-    if seeds.ndim != 1 or len(seeds) < 1:
-        raise ValueError("need at least one seed")
-    world, inputs, truth = simulated_batch(cfg, seeds, config.updates, independent_noise=independent_noise)
-    noise = filter_noise(cfg) if noise is None else noise
-    t0 = time.perf_counter()
-    out = to_host(run_many(inputs, config, noise, mesh=mesh, strategy=strategy))
-    run_s = time.perf_counter() - t0
-    truth = jax.tree.map(np.asarray, truth)
-    return MonteCarloResult(seeds, out, truth, position_ate(out.nav.p, truth.p), world, run_s)
-
-
 __all__ = [
-    "MonteCarloResult",
     "batch_mesh",
     "configure_host_devices",
     "local_rows",
-    "monte_carlo",
     "pad_sequences",
     "position_ate",
     "run_many",

@@ -32,31 +32,35 @@ class NotSupportedError(ValueError):
     """A manifest entry of a kind this version cannot run yet."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class LoadedSequence:
-    """One manifest entry made ready to filter: unbatched ``inputs``, keyframe truth positions
-    ``true_p (K, 3)`` (valid where ``truth_valid``), keyframe times ``kf_t (K,)``, and the
-    filter's ``config`` and ``noise`` (:meth:`from_episode`: from a :class:`~jaxnav.episode.Episode`)."""
+    """One manifest entry made ready to filter: the entry, its :class:`~jaxnav.episode.Episode`
+    (inputs, noise, keyframe times and truth) and the filter ``config`` to run it with."""
 
-    name: str
     entry: dict
-    inputs: FilterInputs
-    true_p: np.ndarray
-    kf_t: np.ndarray
+    episode: Episode
     config: FilterConfig
-    noise: FilterNoise
-    truth_valid: np.ndarray | None = None
-    provenance: dict | None = None
 
     @classmethod
     def from_episode(cls, entry: dict, ep: Episode, config: FilterConfig) -> LoadedSequence:
         """The entry's :class:`~jaxnav.episode.Episode` with the filter configuration to run."""
-        return cls(entry["name"], entry, ep.inputs, ep.truth_p, ep.kf_t, config, ep.noise, ep.truth_valid,
-                   ep.provenance)  # fmt: skip
+        return cls(entry, ep, config)
+
+    @property
+    def name(self) -> str:
+        return str(self.entry["name"])
+
+    @property
+    def inputs(self) -> FilterInputs:
+        return self.episode.inputs
+
+    @property
+    def noise(self) -> FilterNoise:
+        return self.episode.noise
 
     @property
     def imu_steps(self) -> int:
-        return int(self.inputs.dts.shape[0])
+        return self.episode.imu_steps
 
     def group_key(self) -> tuple:
         """Sequences with equal keys can be filtered in one batch (same program, same noise)."""
@@ -239,8 +243,8 @@ def _default_runner(seqs: list[LoadedSequence]) -> list[FilterOutput]:
 
 def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: int) -> dict:
     est = np.asarray(out.nav.p)
-    valid = np.ones(len(est), dtype=bool) if s.truth_valid is None else np.asarray(s.truth_valid, dtype=bool)
-    err = np.linalg.norm(est - s.true_p, axis=-1)[valid]
+    ep = s.episode
+    err = np.linalg.norm(est - ep.truth_p, axis=-1)[np.asarray(ep.truth_valid, dtype=bool)]
     dof = np.asarray(out.dof)
     return {
         "name": s.name,
@@ -259,9 +263,9 @@ def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: 
         "batch": batch,
         "devices": jax.device_count(),
         "trajectory": {
-            "t_s": s.kf_t.round(4).tolist(),
+            "t_s": ep.kf_t.round(4).tolist(),
             "est_p_m": est.round(6).tolist(),
-            "true_p_m": s.true_p.round(6).tolist(),
+            "true_p_m": ep.truth_p.round(6).tolist(),
         },  # fmt: skip
         "complete": True,
     }

@@ -271,6 +271,7 @@ def run_filter_seeds(
     independent_noise: bool = False,
     noise: FilterNoise | None = None,
     filter_kw: dict | None = None,
+    batched: bool = False,
 ) -> dict[tuple[str, str], FilterStats]:
     """Run every ``(mode, method)`` on every seed of one world in this process.
 
@@ -278,39 +279,53 @@ def run_filter_seeds(
     one :class:`FilterStats` per ``(mode, method)``.  ``noise``: the filter's noise model
     (default: the simulation's true noise, :func:`filter_noise`); ``filter_kw``: further
     :class:`FilterConfig` fields for every method; ``"<method>-ideal"`` runs the truth-Jacobian
-    reference of a method (:func:`filter_config`).
+    reference of a method (:func:`filter_config`).  ``batched``: filter the seeds of each
+    configuration together with :func:`jaxnav.batch.run_many` (one program over the batch,
+    sharded over every device; e.g. the host devices of ``jaxnav.batch.configure_host_devices``
+    or a GPU) instead of one :func:`~jaxnav.filter.run_filter` call per seed; the statistics
+    are the same.
     """
+    from jaxnav.batch import run_many, to_host
+
     check_methods(tuple(methods))
     filter_kw = filter_kw or {}
     need_ref = any(m.endswith(IDEAL) for m in methods) or filter_kw.get("jacobians_at") == "truth"
     world, arrays = cached_world(cfg)
-    sim = _SIM
     noise = filter_noise(cfg) if noise is None else noise
     kf_t = np.asarray(world.schedule.kf_t)
     stats = {(m, meth): FilterStats() for m in modes for meth in methods}
-    for seed in seeds:
-        run = sim(arrays, jax.random.key(int(seed)), cfg=cfg)
-        truth = keyframe_truth(world, arrays, run)
-        key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
-        cache: dict[str, FilterOutput] = {}
-        for mode in modes:
-            inputs = filter_inputs(world, arrays, run, mode, fresh_noise_key=key, reference=need_ref)
-            for meth in methods:
-                # INS only does not depend on the update mode: filter it once per seed
-                if meth == "ins" and "ins" in cache:
-                    out = cache["ins"]
-                else:
-                    out = run_filter(inputs, filter_config(meth, mode, **filter_kw), noise)
-                    cache[meth] = out
-                err = np.asarray(nav_error(truth, out.nav))
-                st = stats[(mode, meth)]
-                st.add(err, np.asarray(out.P), out)
-                if st.first_seed is None:
-                    st.first_seed = int(seed)
-                    st.first = {"t": kf_t, "true_p": np.asarray(truth.p), "est_p": np.asarray(out.nav.p),
-                                "sigma_p": np.sqrt(np.asarray(out.P_diag)[:, :3])}  # fmt: skip
-                if mode != "sequential" and meth != "ins":
-                    st.loop += _loop_rows(np.asarray(nav_error(truth, out.nav_prior)), err, out, kf_t)
+    seeds = [int(s) for s in seeds]
+    runs = [simulate_once(arrays, s, cfg) for s in seeds]
+    truths = [keyframe_truth(world, arrays, run) for run in runs]
+    keys = [jax.random.fold_in(jax.random.key(s), 1) if independent_noise else None for s in seeds]
+
+    def add(mode: str, meth: str, seed: int, truth: NavState, out: FilterOutput) -> None:
+        err = np.asarray(nav_error(truth, out.nav))
+        st = stats[(mode, meth)]
+        st.add(err, np.asarray(out.P), out)
+        if st.first_seed is None:
+            st.first_seed = seed
+            st.first = {"t": kf_t, "true_p": np.asarray(truth.p), "est_p": np.asarray(out.nav.p),
+                        "sigma_p": np.sqrt(np.asarray(out.P_diag)[:, :3])}  # fmt: skip
+        if mode != "sequential" and meth != "ins":
+            st.loop += _loop_rows(np.asarray(nav_error(truth, out.nav_prior)), err, out, kf_t)
+
+    ins_done: dict[int, FilterOutput] = {}  # INS only does not depend on the update mode: once per seed
+    for mode in modes:
+        inputs = [filter_inputs(world, arrays, run, mode, fresh_noise_key=key, reference=need_ref)
+                  for run, key in zip(runs, keys, strict=True)]  # fmt: skip
+        for meth in methods:
+            if meth == "ins" and ins_done:
+                outs = [ins_done[s] for s in seeds]
+            elif batched:
+                host = to_host(run_many(stack_inputs(inputs), filter_config(meth, mode, **filter_kw), noise))
+                outs = [jax.tree.map(lambda x, b=b: x[b], host) for b in range(len(seeds))]
+            else:
+                outs = [run_filter(inp, filter_config(meth, mode, **filter_kw), noise) for inp in inputs]
+            if meth == "ins":
+                ins_done = dict(zip(seeds, outs, strict=True))
+            for seed, truth, out in zip(seeds, truths, outs, strict=True):
+                add(mode, meth, seed, truth, out)
     return stats
 
 
@@ -355,8 +370,8 @@ def _worker(args: tuple) -> dict:
     from jaxnav.jax_setup import configure_jax
 
     configure_jax()  # float64 and the parent's compilation cache (JAXNAV_CACHE_DIR is inherited)
-    cfg, seeds, methods, modes, indep = args
-    return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep)
+    cfg, seeds, methods, modes, indep, batched = args
+    return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep, batched=batched)
 
 
 def monte_carlo_filter(
@@ -369,13 +384,17 @@ def monte_carlo_filter(
     chunk: int = 5,
     independent_noise: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    batched: bool = False,
 ) -> dict[tuple[str, str], FilterStats]:
-    """Monte Carlo of the filter over ``seeds`` in ``workers`` processes.
+    """The Monte Carlo of the filter: every ``(mode, method)`` over ``seeds``, in ``workers``
+    processes, folded into one :class:`FilterStats` per ``(mode, method)``.
 
-    Each worker process compiles every configuration once and filters its chunks of seeds
-    one run at a time (no ``vmap``: a single run keeps the unbatched path, and batched LAPACK
-    under ``vmap`` was seen to deadlock on small CPU machines, README "Notes").  ``workers=1``
-    runs in this process.
+    Each worker process compiles every configuration once and filters its chunks of ``chunk``
+    seeds (:func:`run_filter_seeds`): one run at a time by default (a single run keeps the
+    unbatched path, and batched LAPACK under ``vmap`` was seen to deadlock on small CPU
+    machines, README "Notes"), or with ``batched=True`` each chunk as one batch through
+    :func:`jaxnav.batch.run_many` (sharded over the process's devices: the way to use a GPU or
+    several host devices).  ``workers=1`` runs in this process.
     """
     seeds = np.asarray(seeds, dtype=np.int64)
     if len(seeds) < 1:
@@ -395,13 +414,13 @@ def monte_carlo_filter(
 
     if workers <= 1:
         for c in chunks:
-            fold(run_filter_seeds(cfg, c, methods, modes, independent_noise=independent_noise), len(c))
+            fold(run_filter_seeds(cfg, c, methods, modes, independent_noise=independent_noise, batched=batched), len(c))
         return total
     import concurrent.futures as cf
     import multiprocessing as mp
 
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise)): len(c) for c in chunks}
+        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched)): len(c) for c in chunks}
         for fut in cf.as_completed(futs):
             fold(fut.result(), futs[fut])
     return total

@@ -269,16 +269,23 @@ def test_manifest_real_data_hook_and_validation(tmp_path: Path, reference) -> No
         batch.run_many(reference[0]._replace(P0=reference[0].P0[:1]), FCFG, filter_noise(CFG))
 
 
-def test_monte_carlo_matches_single_runs(reference) -> None:  # noqa: ANN001
-    mc = batch.monte_carlo(CFG, [0, 1], FCFG, independent_noise=True)
-    ref = reference[1]
-    np.testing.assert_allclose(mc.output.nav.p, ref.nav.p[:2], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(mc.output.P, ref.P[:2], rtol=0, atol=1e-12)
-    ate = np.sqrt(np.mean(np.sum((ref.nav.p[:2] - mc.truth.p) ** 2, axis=-1), axis=-1))
-    np.testing.assert_allclose(mc.ate_m, ate, rtol=1e-12)
-    assert np.all(mc.ate_m > 0) and mc.ate_m.shape == (2,)
-    summary = mc.stats().summary()
-    assert summary["runs"] == 2 and summary["all_finite"]
+def test_batched_monte_carlo_matches_one_run_at_a_time() -> None:
+    """The one Monte Carlo (issue 16): ``batched=True`` filters each chunk of seeds as one
+    batch through ``run_many``; every statistic equals the one-run-at-a-time path's to
+    rounding (the same programs per run, so differences are reassociation only)."""
+    from jaxnav.experiments import monte_carlo_filter
+
+    kw = dict(methods=("ins", "epipolar"), modes=("sequential",), workers=1, chunk=2, independent_noise=True)
+    one = monte_carlo_filter(CFG, [0, 1, 2], **kw)  # type: ignore[arg-type]
+    bat = monte_carlo_filter(CFG, [0, 1, 2], batched=True, **kw)  # type: ignore[arg-type]
+    for key, st in one.items():
+        a, b = st.summary(), bat[key].summary()
+        assert a["runs"] == b["runs"] == 3 and b["all_finite"]
+        np.testing.assert_allclose(bat[key].err_sq, st.err_sq, rtol=1e-9, atol=1e-18)
+        np.testing.assert_allclose(bat[key].nees, st.nees, rtol=1e-9)
+        np.testing.assert_allclose(bat[key].final_pos, st.final_pos, rtol=1e-9)
+        assert bat[key].updates == st.updates and bat[key].nis == pytest.approx(st.nis, rel=1e-9)
+    assert one[("sequential", "epipolar")].updates > 0
 
 
 def test_worker_pool_matches_single_runs(reference) -> None:  # noqa: ANN001

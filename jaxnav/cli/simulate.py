@@ -92,7 +92,8 @@ def _simulate_filter(  # noqa: ANN001
         print(f"[jaxnav] runs {done}/{total}  ({time.perf_counter() - t1:.1f} s)", flush=True)
 
     seeds = np.arange(args.seed, args.seed + args.runs)
-    stats = monte_carlo_filter(cfg, seeds, methods, modes, workers=args.workers, progress=progress)
+    stats = monte_carlo_filter(cfg, seeds, methods, modes, workers=args.workers, progress=progress,
+                               batched=getattr(args, "batched", False))  # fmt: skip
     files = ["report.json"]
     results: dict[str, dict[str, dict]] = {}
     t_kf = np.asarray(sch.kf_t)
@@ -177,6 +178,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="update mode: sequential triplets, loop triplets (sequential in the first pass), or both",
     )
     s.add_argument("--workers", type=int, default=2, help="worker processes for the filter runs (default 2)")
+    s.add_argument("--batched", action="store_true",
+                   help="filter each worker's chunk of runs as one batch (jaxnav.batch.run_many: all of a "
+                        "process's devices, e.g. a GPU) instead of one run at a time")  # fmt: skip
     s.add_argument(
         "--reference",
         action="store_true",
