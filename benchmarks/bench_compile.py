@@ -26,7 +26,7 @@ configure_jax()
 import jax  # noqa: E402
 
 from jaxnav.experiments import filter_inputs, filter_noise  # noqa: E402
-from jaxnav.filter import FilterConfig, _run_filter  # noqa: E402
+from jaxnav.filter import FilterConfig, _run_filter, validate  # noqa: E402
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays  # noqa: E402
 
 CONFIGS = {
@@ -72,6 +72,7 @@ def main() -> None:
         if only and name not in only:
             continue
         inputs = filter_inputs(w, arrays, run, fc.updates)
+        fc = validate(inputs, fc, noise)  # "auto" discretization and the ring size, as run_filter does
         rows.append((name, *stages(_run_filter, inputs, fc, noise)))
         print(f"{name}: {rows[-1][1:]}", flush=True)
     if a.grad:
@@ -79,8 +80,9 @@ def main() -> None:
 
         batch = stack_inputs([filter_inputs(w, arrays, run, "sequential")])
         p = NoiseParams.from_noise(noise)
-        g = jax.jit(jax.grad(lambda q: nll_loss(q, batch, FilterConfig())))
-        rows.append(("trifocal, jax.grad of the NLL", *stages(g, p)))
+        fc = validate(batch, FilterConfig(), p.to_noise(), batched=True)
+        g = jax.jit(jax.grad(lambda q, b: nll_loss(q, b, fc)))  # the inputs as arguments, as jaxnav.tune does
+        rows.append(("trifocal, jax.grad of the NLL", *stages(g, p, batch)))
     print(f"\n{a.duration:g} s paper-loop, {len(w.schedule.kf_t)} keyframes, {cfg.max_features} feature slots; "
           f"jax {jax.__version__}\n")  # fmt: skip
     print("| configuration | trace [s] | lower [s] | compile [s] | total [s] | StableHLO lines |")
