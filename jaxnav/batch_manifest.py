@@ -41,11 +41,6 @@ class LoadedSequence:
     episode: Episode
     config: FilterConfig
 
-    @classmethod
-    def from_episode(cls, entry: dict, ep: Episode, config: FilterConfig) -> LoadedSequence:
-        """The entry's :class:`~jaxnav.episode.Episode` with the filter configuration to run."""
-        return cls(entry, ep, config)
-
     @property
     def name(self) -> str:
         return str(self.entry["name"])
@@ -115,7 +110,7 @@ def _sim_sequence(entry: dict) -> LoadedSequence:
     fcfg = filter_config(method, updates, **entry.get("filter", {}))
     indep = bool(entry.get("independent_noise", False))
     ep = simulated_episode(cfg, int(entry.get("seed", 0)), fcfg.updates, independent_noise=indep, name=entry["name"])
-    return LoadedSequence.from_episode(entry, ep, fcfg)
+    return LoadedSequence(entry, ep, fcfg)
 
 
 #: what a real-data entry may hold besides ``name``, ``dataset`` and ``path``: ``method`` and
@@ -141,7 +136,7 @@ def _real_sequence(entry: dict) -> LoadedSequence:
         kw["start"] = None
     fcfg = filter_config(entry.get("method", "trifocal"), entry.get("updates", "sequential"), **entry.get("filter", {}))
     ep = real_episode(entry["dataset"], str(entry["path"]), name=entry["name"], **kw)
-    return LoadedSequence.from_episode(entry, ep, fcfg)
+    return LoadedSequence(entry, ep, fcfg)
 
 
 def load_sequence(entry: dict) -> LoadedSequence:

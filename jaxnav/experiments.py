@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxnav.batch import run_many, to_host
 from jaxnav.filter import (
     Camera,
     FilterConfig,
@@ -285,8 +286,6 @@ def run_filter_seeds(
     or a GPU) instead of one :func:`~jaxnav.filter.run_filter` call per seed; the statistics
     are the same.
     """
-    from jaxnav.batch import run_many, to_host
-
     check_methods(tuple(methods))
     filter_kw = filter_kw or {}
     need_ref = any(m.endswith(IDEAL) for m in methods) or filter_kw.get("jacobians_at") == "truth"
@@ -297,7 +296,7 @@ def run_filter_seeds(
     seeds = [int(s) for s in seeds]
     runs = [simulate_once(arrays, s, cfg) for s in seeds]
     truths = [keyframe_truth(world, arrays, run) for run in runs]
-    keys = [jax.random.fold_in(jax.random.key(s), 1) if independent_noise else None for s in seeds]
+    keys = [fresh_noise_key(s, independent_noise) for s in seeds]
 
     def add(mode: str, meth: str, seed: int, truth: NavState, out: FilterOutput) -> None:
         err = np.asarray(nav_error(truth, out.nav))
@@ -314,11 +313,12 @@ def run_filter_seeds(
     for mode in modes:
         inputs = [filter_inputs(world, arrays, run, mode, fresh_noise_key=key, reference=need_ref)
                   for run, key in zip(runs, keys, strict=True)]  # fmt: skip
+        stacked = stack_inputs(inputs) if batched else None
         for meth in methods:
             if meth == "ins" and ins_done:
                 outs = [ins_done[s] for s in seeds]
-            elif batched:
-                host = to_host(run_many(stack_inputs(inputs), filter_config(meth, mode, **filter_kw), noise))
+            elif stacked is not None:
+                host = to_host(run_many(stacked, filter_config(meth, mode, **filter_kw), noise))
                 outs = [jax.tree.map(lambda x, b=b: x[b], host) for b in range(len(seeds))]
             else:
                 outs = [run_filter(inp, filter_config(meth, mode, **filter_kw), noise) for inp in inputs]
@@ -359,8 +359,14 @@ def simulated_inputs(
     ``independent_noise``: every update its own pixel noise) and its keyframe truth."""
     world, arrays = cached_world(cfg)
     run = simulate_once(arrays, seed, cfg)
-    key = jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
+    key = fresh_noise_key(seed, independent_noise)
     return filter_inputs(world, arrays, run, updates, fresh_noise_key=key), keyframe_truth(world, arrays, run)
+
+
+def fresh_noise_key(seed: int, independent_noise: bool) -> Array | None:
+    """The key of run ``seed``'s per-update image noise (:func:`filter_inputs`'s
+    ``fresh_noise_key``), or ``None`` without ``independent_noise``."""
+    return jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
 
 
 def _worker(args: tuple) -> dict:

@@ -220,8 +220,8 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
             "pixels); jaxnav.experiments.filter_inputs(..., reference=True) builds it for a simulation"
         )
     _check_noise(noise)
-    config = config.replace(ring_slots=ring_slots(sched, config, batched=batched))
-    return config.replace(discretization=resolve_method(noise.imu, config.discretization))
+    return config.replace(ring_slots=ring_slots(sched, config, batched=batched),
+                          discretization=resolve_method(noise.imu, config.discretization))  # fmt: skip
 
 
 def ring_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = False) -> int | None:
