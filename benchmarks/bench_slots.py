@@ -53,7 +53,7 @@ def main() -> None:
             row["features"] = e["features_per_update_mean"]
         rows.append(row)
         print(f"  M = {M}: " + ", ".join(f"{m} {row[m][0]:.3f} m / {row[m][1]:.2f} ms" for m in METHODS), flush=True)
-    sigma = prep.extra["pixel_sigma_px"]
+    sigma = prep.provenance["pixel_sigma_px"]
     print(f"\nEuRoC MH_05 part 1, real images, front end {args.frontend}, pixel σ {sigma} px, "
           f"IMU noise x{args.imu_noise_scale:g}; INS only ATE {ins_ate:.3f} m")  # fmt: skip
     hdr = f"{'slots':>5} {'features':>8} " + " ".join(f"{m + ' ATE m':>14} {'ms':>6}" for m in METHODS)

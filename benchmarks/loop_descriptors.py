@@ -60,7 +60,7 @@ def main() -> None:
         both = pl.run_method(prep, "trifocal", timing=False)
         no_loops = sch._replace(do_loop=jax.numpy.zeros_like(sch.do_loop))
         prep_seq = dataclasses.replace(prep, inputs=prep.inputs._replace(schedule=no_loops),
-                                       extra={**prep.extra, "updates": "sequential"})  # fmt: skip
+                                       provenance={**prep.provenance, "updates": "sequential"})  # fmt: skip
         seq_only = pl.run_method(prep_seq, "trifocal", timing=False)
         loop_used = np.asarray(both.out.feature_used[:, 1]).sum(1)[do_loop]
         row = {

@@ -60,7 +60,8 @@ def segments(name: str, count: int, seeds: list[int]) -> list:  # noqa: ANN001
                         seed=s)  # fmt: skip
             n = int(np.asarray(p.inputs.schedule.do_seq).sum())
             if n < (K - 2) // 2:  # e.g. the vehicle stands still: no baseline, an INS-only segment
-                print(f"{name}[{j}]: left out, only {n} of {K - 2} triplets scheduled ({p.extra['skipped_triplets']})")
+                skipped = p.provenance["skipped_triplets"]
+                print(f"{name}[{j}]: left out, only {n} of {K - 2} triplets scheduled ({skipped})")
                 break
             out.append((f"{name}[{j}] seed {s}", p))
     return out

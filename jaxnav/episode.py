@@ -6,11 +6,13 @@ truth at the keyframes (interpolated once, where the source has it) and where it
 Two builders make one:
 
 * :func:`simulated_episode`: a preset of :mod:`jaxnav.sim`, one seed (the truth is exact);
-* :func:`real_episode`: a real dataset through :func:`jaxnav.pipeline.prepare` (real IMU and
-  ground truth; synthetic features along the real trajectory, real tracks or real images).
+* :func:`real_episode`: a real dataset read and prepared by :func:`jaxnav.pipeline.prepare`
+  (real IMU and ground truth; synthetic features along the real trajectory, real tracks or
+  real images), which returns an :class:`Episode` itself.
 
-``jaxnav batch`` builds its manifest entries through these two (simulated ``"preset"``
-entries and real ``"dataset"`` entries alike).
+``jaxnav run`` filters the episode that :func:`jaxnav.pipeline.prepare` builds (its report,
+trajectories and figures read nothing else), and ``jaxnav batch`` builds its manifest entries
+through these two builders (simulated ``"preset"`` entries and real ``"dataset"`` entries alike).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 from jaxnav.filter import FilterInputs, FilterNoise
 
 
-@dataclass
+@dataclass(frozen=True)
 class Episode:
     """One sequence ready to filter.
 
@@ -33,9 +35,17 @@ class Episode:
         noise: the filter's :class:`~jaxnav.filter.FilterNoise`.
         kf_t: ``(K,)`` keyframe times, s (the source's clock).
         truth_p: ``(K, 3)`` true IMU positions at the keyframes in the navigation frame, m.
-        truth_valid: ``(K,)`` where ``truth_p`` holds (real ground truth has gaps).
-        provenance: what built it (``source`` ``"simulated"`` or ``"real"``, preset and seed or
-            dataset, path and feature source, notes).
+        truth_C: ``(K, 3, 3)`` true attitudes ``C_b^n`` at the keyframes.
+        truth_valid: ``(K,)`` where the truth holds (real ground truth has gaps; there
+            ``truth_p`` and ``truth_C`` hold the nearest sample's interpolation, not the truth).
+        provenance: what built it and how: ``source`` (``"simulated"`` or ``"real"``),
+            ``updates`` (the triplets scheduled: ``"sequential"``, ``"loop"`` or ``"both"``);
+            simulated: ``preset``, ``seed``; real: ``dataset``, ``sequence``, ``features`` and
+            the choices :func:`jaxnav.pipeline.prepare` made (keyframe spacing, pixel σ, slots,
+            front end, scheduled and skipped triplets); ``jaxnav run`` writes them into its
+            report.
+        notes: what the reader and the preparation found or chose (dropped IMU rows, gaps,
+            defaults used), one sentence each.
     """
 
     name: str
@@ -43,8 +53,15 @@ class Episode:
     noise: FilterNoise
     kf_t: np.ndarray
     truth_p: np.ndarray
+    truth_C: np.ndarray
     truth_valid: np.ndarray
     provenance: dict = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+
+    @property
+    def updates(self) -> str:
+        """The triplets scheduled (``provenance["updates"]``; ``"sequential"`` if not given)."""
+        return str(self.provenance.get("updates", "sequential"))
 
     @property
     def imu_steps(self) -> int:
@@ -67,7 +84,7 @@ def simulated_episode(
     prov = {"source": "simulated", "preset": cfg.name, "seed": int(seed), "duration_s": cfg.duration,
             "updates": updates, "independent_noise": independent_noise}  # fmt: skip
     return Episode(name or f"{cfg.name}-{seed}", inputs, filter_noise(cfg), np.asarray(world.schedule.kf_t),
-                   np.asarray(truth.p), np.ones(K, dtype=bool), prov)  # fmt: skip
+                   np.asarray(truth.p), np.asarray(truth.C), np.ones(K, dtype=bool), prov)  # fmt: skip
 
 
 def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_kw: Any) -> Episode:
@@ -76,8 +93,10 @@ def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_
     :func:`jaxnav.pipeline.prepare` (``prepare_kw``: ``features``, ``duration``, ``start``,
     ``updates``, ``imu_noise_scale``, ...), on ``jaxnav run``'s defaults: ``start`` 0.25 s
     before the motion onset (``None``; a number is seconds after the beginning), features
-    synthetic (EqVIO: its tracks).  Raises :class:`jaxnav.pipeline.PipelineError` naming the
-    file or field for unusable input."""
+    synthetic (EqVIO: its tracks); ``provenance["path"]`` is ``path``.  Raises
+    :class:`jaxnav.pipeline.PipelineError` naming the file or field for unusable input."""
+    from dataclasses import replace
+
     from jaxnav.pipeline import prepare
     from jaxnav.run_data import load_dataset
 
@@ -85,11 +104,8 @@ def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_
     prepare_kw.setdefault("features", "tracks" if dataset == "eqvio" else "synthetic")
 
     seq, tracks = load_dataset(dataset, path)
-    prep = prepare(dataset, seq, tracks=tracks, **prepare_kw)
-    prov = {"source": "real", "dataset": dataset, "path": str(path), "sequence": prep.name,
-            "features": prep.features, "notes": list(prep.notes), **prep.extra}  # fmt: skip
-    return Episode(name or prep.name, prep.inputs, prep.noise, np.asarray(prep.kf_t), np.asarray(prep.truth_p),
-                   np.asarray(prep.truth_valid, dtype=bool), prov)  # fmt: skip
+    ep = prepare(dataset, seq, tracks=tracks, **prepare_kw)
+    return replace(ep, name=name or ep.name, provenance={**ep.provenance, "path": str(path)})
 
 
 __all__ = ["Episode", "real_episode", "simulated_episode"]

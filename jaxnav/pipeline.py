@@ -59,12 +59,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from jaxnav.episode import Episode
 from jaxnav.run_data import (  # noqa: F401  (re-exported: the pipeline's public names)
     DATASETS,
     ImuIntervals,
@@ -89,8 +90,7 @@ from jaxnav.run_keyframes import (  # noqa: F401  (re-exported)
 from jaxnav.run_outputs import plot_figures, report_dict, write_outputs  # noqa: F401
 
 if TYPE_CHECKING:
-    from jaxnav.filter import FilterInputs, FilterNoise, FilterOutput
-    from jaxnav.types import Sequence
+    from jaxnav.filter import FilterOutput
 
 METHODS = ("ins", "epipolar", "threeview", "trifocal")
 FEATURES = ("synthetic", "tracks", "images", "rendered")
@@ -115,18 +115,24 @@ def initial_covariance(*, truth_biases: bool) -> np.ndarray:
 
 def initial_state(truth, t0: float):  # noqa: ANN001, ANN201
     """:class:`~jaxnav.types.NavState` from the ground truth at ``t0`` (biases zero where absent)."""
+    from jaxnav.sim.along import interpolate_truth
+
+    return nav_state_at(interpolate_truth(truth, np.array([t0])), 0)
+
+
+def nav_state_at(at, k: int):  # noqa: ANN001, ANN201
+    """:class:`~jaxnav.types.NavState` of row ``k`` of interpolated ground truth
+    (:class:`jaxnav.sim.along.TruthAt`; biases zero where the dataset has none)."""
     import jax.numpy as jnp
 
-    from jaxnav.sim.along import interpolate_truth
     from jaxnav.types import NavState
 
-    at = interpolate_truth(truth, np.array([t0]))
-    if not at.valid[0]:
-        raise PipelineError(f"no ground truth at the first keyframe t = {t0:.6f} s")
+    if not at.valid[k]:
+        raise PipelineError(f"no ground truth at the first keyframe t = {float(at.t[k]):.6f} s")
     z = np.zeros(3)
-    ba = at.ba[0] if at.ba is not None else z
-    bg = at.bg[0] if at.bg is not None else z
-    return NavState(jnp.asarray(at.p[0]), jnp.asarray(at.v[0]), jnp.asarray(at.C[0]), jnp.asarray(ba),
+    ba = at.ba[k] if at.ba is not None else z
+    bg = at.bg[k] if at.bg is not None else z
+    return NavState(jnp.asarray(at.p[k]), jnp.asarray(at.v[k]), jnp.asarray(at.C[k]), jnp.asarray(ba),
                     jnp.asarray(bg))  # fmt: skip
 
 
@@ -191,24 +197,6 @@ def filter_inputs_from_sequence(seq, kf_times: np.ndarray, schedule, camera, P0:
 # ---- keyframes and features ----------------------------------------------------------------
 
 
-@dataclass
-class Prepared:
-    """Everything a run needs (one sequence, one feature source)."""
-
-    name: str
-    dataset: str
-    features: str
-    seq: Sequence
-    kf_t: np.ndarray
-    inputs: FilterInputs
-    noise: FilterNoise
-    truth_p: np.ndarray  # (K, 3) ground truth at the keyframes
-    truth_valid: np.ndarray  # (K,)
-    intervals: ImuIntervals
-    notes: list[str] = field(default_factory=list)
-    extra: dict = field(default_factory=dict)
-
-
 def prepare(
     dataset: str, seq, *, features: str = "synthetic", tracks=None, start: float | None = 0.0,  # noqa: ANN001
     duration: float | None = None, keyframe_every: int | None = None, max_features: int | None = None,
@@ -216,8 +204,11 @@ def prepare(
     blackout: list[tuple[float, float]] | None = None, pad_to: int | None = None, min_triplets: int = 8,
     num_keyframes: int | None = None, min_baseline: float = 0.02, frontend: str | None = None,
     loop_min_age: float = 10.0, cache_dir: str | Path | None = None, progress=None,  # noqa: ANN001
-) -> Prepared:  # fmt: skip
-    """Keyframes, features, schedule and filter inputs of one sequence (see the module docstring).
+) -> Episode:  # fmt: skip
+    """The :class:`~jaxnav.episode.Episode` of one real sequence: keyframes, features,
+    schedule, filter inputs and noise, the ground truth at the keyframes (interpolated once,
+    :func:`jaxnav.sim.along.interpolate_truth`; the initial state is its first row) and what
+    was chosen (``provenance``, ``notes``); see the module docstring.
 
     ``start``: seconds after the later of the IMU and truth beginnings; ``None``: 0.25 s
     before :func:`motion_onset`.
@@ -330,7 +321,8 @@ def prepare(
                                       min_baseline=min_baseline, blackout=bl, loop=loop)  # fmt: skip
         schedule = to_filter_schedule(arrays)
     camera = filter_camera_from(cam, R_cb, lever)
-    inputs, iv, imu_notes = filter_inputs_from_sequence(seq, kf_t, schedule, camera, pad_to=pad_to)
+    inputs, iv, imu_notes = filter_inputs_from_sequence(seq, kf_t, schedule, camera, pad_to=pad_to,
+                                                        nav0=nav_state_at(at, 0))  # fmt: skip
     notes += imu_notes
     import jax.numpy as jnp
 
@@ -345,7 +337,9 @@ def prepare(
         "scheduled_loop": int(np.asarray(schedule.do_loop).sum()), "skipped_triplets": dict(info.skipped),
         "zero_feature_keyframes": int(bl.sum()) if bl is not None else 0,
     })  # fmt: skip
-    return Prepared(seq.name, dataset, features, seq, kf_t, inputs, noise, at.p, at.valid, iv, notes, extra)
+    prov = {"source": "real", "dataset": dataset, "sequence": seq.name, "features": features, **extra}
+    return Episode(seq.name, inputs, noise, np.asarray(kf_t), np.asarray(at.p), np.asarray(at.C),
+                   np.asarray(at.valid, dtype=bool), prov, tuple(notes))  # fmt: skip
 
 
 # ---- running ---------------------------------------------------------------------------------
@@ -388,7 +382,7 @@ def _update_fn(cfg):  # noqa: ANN001, ANN202
     return _UPDATE_FNS[cfg]
 
 
-def time_updates(prep: Prepared, cfg, out, *, max_updates: int | None = None) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+def time_updates(ep: Episode, cfg, out, *, max_updates: int | None = None) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
     """Wall time (ms) of each scheduled sequential update, alone (module docstring).
 
     The update (:func:`jaxnav.filter.triplet_update`, the filter's own) is evaluated at the
@@ -401,7 +395,7 @@ def time_updates(prep: Prepared, cfg, out, *, max_updates: int | None = None) ->
 
     if cfg.method == "ins":
         return np.zeros(0), np.zeros(0, np.int64)
-    sched = prep.inputs.schedule
+    sched = ep.inputs.schedule
     ks = np.nonzero(np.asarray(sched.do_seq))[0]
     if max_updates is not None:
         ks = ks[:max_updates]
@@ -415,7 +409,7 @@ def time_updates(prep: Prepared, cfg, out, *, max_updates: int | None = None) ->
         i1, i2 = (int(x) for x in np.asarray(sched.seq_idx[k]))
         joint = jax.scipy.linalg.block_diag(P[k - 1], P[i2][pose][:, pose], P[i1][pose][:, pose])
         nav = jax.tree.map(lambda a: a[k], out.nav_prior)
-        return (prep.inputs.camera, jnp.asarray(prep.noise.pixel_sigma), nav, joint,
+        return (ep.inputs.camera, jnp.asarray(ep.noise.pixel_sigma), nav, joint,
                 jnp.asarray(out.nav.p)[jnp.array([i1, i2])], jnp.asarray(out.nav.C)[jnp.array([i1, i2])],
                 sched.seq_uv[k], sched.seq_mask[k])  # fmt: skip
 
@@ -432,7 +426,7 @@ def time_updates(prep: Prepared, cfg, out, *, max_updates: int | None = None) ->
 
 
 def run_method(
-    prep: Prepared, method: str, *, timing: bool = True, max_timed: int | None = None, config: dict | None = None
+    ep: Episode, method: str, *, timing: bool = True, max_timed: int | None = None, config: dict | None = None
 ) -> MethodResult:
     """Run one method on prepared inputs (and time its updates, see :func:`time_updates`);
     ``config``: further :class:`~jaxnav.filter.FilterConfig` fields (e.g. the linearization)."""
@@ -440,36 +434,36 @@ def run_method(
 
     from jaxnav.filter import run_filter
 
-    cfg = _config(method, prep.extra.get("updates", "sequential"), **(config or {}))
+    cfg = _config(method, ep.updates, **(config or {}))
     t0 = time.perf_counter()
-    out = jax.block_until_ready(run_filter(prep.inputs, cfg, prep.noise))
+    out = jax.block_until_ready(run_filter(ep.inputs, cfg, ep.noise))
     run_s = time.perf_counter() - t0
     p = np.asarray(out.nav.p)
     C = np.asarray(out.nav.C)
-    err = np.linalg.norm(p - prep.truth_p, axis=1)
-    err = np.where(prep.truth_valid, err, np.nan)
+    err = np.linalg.norm(p - ep.truth_p, axis=1)
+    err = np.where(ep.truth_valid, err, np.nan)
     dof = np.asarray(out.dof)
     ran = np.asarray((dof > 0).any(axis=1))
-    sched = prep.inputs.schedule
+    sched = ep.inputs.schedule
     handed = np.asarray(sched.seq_mask).sum(1) * np.asarray(sched.do_seq) + np.asarray(sched.loop_mask).sum(
         1
     ) * np.asarray(sched.do_loop)
     feats = np.where(ran, handed, 0) if method != "ins" else np.zeros(len(p), np.int64)
     used = np.asarray(out.used).sum(axis=1)
-    ms, ks = time_updates(prep, cfg, out, max_updates=max_timed) if timing else (np.zeros(0), np.zeros(0, np.int64))
+    ms, ks = time_updates(ep, cfg, out, max_updates=max_timed) if timing else (np.zeros(0), np.zeros(0, np.int64))
     finite = bool(np.all(np.asarray(out.finite))) and bool(np.all(np.isfinite(p)))
     return MethodResult(method, out, p, C, err, feats, used, ran, ms, ks, run_s, finite)
 
 
-def summarize(prep: Prepared, r: MethodResult) -> dict:
+def summarize(ep: Episode, r: MethodResult) -> dict:
     """The per-method entry of ``report.json``."""
     from jaxnav.metrics import ate
 
-    v = prep.truth_valid & np.all(np.isfinite(r.p), axis=1)
+    v = ep.truth_valid & np.all(np.isfinite(r.p), axis=1)
     entry: dict = {"all_finite": r.finite, "keyframes_with_truth": int(v.sum())}
     if v.sum() >= 3 and r.finite:
-        entry["ate_rmse_m"] = ate(r.p[v], prep.truth_p[v], align="none").rmse
-        entry["ate_rmse_se3_m"] = ate(r.p[v], prep.truth_p[v], align="se3").rmse
+        entry["ate_rmse_m"] = ate(r.p[v], ep.truth_p[v], align="none").rmse
+        entry["ate_rmse_se3_m"] = ate(r.p[v], ep.truth_p[v], align="se3").rmse
         last = int(np.nonzero(v)[0][-1])
         entry["final_position_error_m"] = float(r.pos_err[last])
     else:
@@ -491,7 +485,7 @@ def summarize(prep: Prepared, r: MethodResult) -> dict:
     return entry
 
 
-def run_pipeline(prep: Prepared, methods: tuple[str, ...] = METHODS, *, timing: bool = True,
+def run_pipeline(ep: Episode, methods: tuple[str, ...] = METHODS, *, timing: bool = True,
                  progress=None) -> dict[str, MethodResult]:  # noqa: ANN001  # fmt: skip
     """Every method on the same inputs."""
     say = progress or (lambda msg: None)
@@ -500,8 +494,8 @@ def run_pipeline(prep: Prepared, methods: tuple[str, ...] = METHODS, *, timing: 
         if m not in METHODS:
             raise PipelineError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
         t0 = time.perf_counter()
-        res[m] = run_method(prep, m, timing=timing)
-        e = summarize(prep, res[m])
+        res[m] = run_method(ep, m, timing=timing)
+        e = summarize(ep, res[m])
         ate_s = "n/a" if e["ate_rmse_m"] is None else f"{e['ate_rmse_m']:.3f} m"
         say(f"{m}: ATE {ate_s}, {e['updates']} updates ({time.perf_counter() - t0:.1f} s)")
     return res
@@ -514,7 +508,6 @@ __all__ = [
     "ImuIntervals",
     "MethodResult",
     "PipelineError",
-    "Prepared",
     "camera_times",
     "clean_imu",
     "filter_camera_from",
@@ -524,6 +517,7 @@ __all__ = [
     "initial_state",
     "load_dataset",
     "motion_onset",
+    "nav_state_at",
     "plot_figures",
     "prepare",
     "report_dict",

@@ -26,16 +26,23 @@ from .conftest import require_data
 K, L, M = 96, 42, 48
 
 
-def _prep(dataset: str, path: str, **kw):
+def _prep(dataset: str, path: str, seq=None, **kw):  # noqa: ANN001
     require_data()
-    seq, tracks = pl.load_dataset(dataset, path)
+    seq, tracks = pl.load_dataset(dataset, path) if seq is None else (seq, None)
     kw.setdefault("keyframe_every", 10 if dataset == "sfly" else 4)
     return pl.prepare(dataset, seq, tracks=tracks, num_keyframes=K, pad_to=L, max_features=M, **kw)
 
 
 @pytest.fixture(scope="module")
-def sfly():
-    return _prep("sfly", "shared")
+def sfly_seq():
+    """The shared 1LoopDown sequence (read once)."""
+    require_data()
+    return pl.load_dataset("sfly", "shared")[0]
+
+
+@pytest.fixture(scope="module")
+def sfly(sfly_seq):
+    return _prep("sfly", "shared", sfly_seq)
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +77,7 @@ def test_interpolate_truth_slerp_and_spline():
     assert at.valid.tolist() == [True, True, False]
 
 
-def test_synthetic_observations_satisfy_the_trifocal_constraint(sfly):
+def test_synthetic_observations_satisfy_the_trifocal_constraint(sfly, sfly_seq):
     """Noise-free synthetic pixels at the true poses: the trifocal residual of every scheduled
     triplet is zero to rounding (it would not be with a wrong frame, extrinsic or pixel
     convention), and the noisy ones are O(1 px / f) away."""
@@ -79,7 +86,7 @@ def test_synthetic_observations_satisfy_the_trifocal_constraint(sfly):
 
     from jaxnav.constraints import trifocal_residual
 
-    seq = sfly.seq
+    seq = sfly_seq
     kf_t = sfly.kf_t[:12]
     from jaxnav.camera import PinholeCamera
 
@@ -209,15 +216,15 @@ def test_sfly_1loopdown_synthetic_trifocal_and_threeview_beat_ins(sfly, sfly_ins
     assert e["update_time_ms_median"] is not None and 0 < e["update_time_ms_median"] <= e["update_time_ms_max"]
 
 
-def test_vanishing_features_are_skipped_without_nan(sfly, sfly_ins):
+def test_vanishing_features_are_skipped_without_nan(sfly, sfly_ins, sfly_seq):
     """No features for 3 s (keyframes 8-11 s after the start): every triplet touching those
     keyframes is unscheduled, so the filter skips them (dof 0) and coasts on the INS; the
     output stays finite and, with updates before and after, far below INS only."""
-    prep = pl.prepare("sfly", sfly.seq, keyframe_every=10, num_keyframes=K, pad_to=L, max_features=M,
+    prep = pl.prepare("sfly", sfly_seq, keyframe_every=10, num_keyframes=K, pad_to=L, max_features=M,
                       blackout=[(8.0, 11.0)])  # fmt: skip
     rel = prep.kf_t - prep.kf_t[0]
     dark = (rel >= 8.0) & (rel <= 11.0)
-    assert prep.extra["zero_feature_keyframes"] == dark.sum() > 10
+    assert prep.provenance["zero_feature_keyframes"] == dark.sum() > 10
     r = pl.run_method(prep, "trifocal", timing=False)
     hit = np.zeros(K, bool)
     for k in range(2, K):
@@ -260,7 +267,7 @@ def test_eqvio_real_tracks_run_finite_and_beat_ins():
     features stays finite: ATE 0.11 m against 3.43 m for INS only (32x, measured); asserted
     4x (the tracks carry real outliers and real pixel errors, hence the margin)."""
     prep = _prep("eqvio", "shared", features="tracks", start=5.0)
-    assert prep.extra["scheduled_sequential"] > K / 2
+    assert prep.provenance["scheduled_sequential"] > K / 2
     res = {m: pl.run_method(prep, m, timing=False) for m in ("ins", "trifocal")}
     ins, tri = _ate(prep, res["ins"]), _ate(prep, res["trifocal"])
     print(f"\nEqVIO tracks ATE: ins {ins:.3f} m, trifocal {tri:.3f} m ({ins / tri:.1f}x)")
@@ -327,7 +334,7 @@ def test_cmd_run_refuses_a_non_empty_out(tmp_path):
 # ---- rendered images end to end, wrong matches on real tracks ------------------------------
 
 
-def test_sfly_rendered_images_end_to_end_beat_ins(sfly, sfly_ins, tmp_path):
+def test_sfly_rendered_images_end_to_end_beat_ins(sfly, sfly_ins, sfly_seq, tmp_path):
     """Render → SIFT → RANSAC → triplets → trifocal IEKF on 1LoopDown: downward views of a
     textured floor rendered at the Vicon poses of the same 96 keyframes (0.2 s, 19 s) as the
     synthetic-feature prep, so that prep's INS run is the baseline (INS ignores features; the
@@ -339,7 +346,7 @@ def test_sfly_rendered_images_end_to_end_beat_ins(sfly, sfly_ins, tmp_path):
     ATE < 1 m and < INS/20 (the bound of the synthetic test, which a lost filter, 6.3 m, fails).
     Rendering is seeded and SIFT deterministic, so the margin only has to cover OpenCV/BLAS
     versions, not a noise realization."""
-    prep = _prep("sfly", "shared", features="rendered", cache_dir=tmp_path / "frontend")
+    prep = _prep("sfly", "shared", sfly_seq, features="rendered", cache_dir=tmp_path / "frontend")
     np.testing.assert_array_equal(prep.kf_t, sfly.kf_t)
     sch = prep.inputs.schedule
     do = np.asarray(sch.do_seq)
@@ -349,7 +356,7 @@ def test_sfly_rendered_images_end_to_end_beat_ins(sfly, sfly_ins, tmp_path):
     print(f"\n1LoopDown rendered: {int(do.sum())}/{K - 2} triplets scheduled, matches per triplet "
           f"min {int(n[do].min()) if do.any() else 0} mean {n[do].mean():.1f}, updates ran {int(r.ran.sum())}, "
           f"used per update {r.used[r.ran].mean():.1f}; ATE trifocal {tri:.3f} m, ins {ins:.3f} m "
-          f"({ins / tri:.0f}x); skipped {prep.extra['skipped_triplets']}")  # fmt: skip
+          f"({ins / tri:.0f}x); skipped {prep.provenance['skipped_triplets']}")  # fmt: skip
     assert do[2:].mean() >= 0.8
     assert n[do].min() >= M // 2
     assert r.ran[do].mean() >= 0.9 and r.used[r.ran].mean() >= M // 2

@@ -114,7 +114,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         say(f"read {args.dataset} {seq.name}: {len(seq)} IMU samples over {seq.duration:.1f} s")
         out = Path(args.out) if args.out else Path("runs") / f"run-{args.dataset}-{datetime.now():%Y%m%d-%H%M%S}"
         prepare_out(out, args.force)
-        prep = prepare(
+        ep = prepare(
             args.dataset, seq, features=features, tracks=tracks, start=start, duration=args.duration,
             keyframe_every=args.keyframe_every, max_features=args.max_features, pixel_sigma=args.pixel_sigma,
             seed=args.seed, updates=args.updates, imu_noise_scale=args.imu_noise_scale, progress=say,
@@ -122,16 +122,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         )  # fmt: skip
     except (ValueError, OSError) as e:  # PipelineError, the readers' DataError, a missing file
         raise SystemExit(f"jaxnav: {e}") from None
-    for n in prep.notes:
+    for n in ep.notes:
         if n.startswith("IMU:") or "dropped" in n:
             print(f"[jaxnav] note: {n}", flush=True)
-    sk = prep.extra.get("skipped_triplets", {})
+    sk = ep.provenance.get("skipped_triplets", {})
     if sk:
         print(f"[jaxnav] triplets not scheduled: {sk}", flush=True)
-    prep.extra["compile_cache_dir"] = cache
-    results = run_pipeline(prep, methods, timing=not args.no_timing, progress=say)
+    results = run_pipeline(ep, methods, timing=not args.no_timing, progress=say)
     bad = [m for m, r in results.items() if not r.finite]
-    rep = write_outputs(out, prep, results)
+    rep = write_outputs(out, ep, results, {"path": str(args.path), "compile_cache_dir": cache})
     for m, entry in rep["methods"].items():
         resp = entry.get("joint_test_responses", {})
         if any(resp.values()):
