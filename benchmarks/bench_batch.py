@@ -36,9 +36,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 def _child(args: argparse.Namespace) -> None:
     """One process: ``--devices`` host devices; with ``--barrier`` wait for "go" lines on stdin."""
-    os.environ["XLA_FLAGS"] = (
-        f"--xla_force_host_platform_device_count={args.devices} --xla_cpu_multi_thread_eigen=false"
-    )
+    from jaxnav.jax_setup import set_cpu_flags
+
+    os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.devices}"
+    set_cpu_flags()
     import jax
 
     from jaxnav.jax_setup import configure_jax

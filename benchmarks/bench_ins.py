@@ -16,8 +16,9 @@ import statistics
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+
+set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
 import jax  # noqa: E402
 

@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+
+set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
 
 def _variant(which: str, duration: float) -> dict:

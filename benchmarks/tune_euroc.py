@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+
+set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402

@@ -23,7 +23,9 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+
+set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
 
 from jaxnav.jax_setup import configure_jax  # noqa: E402

@@ -117,16 +117,18 @@ STRATEGIES = ("map", "vmap")
 
 
 def configure_host_devices(n: int | None = None) -> bool:
-    """Ask XLA for ``n`` CPU devices (default: every core) and single-threaded Eigen.
+    """Ask XLA for ``n`` CPU devices (default: every core) and jaxnav's XLA:CPU flags
+    (:func:`jaxnav.jax_setup.set_cpu_flags`).
 
     Only takes effect if JAX has not started its backends yet (returns whether it could);
     ``XLA_FLAGS`` already naming a device count is left alone.  Harmless on GPU/TPU: the
     flag only concerns the host platform.
     """
     n = n or os.cpu_count() or 1
+    from jaxnav.jax_setup import set_cpu_flags
+
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
+    set_cpu_flags()
     if "xla_force_host_platform_device_count" in flags:
         return True
     try:  # public since JAX 0.4.38; refuses once a backend has started

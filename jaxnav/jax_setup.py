@@ -1,10 +1,23 @@
 """One JAX set-up for every entry point (CLI commands, worker processes, tests, benchmarks).
 
-:func:`configure_jax` turns on float64, keeps XLA:CPU's Eigen single-threaded unless the user
-set that flag (its multi-threaded pool was seen to deadlock on large vmapped scans on 2
-cores), and switches on JAX's persistent compilation cache so that a second run of the same
+:func:`configure_jax` turns on float64, sets jaxnav's XLA:CPU flags (:func:`set_cpu_flags`)
+and switches on JAX's persistent compilation cache so that a second run of the same
 configuration loads its programs from disk instead of compiling them.  The library itself
 never calls it on import.
+
+XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not name it already):
+
+* ``--xla_cpu_multi_thread_eigen=false``: Eigen's multi-threaded pool was seen to deadlock on
+  large vmapped scans on 2 cores.
+* ``--xla_cpu_use_xnnpack=false --xla_cpu_experimental_ynn_fusion_type=``: no XNNPACK/YNNPACK
+  library calls for dots and elementwise fusions.  The filter's operands are tiny (3-vectors,
+  15×15 and 27×27 matrices, a few hundred feature slots); a library call per such op costs
+  more than XLA's own emitted loop.  Measured by ``benchmarks/bench_cpu_flags.py`` (one
+  100 s ``paper-loop`` run, the same results): the trifocal filter 1.34 → 0.93 s, INS only
+  0.159 → 0.118 s.
+
+The flags take effect only before JAX starts its CPU backend, and they are part of the
+persistent cache's key (programs compiled under other flags are not reused).
 
 Cache folder: ``$JAXNAV_CACHE_DIR`` if set (``off`` or an empty value disables the cache),
 else ``$XDG_CACHE_HOME/jaxnav/xla`` (default ``~/.cache/jaxnav/xla``).  The folder is shared
@@ -39,16 +52,35 @@ def cache_dir_from_env() -> Path | None:
     return None if value.strip().lower() in _DISABLED else Path(value).expanduser()
 
 
+#: XLA:CPU flags jaxnav sets (see the module docstring): flag name -> value
+CPU_FLAGS: dict[str, str] = {
+    "xla_cpu_multi_thread_eigen": "false",
+    "xla_cpu_use_xnnpack": "false",
+    "xla_cpu_experimental_ynn_fusion_type": "",
+}
+
+
+def set_cpu_flags(flags: dict[str, str] | None = None) -> str:
+    """Append ``flags`` (default :data:`CPU_FLAGS`) to ``$XLA_FLAGS``, each one only where
+    ``XLA_FLAGS`` does not name it already (the user's choice wins); returns the new value.
+    Call before JAX starts its backend: later, XLA does not read the variable again."""
+    current = os.environ.get("XLA_FLAGS", "")
+    named = {f.lstrip("-").split("=", 1)[0] for f in current.split()}
+    extra = [f"--{k}={v}" for k, v in (CPU_FLAGS if flags is None else flags).items() if k not in named]
+    os.environ["XLA_FLAGS"] = " ".join([current.strip(), *extra]).strip()
+    return os.environ["XLA_FLAGS"]
+
+
 def configure_jax(*, compile_cache: bool = True) -> str | None:
-    """float64, single-threaded XLA:CPU Eigen (unless set) and the persistent compilation cache.
+    """float64, jaxnav's XLA:CPU flags (:func:`set_cpu_flags`) and the persistent compilation
+    cache.
 
     Call before the first computation.  ``compile_cache=False`` (``--no-compile-cache``)
     leaves the cache off and sets ``JAXNAV_CACHE_DIR=off`` for child processes; otherwise the
     chosen folder is exported in ``JAXNAV_CACHE_DIR`` so that spawned workers use the same one.
     Returns the cache folder in use, or ``None``.
     """
-    if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+    set_cpu_flags()
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -65,4 +97,4 @@ def configure_jax(*, compile_cache: bool = True) -> str | None:
     return str(folder)
 
 
-__all__ = ["CACHE_MAX_BYTES", "cache_dir_from_env", "configure_jax", "default_cache_dir"]
+__all__ = ["CACHE_MAX_BYTES", "CPU_FLAGS", "cache_dir_from_env", "configure_jax", "default_cache_dir", "set_cpu_flags"]
