@@ -12,9 +12,8 @@ XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not nam
 * ``--xla_cpu_use_xnnpack=false --xla_cpu_experimental_ynn_fusion_type=``: no XNNPACK/YNNPACK
   library calls for dots and elementwise fusions.  The filter's operands are tiny (3-vectors,
   15×15 and 27×27 matrices, a few hundred feature slots); a library call per such op costs
-  more than XLA's own emitted loop.  Measured by ``benchmarks/bench_cpu_flags.py`` (one
-  100 s ``paper-loop`` run, the same results): the trifocal filter 1.34 → 0.93 s, INS only
-  0.159 → 0.118 s.
+  more than XLA's own emitted loop (``benchmarks/bench_cpu_flags.py`` compares the two flag
+  sets; its figures are in the README).
 
 The flags take effect only before JAX starts its CPU backend, and they are part of the
 persistent cache's key (programs compiled under other flags are not reused).

@@ -128,7 +128,7 @@ def nav_state_at(at, k: int):  # noqa: ANN001, ANN201
     from jaxnav.types import NavState
 
     if not at.valid[k]:
-        raise PipelineError(f"no ground truth at the first keyframe t = {float(at.t[k]):.6f} s")
+        raise PipelineError(f"no ground truth at keyframe {k}, t = {float(at.t[k]):.6f} s, to start the filter from")
     z = np.zeros(3)
     ba = at.ba[k] if at.ba is not None else z
     bg = at.bg[k] if at.bg is not None else z
