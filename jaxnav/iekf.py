@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from jaxnav.smallmat import mm, mmt, tmm
 from jaxnav.stats import chi2_quantile
 
 
@@ -97,7 +98,7 @@ def feature_nis(P: ArrayLike, H: ArrayLike, z: ArrayLike, R: ArrayLike, mask: Ar
     R = jnp.where(valid[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
     H = jnp.where(valid[:, None, None], H, 0.0)
     z = jnp.where(valid[:, None], z, 0.0)
-    S_i = jnp.einsum("fri,ij,fsj->frs", H, P, H) + R
+    S_i = mmt(H @ P, H) + R  # H P Hᵀ per feature (P symmetric)
     S_i = 0.5 * (S_i + jnp.swapaxes(S_i, -1, -2))
     w = lower_solve(small_cholesky(S_i), z[..., None])[..., 0]
     return jnp.where(valid, jnp.sum(w * w, axis=-1), 0.0)
@@ -123,17 +124,11 @@ def leave_one_out_nis(
             solves (in the filter: the last Gauss-Newton step's).
     """
     P_post, H, e, R = (jnp.asarray(a) for a in (P_post, H, e, R))
-    r = H.shape[1]
     valid = jnp.ones(H.shape[0], dtype=bool) if mask is None else jnp.asarray(mask, dtype=bool)
-    eye = jnp.eye(r, dtype=P_post.dtype)
-    R = jnp.where(valid[:, None, None], R, eye)
-    Lr = small_cholesky(0.5 * (R + jnp.swapaxes(R, -1, -2)))
-    Ht = lower_solve(Lr, jnp.where(valid[:, None, None], H, 0.0))
-    et = lower_solve(Lr, jnp.where(valid[:, None], e, 0.0)[..., None])[..., 0]
-    G = jnp.einsum("fri,ij,fsj->frs", Ht, P_post, Ht)
-    M = eye - 0.5 * (G + jnp.swapaxes(G, -1, -2)) + 1e-12 * eye
-    w = lower_solve(small_cholesky(M), et[..., None])[..., 0]
-    return jnp.where(valid, jnp.sum(w * w, axis=-1), 0.0)
+    w = whiten(H, e, R, valid)
+    nis, _ = leave_one_out(P_post, w.H, w.z, valid, corrections=False)
+    assert nis is not None
+    return nis
 
 
 def leave_one_out_corrections(P_post: ArrayLike, H: ArrayLike, e: ArrayLike, R: ArrayLike, used: ArrayLike) -> Array:
@@ -145,17 +140,53 @@ def leave_one_out_corrections(P_post: ArrayLike, H: ArrayLike, e: ArrayLike, R: 
     ``G_i = H̃_i P⁺ H̃_iᵀ`` (floored as in :func:`leave_one_out_nis`).  Arguments as there.
     """
     P_post, H, e, R = (jnp.asarray(a) for a in (P_post, H, e, R))
-    r = H.shape[1]
     valid = jnp.asarray(used, dtype=bool)
+    w = whiten(H, e, R, valid)
+    _, corr = leave_one_out(P_post, w.H, w.z, valid, nis=False)
+    assert corr is not None
+    return corr
+
+
+def leave_one_out(
+    P_post: Array, Ht: Array, et: Array, valid: Array, *, nis: bool = True, corrections: bool = True
+) -> tuple[Array | None, Array | None]:
+    """:func:`leave_one_out_nis` and :func:`leave_one_out_corrections` from one whitening
+    (:func:`whiten`) and one ``G_i = H̃_i P⁺ H̃_iᵀ``: ``(nis (N,), corrections (N, n))``, either
+    ``None`` when not asked for.  ``Ht (N, r, n)``, ``et (N, r)``: the whitened Jacobians and
+    post-fit residuals; rows of invalid features are 0 in both outputs."""
+    r = Ht.shape[1]
     eye = jnp.eye(r, dtype=P_post.dtype)
-    Lr = small_cholesky(jnp.where(valid[:, None, None], 0.5 * (R + jnp.swapaxes(R, -1, -2)), eye))
-    Ht = lower_solve(Lr, jnp.where(valid[:, None, None], H, 0.0))
-    et = lower_solve(Lr, jnp.where(valid[:, None], e, 0.0)[..., None])[..., 0]
-    G = jnp.einsum("fri,ij,fsj->frs", Ht, P_post, Ht)
+    HP = Ht @ P_post  # (N, r, n): H̃ P⁺ (P⁺ symmetric)
+    G = mmt(HP, Ht)
     Lm = small_cholesky(eye - 0.5 * (G + jnp.swapaxes(G, -1, -2)) + 1e-12 * eye)
     u = lower_solve(Lm, et[..., None])  # (N, r, 1): L⁻¹ ẽ
-    w = lower_solve(jnp.swapaxes(Lm, -1, -2)[..., ::-1, ::-1], u[..., ::-1, :])[..., ::-1, 0]  # (I − G)⁻¹ ẽ
-    return jnp.where(valid[:, None], jnp.einsum("ij,frj,fr->fi", P_post, Ht, w), 0.0)
+    out_nis = out_corr = None
+    if nis:  # ẽᵀ (I − G)⁻¹ ẽ = ‖L⁻¹ ẽ‖²
+        out_nis = jnp.where(valid, jnp.sum(u[..., 0] ** 2, axis=-1), 0.0)
+    if corrections:
+        w = lower_solve(jnp.swapaxes(Lm, -1, -2)[..., ::-1, ::-1], u[..., ::-1, :])[..., ::-1, 0]  # (I − G)⁻¹ ẽ
+        out_corr = jnp.where(valid[:, None], tmm(HP, w[..., None])[..., 0], 0.0)  # P⁺ H̃ᵀ w
+    return out_nis, out_corr
+
+
+class Whitened(NamedTuple):
+    """Features whitened by the Cholesky factor of their own noise, ``R_i = L_i L_iᵀ``:
+    ``H (N, r, n) = L⁻¹ H``, ``z (N, r) = L⁻¹ z``, and ``log_diag (N, r)`` the logarithms of
+    ``diag L_i`` (``log det R_i = 2 Σ log_diag``).  Invalid features: ``H = z = 0``, ``L = I``."""
+
+    H: Array
+    z: Array
+    log_diag: Array
+
+
+def whiten(H: Array, z: Array, R: Array, valid: Array) -> Whitened:
+    """:class:`Whitened` of ``H (N, r, n)``, ``z (N, r)``, ``R (N, r, r)``; ``valid (N,)``."""
+    eye = jnp.eye(R.shape[-1], dtype=R.dtype)
+    R = jnp.where(valid[:, None, None], R, eye)
+    Lr = small_cholesky(0.5 * (R + jnp.swapaxes(R, -1, -2)))
+    Ht = lower_solve(Lr, jnp.where(valid[:, None, None], H, 0.0))
+    zt = lower_solve(Lr, jnp.where(valid[:, None], z, 0.0)[..., None])[..., 0]
+    return Whitened(Ht, zt, jnp.log(jnp.diagonal(Lr, axis1=-2, axis2=-1)))
 
 
 def structured_update(
@@ -188,19 +219,18 @@ def structured_update(
     R = jnp.asarray(R)
     N, r, n = H.shape
     valid = jnp.ones(N, dtype=bool) if mask is None else jnp.asarray(mask, dtype=bool)
-    eye_r = jnp.eye(r, dtype=P.dtype)
-    # invalid blocks get a harmless identity noise so that nothing below sees a zero pivot
-    R_safe = jnp.where(valid[:, None, None], R, eye_r)
-    H = jnp.where(valid[:, None, None], H, 0.0)
-    z = jnp.where(valid[:, None], z, 0.0)
-
-    nis_i = feature_nis(P, H, z, R_safe, valid)
+    nis_i = feature_nis(P, H, z, R, valid)
     used = valid if gate is None else valid & (nis_i <= gate)
+    # invalid blocks get a harmless identity noise so that nothing below sees a zero pivot
+    res = information_update(P, whiten(H, z, R, valid), used)
+    return res._replace(nis_per_feature=nis_i)
 
-    # whiten with each block's own noise factor and accumulate the n × n information
-    Lr = small_cholesky(0.5 * (R_safe + jnp.swapaxes(R_safe, -1, -2)))
-    Ht = lower_solve(Lr, H)  # (N, r, n)
-    zt = lower_solve(Lr, z[..., None])[..., 0]  # (N, r)
+
+def information_update(P: Array, w: Whitened, used: Array) -> UpdateResult:
+    """The update of :func:`structured_update` from whitened features (:func:`whiten`) and the
+    features ``used (N,)`` to fuse; ``nis_per_feature`` is returned as zeros (not computed)."""
+    Ht, zt = w.H, w.z
+    r, n = Ht.shape[1], Ht.shape[2]
     u = used.astype(P.dtype)
     A = jnp.einsum("f,fri,frj->ij", u, Ht, Ht)
     b = jnp.einsum("f,fri,fr->i", u, Ht, zt)
@@ -218,9 +248,9 @@ def structured_update(
     nis = jnp.sum(u[:, None] * zt * zt) - b @ P_post @ b
     dof = r * jnp.sum(used)
     # log det S = log det R + log det M (determinant lemma with P = L Lᵀ)
-    logdet_R = 2.0 * jnp.sum(u[:, None] * jnp.log(jnp.diagonal(Lr, axis1=-2, axis2=-1)))
+    logdet_R = 2.0 * jnp.sum(u[:, None] * w.log_diag)
     logdet = logdet_R + 2.0 * jnp.sum(jnp.log(jnp.diagonal(Lm)))
-    return UpdateResult(dx, P_post, nis, nis_i, used, dof, logdet)
+    return UpdateResult(dx, P_post, nis, jnp.zeros_like(u), used, dof, logdet)
 
 
 def effective_noise(D: ArrayLike, pixel_sigma_normalized: ArrayLike) -> Array:
@@ -232,4 +262,4 @@ def effective_noise(D: ArrayLike, pixel_sigma_normalized: ArrayLike) -> Array:
     D = jnp.asarray(D)
     s = jnp.broadcast_to(jnp.asarray(pixel_sigma_normalized, dtype=D.dtype), (6,))
     Ds = D * s
-    return jnp.einsum("fri,fsi->frs", Ds, Ds)
+    return mm(Ds, jnp.swapaxes(Ds, -1, -2))

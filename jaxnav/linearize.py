@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import partial
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +28,7 @@ from jaxnav.constraints.common import scale_normalized
 from jaxnav.constraints.trifocal import row_basis
 from jaxnav.iekf import lower_solve, small_cholesky
 from jaxnav.rotations import so3_exp
+from jaxnav.smallmat import mm, mv, tmm
 from jaxnav.types import Camera, FilterConfig
 
 if TYPE_CHECKING:
@@ -73,7 +74,7 @@ def _project(Q: Array | None, *xs: Array) -> tuple[Array, ...]:
     """``Qᵀ x`` for every ``x (M, 4, ...)`` with ``Q (M, 4, 3)``; unchanged for ``Q = None``."""
     if Q is None:
         return xs
-    return tuple(jnp.einsum("fab,fa...->fb...", Q, x) for x in xs)
+    return tuple(tmm(Q, x.reshape(*x.shape[:2], -1)).reshape(x.shape[0], 3, *x.shape[2:]) for x in xs)
 
 
 def sampson_points(r: Array, D: Array, y: Array, sig: Array, mask: Array) -> Array:
@@ -88,12 +89,12 @@ def sampson_points(r: Array, D: Array, y: Array, sig: Array, mask: Array) -> Arr
         mask: ``(M,)`` valid features (the others are returned unchanged).
     """
     q = r.shape[-1]
-    S = jnp.einsum("fqi,fsi->fqs", D * (sig * sig), D)  # D R_y Dᵀ, R_y diagonal
+    S = mm(D * (sig * sig), jnp.swapaxes(D, -1, -2))  # D R_y Dᵀ, R_y diagonal
     S = jnp.where(mask[:, None, None], 0.5 * (S + jnp.swapaxes(S, -1, -2)), jnp.eye(q, dtype=S.dtype))
     L = small_cholesky(S)  # S = L Lᵀ, so R_y Dᵀ S⁻¹ r = R_y (L⁻¹ D)ᵀ (L⁻¹ r)
     Dt = lower_solve(L, jnp.where(mask[:, None, None], D, 0.0))
     u = lower_solve(L, jnp.where(mask[:, None], r, 0.0)[..., None])[..., 0]
-    dy = (sig * sig) * jnp.einsum("fqi,fq->fi", Dt, u)
+    dy = (sig * sig) * tmm(Dt, u[..., None])[..., 0]
     return jnp.where(mask[:, None, None], y - dy.reshape(y.shape), y)
 
 
@@ -135,7 +136,7 @@ def linearize_features(
     ``y (M, 3, 2)`` normalized coordinates; ``sig (6,)`` their standard deviations.
     """
     fn = raw_residual_fn(cfg)
-    kw = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
+    kw: dict[str, Any] = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
     proj = _projects(cfg)
 
     def basis(D: Array) -> Array | None:
@@ -158,7 +159,7 @@ def linearize_features(
         y_lin = sampson_points(r0, D0, y, sig, mask)
     r, H1, H2, H3, D = residual_and_jacobians(fn, positions, rotations, y_lin, mask=mask, **kw)
     if cfg.image_points == "sampson":
-        r = r + jnp.einsum("fri,fi->fr", D, (y - y_lin).reshape(y.shape[0], 6))
+        r = r + mv(D, (y - y_lin).reshape(y.shape[0], 6))
     r, H1, H2, H3, D = _project(basis(D), r, H1, H2, H3, D)
     return Features(r, H1, H2, H3, D, y_lin, positions)
 

@@ -43,9 +43,10 @@ from jax import Array
 from jaxnav.iekf import (
     effective_noise,
     feature_nis,
-    leave_one_out_corrections,
-    leave_one_out_nis,
+    information_update,
+    leave_one_out,
     structured_update,
+    whiten,
 )
 from jaxnav.linearize import (  # noqa: F401  (re-exported: step 3 of the update)
     Features,
@@ -58,6 +59,7 @@ from jaxnav.linearize import (  # noqa: F401  (re-exported: step 3 of the update
     state_second_order_noise,
 )
 from jaxnav.rotations import skew, so3_exp
+from jaxnav.smallmat import mm, mv
 from jaxnav.stats import chi2_quantile, chi2_quantile_table
 from jaxnav.types import Camera, FilterConfig, NavState
 
@@ -200,7 +202,7 @@ def joint_jacobian(feats: Features, o: int, invariant: bool) -> Array:
     Hs = [feats.H1, feats.H2, feats.H3]
     if invariant:  # p_lin (3, 3) shared, or (M, 3, 3) one linearization point per feature
         pl = feats.p_lin if feats.p_lin.ndim == 3 else jnp.broadcast_to(feats.p_lin, (Hs[0].shape[0], 3, 3))
-        Hs = [Hk.at[..., 6:9].add(-jnp.einsum("fri,fij->frj", Hk[..., 0:3], skew(pl[:, j]))) for j, Hk in enumerate(Hs)]
+        Hs = [Hk.at[..., 6:9].add(-mm(Hk[..., 0:3], skew(pl[:, j]))) for j, Hk in enumerate(Hs)]
     zc = jnp.zeros((*feats.H3.shape[:-1], o - 15), dtype=feats.H3.dtype)  # live clones' columns
     return jnp.concatenate([Hs[2], zc, Hs[1][..., POSE], Hs[0][..., POSE]], axis=-1)
 
@@ -389,19 +391,24 @@ def solve(
             if gate is not None:  # the per-feature χ² gate, at the very first linearization
                 nis_i = feature_nis(P, H, z, R, mask)
                 used = jnp.where(s == 0, mask & (nis_i <= gate), used)
-            res = structured_update(P, H, z, R, mask=used)
+            w = whiten(H, z, R, mask)  # one whitening for the solve and the leave-one-out terms
+            res = information_update(P, w, used)
             e = z - jnp.einsum("frn,n->fr", H, res.dx)
             start = L.it == 0
             nis, logdet = jnp.where(start, res.nis, L.nis), jnp.where(start, res.logdet, L.logdet)
-            if loo_points:
-                dd = res.dx[None, :] - leave_one_out_corrections(res.P, H, e, R, used)
+            snoop = bool(rounds) and gate is not None  # the consensus rounds need the leave-one-out NIS
+            loo = corr = None
+            if snoop or loo_points:  # both from one G_i = H̃_i P⁺ H̃_iᵀ of the whitened post-fit problem
+                loo, corr = leave_one_out(res.P, w.H, w.z - mv(w.H, res.dx), used, nis=snoop, corrections=loo_points)
+            if corr is not None:
+                dd = res.dx[None, :] - corr
             else:
                 dd = jnp.broadcast_to(res.dx, (M, n))
             it = L.it + 1
             end = it >= cfg.iterations
             drop = jnp.asarray(False)
-            if rounds and gate is not None:
-                loo = jnp.where(used, leave_one_out_nis(res.P, H, e, R, used), -1.0)
+            if loo is not None and gate is not None:
+                loo = jnp.where(used, loo, -1.0)
                 worst = jnp.argmax(loo)
                 drop = end & (loo[worst] > gate) & (L.dropped < rounds)
                 used = used.at[worst].set(used[worst] & ~drop)

@@ -1,4 +1,14 @@
-"""State and image Jacobians of any per-feature residual by ``jax.jacfwd`` (MATH.md §9.1, §11.5).
+"""State and image Jacobians of any per-feature residual by automatic differentiation
+(MATH.md §9.1, §11.5).
+
+A feature has at most four residual rows and 24 inputs (18 pose errors, 6 image
+coordinates).  Forward mode (``jax.jacfwd``, one pushforward per input) pushes the pose
+directions through the pose-only part of the residual (camera frames, baselines) once for
+all the features of a call; reverse mode (``jax.jacrev``, one pullback per row) pulls every
+row back through it per feature but needs only four passes.  So :func:`residual_and_jacobians`
+takes reverse mode for a single feature (the update linearizes each feature at its own
+point under ``vmap``, MATH.md §9.8) and forward mode for many features at one point; the two
+agree to rounding.
 
 The state perturbation is that of MATH.md §2.2 / §11.2: ``p_k = p̂_k + δp_k`` and
 ``C_k = Exp(φ_k) Ĉ_k`` at each of the three image times, so the rows of ``H_k`` are the
@@ -27,23 +37,26 @@ def residual_and_jacobians(
     points: ArrayLike,
     *,
     mask: ArrayLike | None = None,
+    reverse: bool | None = None,
     **kw: Any,
 ) -> tuple[Array, Array, Array, Array, Array]:
-    """``(r, H1, H2, H3, D)`` in one forward-mode pass (the residual is the JVP's primal).
+    """``(r, H1, H2, H3, D)`` in one autodiff pass (the residual is its primal).
 
     Shapes: ``r (N, rows)``, ``H_k (N, rows, 15)``, ``D (N, rows, 6)``; masked features are
-    zero in every output.  See :func:`measurement_jacobians` for the arguments.
+    zero in every output.  ``reverse``: reverse mode (``None``: when ``N = 1``, see the module
+    docstring).  See :func:`measurement_jacobians` for the other arguments.
     """
     p = jnp.asarray(positions)
     C = jnp.asarray(rotations)
     pts = jnp.asarray(points)
+    jac = jax.jacrev if (pts.shape[0] == 1 if reverse is None else reverse) else jax.jacfwd
 
     def one(y: Array) -> tuple[Array, Array, Array, Array, Array]:
         def f(delta: Array, yy: Array) -> tuple[Array, Array]:
             r = residual(p + delta[:, :3], so3_exp(delta[:, 3:]) @ C, yy[None], **kw)[0]
             return r, r
 
-        (Jd, Jy), r = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(jnp.zeros((3, 6), dtype=p.dtype), y)
+        (Jd, Jy), r = jac(f, argnums=(0, 1), has_aux=True)(jnp.zeros((3, 6), dtype=p.dtype), y)
         rows = Jd.shape[0]
         H = jnp.zeros((rows, 3, 15), dtype=p.dtype)
         H = H.at[..., IDX_P].set(Jd[..., :3]).at[..., IDX_PHI].set(Jd[..., 3:])
@@ -66,9 +79,9 @@ def residual_and_point_jacobian(
     mask: ArrayLike | None = None,
     **kw: Any,
 ) -> tuple[Array, Array]:
-    """``(r, D)``: residuals ``(N, rows)`` and image Jacobians ``(N, rows, 6)`` only (six
-    forward-mode columns instead of 24), e.g. for the Sampson point (MATH.md §9.7).  Arguments
-    as in :func:`measurement_jacobians`."""
+    """``(r, D)``: residuals ``(N, rows)`` and image Jacobians ``(N, rows, 6)`` only (the six
+    image columns, not the 18 pose columns), e.g. for the Sampson point (MATH.md §9.7).
+    Arguments as in :func:`measurement_jacobians`."""
     p = jnp.asarray(positions)
     C = jnp.asarray(rotations)
 
@@ -77,7 +90,7 @@ def residual_and_point_jacobian(
             r = residual(p, C, yy[None], **kw)[0]
             return r, r
 
-        Jy, r = jax.jacfwd(f, has_aux=True)(y)
+        Jy, r = jax.jacrev(f, has_aux=True)(y)
         return r, Jy.reshape(r.shape[0], 6)
 
     r, D = jax.vmap(one)(jnp.asarray(points))
@@ -97,7 +110,7 @@ def measurement_jacobians(
     mask: ArrayLike | None = None,
     **kw: Any,
 ) -> tuple[Array, Array, Array, Array]:
-    """``(H1, H2, H3, D)`` of ``residual`` for each of N features, by forward-mode autodiff.
+    """``(H1, H2, H3, D)`` of ``residual`` for each of N features, by reverse-mode autodiff.
 
     Args:
         residual: a function ``residual(positions, rotations, points (N, 3, 2), **kw) -> (N, rows)``

@@ -1,0 +1,73 @@
+"""Products of small matrices as fused elementwise expressions.
+
+The update works on stacks of tiny matrices, one per feature slot: ``(M, 3, 6)`` image
+Jacobians, ``(M, 4, 3)`` row bases, ``(M, 3, 27)`` state Jacobians.  XLA:CPU lowers a batched
+``dot_general`` (``einsum``, ``@`` with batch dimensions) to one small-matrix library call
+per batch element, so a ``(M, 4, 3)ᵀ × (M, 4, 52)`` product costs about 5× the same product
+written as a sum of ``k`` broadcast multiplies, which XLA fuses into one loop over the
+whole stack (``benchmarks/bench_update.py`` prints both).  These helpers write a product
+with a contraction of at most :data:`UNROLL` terms that way and fall back to ``jnp.matmul``
+above it; the results agree with ``jnp.matmul`` to rounding (the terms are added in order).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+
+#: the longest contraction written out term by term
+UNROLL = 8
+
+
+def mm(a: Array, b: Array) -> Array:
+    """``a @ b`` for ``a (..., m, k)``, ``b (..., k, n)`` (batch axes broadcast)."""
+    k = a.shape[-1]
+    if k != b.shape[-2]:
+        raise ValueError(f"mm: contraction sizes differ, {a.shape} @ {b.shape}")
+    if k > UNROLL:
+        return jnp.matmul(a, b)
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for i in range(1, k):
+        out = out + a[..., :, i, None] * b[..., None, i, :]
+    return out
+
+
+def tmm(a: Array, b: Array) -> Array:
+    """``aᵀ @ b`` (transpose of the last two axes of ``a``) for ``a (..., k, m)``, ``b (..., k, n)``."""
+    k = a.shape[-2]
+    if k != b.shape[-2]:
+        raise ValueError(f"tmm: contraction sizes differ, {a.shape}ᵀ @ {b.shape}")
+    if k > UNROLL:
+        return jnp.matmul(jnp.swapaxes(a, -1, -2), b)
+    out = a[..., 0, :, None] * b[..., None, 0, :]
+    for i in range(1, k):
+        out = out + a[..., i, :, None] * b[..., None, i, :]
+    return out
+
+
+def mmt(a: Array, b: Array) -> Array:
+    """``a @ bᵀ`` (transpose of the last two axes of ``b``) for ``a (..., m, k)``, ``b (..., n, k)``.
+    Above :data:`UNROLL` terms the contraction runs along the minor axis of both operands
+    (one fused multiply and reduction, no transposed copy)."""
+    k = a.shape[-1]
+    if k != b.shape[-1]:
+        raise ValueError(f"mmt: contraction sizes differ, {a.shape} @ {b.shape}ᵀ")
+    if k > UNROLL:
+        return jnp.sum(a[..., :, None, :] * b[..., None, :, :], axis=-1)
+    return mm(a, jnp.swapaxes(b, -1, -2))
+
+
+def mv(a: Array, x: Array) -> Array:
+    """``a @ x`` for ``a (..., m, k)``, ``x (..., k)`` (batch axes broadcast)."""
+    k = a.shape[-1]
+    if k != x.shape[-1]:
+        raise ValueError(f"mv: contraction sizes differ, {a.shape} @ {x.shape}")
+    if k > UNROLL:
+        return jnp.einsum("...mk,...k->...m", a, x)
+    out = a[..., :, 0] * x[..., None, 0]
+    for i in range(1, k):
+        out = out + a[..., :, i] * x[..., None, i]
+    return out
+
+
+__all__ = ["UNROLL", "mm", "mmt", "mv", "tmm"]
