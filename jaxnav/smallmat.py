@@ -1,13 +1,15 @@
 """Products of small matrices as fused elementwise expressions.
 
 The update works on stacks of tiny matrices, one per feature slot: ``(M, 3, 6)`` image
-Jacobians, ``(M, 4, 3)`` row bases, ``(M, 3, 27)`` state Jacobians.  XLA:CPU lowers a batched
-``dot_general`` (``einsum``, ``@`` with batch dimensions) to one small-matrix library call
-per batch element, so a ``(M, 4, 3)ᵀ × (M, 4, 52)`` product costs about 5× the same product
-written as a sum of ``k`` broadcast multiplies, which XLA fuses into one loop over the
-whole stack (``benchmarks/bench_update.py`` prints both).  These helpers write a product
-with a contraction of at most :data:`UNROLL` terms that way and fall back to ``jnp.matmul``
-above it; the results agree with ``jnp.matmul`` to rounding (the terms are added in order).
+Jacobians, ``(M, 4, 3)`` row bases, ``(M, 3, 27)`` state Jacobians.  XLA:CPU emits a batched
+``dot_general`` (``einsum``, ``@`` with batch dimensions) as a kernel of its own, with its
+operands laid out (often transposed) in memory first; a product of at most :data:`UNROLL`
+terms written as a sum of broadcast multiplies is instead fused with the elementwise work
+that produces and consumes it (under ``vmap``, in the per-feature linearization).  These
+helpers write products that way and fall back to ``jnp.matmul`` (``mm``, ``tmm``) or a
+minor-axis reduction (``mmt``) above it; the results agree with ``jnp.matmul`` to rounding.
+``benchmarks/bench_update.py`` times two of the update's products both ways, alone;
+``benchmarks/bench_cpu_flags.py`` and ``bench_filter.py`` time the filter that uses them.
 """
 
 from __future__ import annotations
