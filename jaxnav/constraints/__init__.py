@@ -1,5 +1,6 @@
 """Measurement models: trifocal (MATH.md §5-6), three-view (§7) and epipolar (§8) residuals,
-their Jacobians by ``jax.jacfwd`` and, for the tests, analytically (§11)."""
+their Jacobians by automatic differentiation (``jax.jacfwd`` / ``jax.jacrev``) and, for the
+tests, analytically (§11)."""
 
 from jaxnav.constraints.autodiff import measurement_jacobians, residual_and_jacobians
 from jaxnav.constraints.epipolar import epipolar_residual

@@ -110,7 +110,8 @@ def measurement_jacobians(
     mask: ArrayLike | None = None,
     **kw: Any,
 ) -> tuple[Array, Array, Array, Array]:
-    """``(H1, H2, H3, D)`` of ``residual`` for each of N features, by reverse-mode autodiff.
+    """``(H1, H2, H3, D)`` of ``residual`` for each of N features, by automatic differentiation
+    (forward mode for ``N > 1``, reverse mode for one feature: the module docstring).
 
     Args:
         residual: a function ``residual(positions, rotations, points (N, 3, 2), **kw) -> (N, rows)``

@@ -1,7 +1,8 @@
 """Analytic Jacobians of the residuals (MATH.md §11 for the trifocal rows, §7.2 for the
-three-view rows, §8 for the epipolar row).  They exist to check ``jax.jacfwd``, not to
-replace it.  All return ``(H1, H2, H3, D)`` with shapes ``(N, rows, 15)`` and ``(N, rows, 6)``,
-the trifocal ones for the four unprojected rows (``rows=4``).
+three-view rows, §8 for the epipolar row).  They exist to check the autodiff Jacobians
+(:mod:`jaxnav.constraints.autodiff`), not to replace them.  All return ``(H1, H2, H3, D)``
+with shapes ``(N, rows, 15)`` and ``(N, rows, 6)``, the trifocal ones for the four
+unprojected rows (``rows=4``).
 """
 
 from __future__ import annotations
