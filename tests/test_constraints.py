@@ -299,12 +299,15 @@ def test_jacobians_autodiff_analytic_fd(case, which):
     fwd = measurement_jacobians(res, p, C, y, R_cb=Rcb, lever_arm=lev, **kw)
     ana = an(p, C, y, R_cb=Rcb, lever_arm=lev, **({"views": (2, 3)} if which == "epipolar" else {}))
     rev = _jacrev(res, p, C, y, R_cb=Rcb, lever_arm=lev, **kw)
+    # the library's own reverse mode (what the update takes for a feature at its own point)
+    lib_rev = measurement_jacobians(res, p, C, y, R_cb=Rcb, lever_arm=lev, reverse=True, **kw)
     fd = _fd_jacobians(lambda pp, CC, yy, **k: np.asarray(res(pp, CC, yy, **k)), p, C, y, R_cb=Rcb, lever_arm=lev, **kw)
-    for a, b, r, f in zip(fwd, ana, rev, fd, strict=True):
-        a, b, r = np.asarray(a), np.asarray(b), np.asarray(r)
+    for a, b, r, lr, f in zip(fwd, ana, rev, lib_rev, fd, strict=True):
+        a, b, r, lr = np.asarray(a), np.asarray(b), np.asarray(r), np.asarray(lr)
         scale = max(np.abs(b).max(), 1e-300)
         assert np.abs(a - b).max() <= 1e-9 * scale + 1e-15
         assert np.abs(a - r).max() <= 1e-12 * scale + 1e-15
+        assert np.abs(a - lr).max() <= 1e-12 * scale + 1e-15
         # central differences, step 1e-6: truncation ~1e-12 |h'''|, rounding ~1e-10 |h|
         assert np.abs(a - f).max() <= 1e-6 * scale + 1e-9
         assert np.all(a[..., 3:6] == 0) and np.all(a[..., 9:15] == 0) if a.shape[-1] == 15 else True

@@ -111,7 +111,8 @@ def measurement_jacobians(
     **kw: Any,
 ) -> tuple[Array, Array, Array, Array]:
     """``(H1, H2, H3, D)`` of ``residual`` for each of N features, by automatic differentiation
-    (forward mode for ``N > 1``, reverse mode for one feature: the module docstring).
+    (forward mode for ``N > 1``, reverse mode for one feature: the module docstring; ``reverse=``
+    chooses, as in :func:`residual_and_jacobians`).
 
     Args:
         residual: a function ``residual(positions, rotations, points (N, 3, 2), **kw) -> (N, rows)``
