@@ -124,9 +124,9 @@ def configure_host_devices(n: int | None = None) -> bool:
     ``XLA_FLAGS`` already naming a device count is left alone.  Harmless on GPU/TPU: the
     flag only concerns the host platform.
     """
-    n = n or os.cpu_count() or 1
     from jaxnav.jax_setup import set_cpu_flags
 
+    n = n or os.cpu_count() or 1
     flags = os.environ.get("XLA_FLAGS", "")
     set_cpu_flags()
     if "xla_force_host_platform_device_count" in flags:

@@ -217,11 +217,10 @@ def structured_update(
     H = jnp.asarray(H)
     z = jnp.asarray(z)
     R = jnp.asarray(R)
-    N, r, n = H.shape
-    valid = jnp.ones(N, dtype=bool) if mask is None else jnp.asarray(mask, dtype=bool)
+    valid = jnp.ones(H.shape[0], dtype=bool) if mask is None else jnp.asarray(mask, dtype=bool)
     nis_i = feature_nis(P, H, z, R, valid)
     used = valid if gate is None else valid & (nis_i <= gate)
-    # invalid blocks get a harmless identity noise so that nothing below sees a zero pivot
+    # whiten gives invalid blocks a harmless identity noise: nothing sees a zero pivot
     res = information_update(P, whiten(H, z, R, valid), used)
     return res._replace(nis_per_feature=nis_i)
 

@@ -9,6 +9,17 @@ import pytest
 from jaxnav.smallmat import UNROLL, mm, mmt, mv, tmm
 
 
+def _close(got, a, b):
+    """``got`` equals ``a @ b`` within the forward error bound of a k-term dot product,
+    ``|fl(a·b) − a·b| ≤ γ_k Σ |a_i||b_i|`` with ``γ_k = k u / (1 − k u)`` (Higham, Accuracy and
+    Stability, §3.1), once for each of the two computations compared."""
+    k = a.shape[-1]
+    u = np.finfo(np.float64).eps / 2
+    gamma = k * u / (1 - k * u)
+    bound = 2 * gamma * (np.abs(a) @ np.abs(b))
+    assert np.all(np.abs(np.asarray(got) - a @ b) <= bound)
+
+
 @pytest.mark.parametrize("k", [1, 3, UNROLL, UNROLL + 19])
 def test_products_equal_matmul(k):
     rng = np.random.default_rng(k)
@@ -16,14 +27,13 @@ def test_products_equal_matmul(k):
     b = rng.normal(size=(5, k, 3))
     c = rng.normal(size=(5, 2, k))
     x = rng.normal(size=(5, k))
-    # k terms of size ~1 in float64: rounding is a few k·eps
-    tol = 8 * k * np.finfo(np.float64).eps
-    np.testing.assert_allclose(mm(jnp.asarray(a), jnp.asarray(b)), a @ b, rtol=0, atol=tol)
-    np.testing.assert_allclose(tmm(jnp.asarray(b), jnp.asarray(b)), np.swapaxes(b, 1, 2) @ b, rtol=0, atol=tol)
-    np.testing.assert_allclose(mmt(jnp.asarray(a), jnp.asarray(c)), a @ np.swapaxes(c, 1, 2), rtol=0, atol=tol)
-    np.testing.assert_allclose(mv(jnp.asarray(a), jnp.asarray(x)), np.einsum("fmk,fk->fm", a, x), rtol=0, atol=tol)
+    bt, ct = np.swapaxes(b, 1, 2), np.swapaxes(c, 1, 2)
+    _close(mm(jnp.asarray(a), jnp.asarray(b)), a, b)
+    _close(tmm(jnp.asarray(b), jnp.asarray(b)), bt, b)
+    _close(mmt(jnp.asarray(a), jnp.asarray(c)), a, ct)
+    _close(mv(jnp.asarray(a), jnp.asarray(x))[..., None], a, x[..., None])
     # a shared left factor broadcasts over the batch, as jnp.matmul does
-    np.testing.assert_allclose(mm(jnp.asarray(a[0]), jnp.asarray(b)), a[0] @ b, rtol=0, atol=tol)
+    _close(mm(jnp.asarray(a[0]), jnp.asarray(b)), np.broadcast_to(a[0], a.shape), b)
 
 
 def test_contraction_mismatch_is_named():
