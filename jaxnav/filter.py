@@ -25,7 +25,6 @@ update's joint NIS and inflate the image noise of an update the model cannot exp
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -34,6 +33,7 @@ import numpy as np
 from jax import Array
 
 from jaxnav.ins import DiscretizationMethod, InsCarry, ins_step_with_transition, resolve_method
+from jaxnav.program_cache import persistent_jit
 from jaxnav.types import (
     METHODS,
     Camera,
@@ -318,8 +318,7 @@ def _check_sequential_triplets(do: np.ndarray, idx: np.ndarray, seq: int | None)
         )
 
 
-@partial(jax.jit, static_argnames=("cfg",))
-def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> FilterOutput:
+def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> FilterOutput:
     nav0, P0, dts, gyro, accel, g_n, cam, sched, ref = inputs
     P0 = P0 * jnp.square(jnp.asarray(noise.P0_scale, dtype=P0.dtype))  # exact for the default 1
     K = sched.do_seq.shape[0]
@@ -415,6 +414,11 @@ def _run_filter(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> 
     P_diag = jnp.diagonal(P, axis1=1, axis2=2)
     return FilterOutput(nav_prior, nav, P, P_diag, info.nis, info.dof, used, info.logdet, info.used, fin,
                         info.response, info.inflation)  # fmt: skip
+
+
+#: the filter's program: ``jax.jit`` of :func:`_filter_program`, traced once per config and
+#: shapes across processes where a compilation cache is configured (:mod:`jaxnav.program_cache`)
+_run_filter = persistent_jit(_filter_program, static_argnames=("cfg",), name="jaxnav.filter.run_filter")
 
 
 def _no_update(M: int, dtype: jnp.dtype) -> UpdateInfo:

@@ -32,7 +32,6 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -43,6 +42,7 @@ from jax import Array
 
 from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter, validate
 from jaxnav.ins import nav_error
+from jaxnav.program_cache import persistent_jit
 from jaxnav.types import ImuNoise, NavState
 
 LOSSES = ("nll", "position", "nees")
@@ -310,10 +310,10 @@ def _opt_key(tc: TuneConfig) -> TuneConfig:
                       final_lr_fraction=tc.final_lr_fraction, clip_norm=tc.clip_norm)  # fmt: skip
 
 
-@partial(jax.jit, static_argnames=("cfg", "tc"))
-def _step(params: NoiseParams, state: optax.OptState, free: NoiseParams, inp: FilterInputs,
-          truth: NavState | None, cfg: FilterConfig, tc: TuneConfig) -> tuple:  # fmt: skip
-    """One optimizer step (compiled once per filter config, optimizer settings and shapes)."""
+def _step_program(params: NoiseParams, state: optax.OptState, free: NoiseParams, inp: FilterInputs,
+                  truth: NavState | None, cfg: FilterConfig, tc: TuneConfig) -> tuple:  # fmt: skip
+    """One optimizer step (traced and compiled once per filter config, optimizer settings and
+    shapes: :data:`_step`)."""
     value, g = jax.value_and_grad(batch_loss, argnums=1)(tc.loss, params, inp, cfg, truth)
     g = jax.tree.map(lambda gi, m: jnp.where(m, gi, 0.0), g, free)
     ok = jnp.isfinite(value) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(g)]))
@@ -321,6 +321,10 @@ def _step(params: NoiseParams, state: optax.OptState, free: NoiseParams, inp: Fi
     g = jax.tree.map(lambda gi: jnp.where(ok, gi, jnp.nan), g)  # a non-finite loss skips the step too
     updates, state = optimizer(tc).update(g, state, params)
     return optax.apply_updates(params, updates), state, value, gnorm, ok
+
+
+#: the compiled optimizer step, its traced program kept on disk (:mod:`jaxnav.program_cache`)
+_step = persistent_jit(_step_program, static_argnames=("cfg", "tc"), name="jaxnav.tune.step")
 
 
 def tune(

@@ -63,9 +63,9 @@ def test_second_call_with_new_data_does_not_recompile(short_world):
     cfg = FilterConfig()
     noise = filter_noise(w.cfg)
     run_filter(inputs, cfg, noise)
-    before = _run_filter._cache_size()
+    before = _run_filter.cache_size()
     _, _, _, inputs2, _ = _setup(short_world, clean=False, seed=4)
     noise2 = noise._replace(pixel_sigma=jnp.asarray(1.5))
     out = run_filter(inputs2, cfg, noise2)
-    assert _run_filter._cache_size() == before
+    assert _run_filter.cache_size() == before
     assert bool(np.all(np.asarray(out.finite)))
