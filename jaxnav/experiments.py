@@ -299,7 +299,7 @@ def run_filter_seeds(
     keys = [fresh_noise_key(s, independent_noise) for s in seeds]
 
     def add(mode: str, meth: str, seed: int, truth: NavState, out: FilterOutput) -> None:
-        err = np.asarray(nav_error(truth, out.nav))
+        err = np.asarray(_NAV_ERROR(truth, out.nav))
         st = stats[(mode, meth)]
         st.add(err, np.asarray(out.P), out)
         if st.first_seed is None:
@@ -307,7 +307,7 @@ def run_filter_seeds(
             st.first = {"t": kf_t, "true_p": np.asarray(truth.p), "est_p": np.asarray(out.nav.p),
                         "sigma_p": np.sqrt(np.asarray(out.P_diag)[:, :3])}  # fmt: skip
         if mode != "sequential" and meth != "ins":
-            st.loop += _loop_rows(np.asarray(nav_error(truth, out.nav_prior)), err, out, kf_t)
+            st.loop += _loop_rows(np.asarray(_NAV_ERROR(truth, out.nav_prior)), err, out, kf_t)
 
     ins_done: dict[int, FilterOutput] = {}  # INS only does not depend on the update mode: once per seed
     for mode in modes:
@@ -330,6 +330,7 @@ def run_filter_seeds(
 
 
 _SIM = jax.jit(simulate_run, static_argnames="cfg")
+_NAV_ERROR = jax.jit(nav_error)  # one program instead of a dozen eager ops per run (so3_log's branches)
 
 
 def simulate_once(arrays: WorldArrays, seed: int, cfg: SimConfig) -> SimRun:

@@ -225,9 +225,18 @@ def structured_update(
     return res._replace(nis_per_feature=nis_i)
 
 
-def information_update(P: Array, w: Whitened, used: Array) -> UpdateResult:
+def prior_sqrt(P: Array) -> Array:
+    """``L (n, n)`` with ``L Lᵀ = P``: the eigen square root of the symmetrized prior (valid for
+    the singular ``P`` of a fresh clone), as :func:`information_update` uses it."""
+    lam, V = jnp.linalg.eigh(0.5 * (P + P.T))
+    return V * jnp.sqrt(jnp.maximum(lam, 0.0))[None, :]
+
+
+def information_update(P: Array, w: Whitened, used: Array, L: Array | None = None) -> UpdateResult:
     """The update of :func:`structured_update` from whitened features (:func:`whiten`) and the
-    features ``used (N,)`` to fuse; ``nis_per_feature`` is returned as zeros (not computed)."""
+    features ``used (N,)`` to fuse; ``nis_per_feature`` is returned as zeros (not computed).
+    ``L``: :func:`prior_sqrt` of ``P`` when the caller already has it (an iterated solve
+    updates from the same prior at every step)."""
     Ht, zt = w.H, w.z
     r, n = Ht.shape[1], Ht.shape[2]
     u = used.astype(P.dtype)
@@ -237,8 +246,8 @@ def information_update(P: Array, w: Whitened, used: Array) -> UpdateResult:
     # square-root form: P = L Lᵀ (eigen square root, valid for a singular P after cloning),
     # M = I + Lᵀ A L ≥ I, P⁺ = L M⁻¹ Lᵀ = Wᵀ W with W = chol(M)⁻¹ Lᵀ: symmetric positive
     # semi-definite by construction however large A is (measurement rows with tiny noise)
-    lam, V = jnp.linalg.eigh(0.5 * (P + P.T))
-    L = V * jnp.sqrt(jnp.maximum(lam, 0.0))[None, :]
+    if L is None:
+        L = prior_sqrt(P)
     M = jnp.eye(n, dtype=P.dtype) + L.T @ A @ L
     Lm = jnp.linalg.cholesky(0.5 * (M + M.T))
     W = jax.scipy.linalg.solve_triangular(Lm, L.T, lower=True)

@@ -45,6 +45,7 @@ from jaxnav.iekf import (
     feature_nis,
     information_update,
     leave_one_out,
+    prior_sqrt,
     structured_update,
     whiten,
 )
@@ -380,6 +381,8 @@ def solve(
         prior=(jnp.zeros((M, rows), P.dtype), jnp.zeros((M, rows, n), P.dtype), jnp.zeros((M, rows, rows), P.dtype)),
     )  # fmt: skip
 
+    sqrtP = prior_sqrt(P)  # every step updates from the same prior: one eigen square root
+
     def step(s: Array, L: _Loop) -> _Loop:
         def work() -> _Loop:
             # the linearization at the prior does not depend on which features are used: the
@@ -388,11 +391,10 @@ def solve(
             r, H, R = jax.lax.cond((L.it == 0) & (s > 0), lambda: L.prior, lambda: linearize(L.dd))
             z = -r + jnp.einsum("frn,fn->fr", H, L.dd)
             used = L.used
-            if gate is not None:  # the per-feature χ² gate, at the very first linearization
-                nis_i = feature_nis(P, H, z, R, mask)
-                used = jnp.where(s == 0, mask & (nis_i <= gate), used)
+            if gate is not None:  # the per-feature χ² gate, at the very first linearization only
+                used = jax.lax.cond(s == 0, lambda: mask & (feature_nis(P, H, z, R, mask) <= gate), lambda: used)
             w = whiten(H, z, R, mask)  # one whitening for the solve and the leave-one-out terms
-            res = information_update(P, w, used)
+            res = information_update(P, w, used, sqrtP)
             e = z - jnp.einsum("frn,n->fr", H, res.dx)
             start = L.it == 0
             nis, logdet = jnp.where(start, res.nis, L.nis), jnp.where(start, res.logdet, L.logdet)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "jaxnav"
 ESTIMATOR = {"types", "ins", "error_state", "constraints", "linearize", "update", "iekf", "filter", "stats",
-             "rotations", "camera", "smallmat"}  # fmt: skip
+             "rotations", "camera", "smallmat", "program_cache"}  # fmt: skip
 
 
 def _modules() -> dict[str, tuple[ast.Module, str]]:

@@ -24,6 +24,7 @@ import numpy as np
 
 from jaxnav import rotations_np
 from jaxnav.camera import PinholeCamera, downward_camera_R_cb
+from jaxnav.program_cache import persistent_jit
 from jaxnav.rotations import euler_zyx_to_dcm, vee
 from jaxnav.sim.presets import SimConfig
 
@@ -59,6 +60,12 @@ def trajectory_kinematics(
     ``v = ṗ`` and ``a = p̈`` by forward-mode autodiff; ``[ω]_× = Cᵀ Ċ``;
     ``f^b = Cᵀ (a − g^n)`` with ``g^n = (0, 0, −g)`` (MATH.md §3.2, §3.3 option A).
     """
+    out = _KINEMATICS(jnp.asarray(t, dtype=jnp.float64), cfg=cfg)
+    return tuple(np.asarray(x) for x in out)  # type: ignore[return-value]
+
+
+def _kinematics_program(t: jax.Array, cfg: SimConfig) -> tuple[jax.Array, ...]:
+    """:func:`trajectory_kinematics` as one traced program over ``t (N,)``."""
     g_n = jnp.array([0.0, 0.0, -cfg.gravity])
 
     def one(tt: jax.Array) -> tuple[jax.Array, ...]:
@@ -72,8 +79,10 @@ def trajectory_kinematics(
         f = C.T @ (a - g_n)
         return p, v, C, omega, f
 
-    out = jax.jit(jax.vmap(one))(jnp.asarray(t, dtype=jnp.float64))
-    return tuple(np.asarray(x) for x in out)  # type: ignore[return-value]
+    return jax.vmap(one)(t)
+
+
+_KINEMATICS = persistent_jit(_kinematics_program, static_argnames=("cfg",), name="jaxnav.sim.trajectory_kinematics")
 
 
 class Schedule(NamedTuple):
