@@ -73,7 +73,7 @@ def main() -> None:
             continue
         inputs = filter_inputs(w, arrays, run, fc.updates)
         fc = validate(inputs, fc, noise)  # "auto" discretization and the ring size, as run_filter does
-        rows.append((name, *stages(_run_filter, inputs, fc, noise)))
+        rows.append((name, *stages(_run_filter.plain, inputs, fc, noise)))
         print(f"{name}: {rows[-1][1:]}", flush=True)
     if a.grad:
         from jaxnav.tune import NoiseParams, nll_loss, stack_inputs

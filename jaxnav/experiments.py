@@ -25,6 +25,7 @@ from jaxnav.filter import (
     with_independent_noise,
 )
 from jaxnav.ins import nav_error
+from jaxnav.program_cache import persistent_jit
 from jaxnav.sim import (
     SimConfig,
     SimRun,
@@ -329,7 +330,7 @@ def run_filter_seeds(
     return stats
 
 
-_SIM = jax.jit(simulate_run, static_argnames="cfg")
+_SIM = persistent_jit(simulate_run, static_argnames=("cfg",), name="jaxnav.sim.simulate_run")
 _NAV_ERROR = jax.jit(nav_error)  # one program instead of a dozen eager ops per run (so3_log's branches)
 
 

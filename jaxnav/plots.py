@@ -10,6 +10,14 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib import ticker  # noqa: E402
+
+
+def _plain_log_labels(ax: Any) -> None:
+    """Tick labels of a log y axis as plain text (``1e−02``, ``10``) instead of mathtext
+    (``10⁻²``): parsing mathtext labels took most of a figure's time."""
+    ax.yaxis.set_major_formatter(ticker.LogFormatter())
+    ax.yaxis.set_minor_formatter(ticker.LogFormatter(labelOnlyBase=False))
 
 
 def plot_top_view(
@@ -118,6 +126,7 @@ def plot_tuning(
     for name, v in params.items():
         base = true[name] if true is not None else v[0]
         axes[1].semilogy(steps, v / base, label=name)
+    _plain_log_labels(axes[1])
     axes[1].axhline(1.0, color="k", lw=0.8)
     axes[1].set_xlabel("step")
     axes[1].set_ylabel(f"value / {ref} value")
@@ -217,6 +226,7 @@ def plot_run_figures(out: Path, name: str, features: str, t: np.ndarray, results
     for meth in ("ins", "epipolar", "threeview", "trifocal"):
         if meth in results and results[meth].finite:
             ax.semilogy(t, np.maximum(results[meth].pos_err, 1e-4), lw=1.2, color=col[meth], label=meth)
+    _plain_log_labels(ax)
     finish(fig, ax, "position error [m]", "position error (no alignment)", "position_error.png", 8, grid="both")
     return paths
 
@@ -226,6 +236,7 @@ def _finish_log_panels(fig: Any, axes: Any, title: str, path: Path, ncol: int) -
     last; save at 110 dpi and close.  Returns ``path``."""
     for ax in axes:
         ax.set_yscale("log")
+        _plain_log_labels(ax)
         ax.grid(alpha=0.3, which="both")
     axes[0].set_title(title)
     axes[0].legend(fontsize=7, ncol=ncol, loc="upper left")

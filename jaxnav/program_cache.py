@@ -24,7 +24,8 @@ The key of a program is a SHA-256 over
 So the wrapped function must depend only on its arguments and on jaxnav's code: no array
 values closed over, no other mutable global state.  Falls back to plain ``jax.jit``
 
-* when no compilation cache folder is configured (the library alone writes no files),
+* when no compilation cache folder is configured (the library alone writes no files), or
+  ``$JAXNAV_PROGRAM_CACHE=off``,
 * when an argument is a tracer (the call sits inside another ``jit``, ``grad`` or
   ``vmap``: the caller's program is traced anyway),
 * when exporting or loading fails (a warning says why; the result is the same).
@@ -56,6 +57,7 @@ __all__ = ["MAX_BYTES", "persistent_jit", "program_dir", "source_digest"]
 #: size limit of the programs folder (bytes); the least recently used programs go beyond it
 MAX_BYTES = 512 * 1024**2
 _SUFFIX = ".jaxprog"
+_OFF = ("off", "0", "none", "false")
 _MEMO_ENTRIES = 4000  # file digests kept in sources.json
 #: JAX options that change what a function traces to (part of every key)
 _TRACE_OPTIONS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion",
@@ -64,7 +66,10 @@ _TRACE_OPTIONS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_r
 
 def program_dir() -> Path | None:
     """``<compilation cache folder>/programs``, or ``None`` when no compilation cache folder
-    is configured (``jax_compilation_cache_dir``, set by :func:`jaxnav.jax_setup.configure_jax`)."""
+    is configured (``jax_compilation_cache_dir``, set by :func:`jaxnav.jax_setup.configure_jax`)
+    or ``$JAXNAV_PROGRAM_CACHE`` is ``off`` (traced programs not kept; compiled ones still are)."""
+    if os.environ.get("JAXNAV_PROGRAM_CACHE", "").strip().lower() in _OFF:
+        return None
     folder = getattr(jax.config, "jax_compilation_cache_dir", None)
     return Path(folder) / "programs" if folder else None
 

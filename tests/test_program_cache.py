@@ -143,3 +143,10 @@ def test_source_digest_memo_parses_only_changed_files(tmp_path, monkeypatch):
     pc.source_digest.cache_clear()
     assert pc.source_digest(memo) == d and not calls  # every file's digest came from the memo
     pc.source_digest.cache_clear()
+
+
+def test_program_dir_follows_the_compilation_cache_and_the_switch(monkeypatch):
+    folder = jax.config.jax_compilation_cache_dir  # conftest's configure_jax set it
+    assert folder and pc.program_dir() == __import__("pathlib").Path(folder) / "programs"
+    monkeypatch.setenv("JAXNAV_PROGRAM_CACHE", "off")
+    assert pc.program_dir() is None
