@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -11,7 +12,8 @@ import numpy as np
 import pytest
 
 from jaxnav.experiments import filter_noise, simulated_batch
-from jaxnav.filter import FilterConfig
+from jaxnav.filter import FilterConfig, FilterInputs, FilterOutput
+from jaxnav.program_cache import _code_digest, persistent_jit
 from jaxnav.sim import get_preset
 from jaxnav.tune import (
     LOSSES,
@@ -25,12 +27,51 @@ from jaxnav.tune import (
     trainable_mask,
     tune,
 )
+from jaxnav.types import NavState
 
 from .conftest import require_data
 
 MEMS = get_preset("mems-loop")
 NO_GATE = FilterConfig(gate_probability=None)
 RECOVERY = TuneConfig(steps=60, learning_rate=0.15)
+#: this file's code: the key of the derivative programs below, kept on disk across test
+#: processes (jaxnav.program_cache; its own key covers only jaxnav's code)
+_HERE = _code_digest(Path(__file__).read_bytes(), __file__)[:16]
+
+
+def _losses(q: NoiseParams, inp: FilterInputs, tr: NavState, cfg: FilterConfig, names: tuple[str, ...]) -> jax.Array:
+    """The losses ``names`` of one filtered sequence, stacked (one set of compiles)."""
+    out = filter_with(q, inp, cfg)
+    return jnp.stack([finish_loss(n, jnp.divide(*loss_terms(n, out, tr))) for n in names])
+
+
+def _losses_and_output(q: NoiseParams, inp: FilterInputs, tr: NavState, cfg: FilterConfig,
+                       names: tuple[str, ...]) -> tuple[jax.Array, FilterOutput]:  # fmt: skip
+    return _losses(q, inp, tr, cfg, names), filter_with(q, inp, cfg)
+
+
+def _jvp(q: NoiseParams, v: NoiseParams, inp: FilterInputs, tr: NavState, cfg: FilterConfig,
+         names: tuple[str, ...]) -> jax.Array:  # fmt: skip
+    return jax.jvp(lambda x: _losses(x, inp, tr, cfg, names), (q,), (v,))[1]
+
+
+def _vjp(q: NoiseParams, w: jax.Array, inp: FilterInputs, tr: NavState, cfg: FilterConfig,
+         names: tuple[str, ...]) -> NoiseParams:  # fmt: skip
+    return jax.vjp(lambda x: _losses(x, inp, tr, cfg, names), q)[1](w)[0]
+
+
+def _grad_sum(
+    q: NoiseParams, inp: FilterInputs, tr: NavState, cfg: FilterConfig, names: tuple[str, ...]
+) -> NoiseParams:
+    return jax.grad(lambda x: jnp.sum(_losses(x, inp, tr, cfg, names)))(q)
+
+
+_STATIC = ("cfg", "names")
+losses_fn = persistent_jit(_losses, static_argnames=_STATIC, name=f"tests.test_tune.losses:{_HERE}")
+fwd_fn = persistent_jit(_losses_and_output, static_argnames=_STATIC, name=f"tests.test_tune.fwd:{_HERE}")
+jvp_fn = persistent_jit(_jvp, static_argnames=_STATIC, name=f"tests.test_tune.jvp:{_HERE}")
+vjp_fn = persistent_jit(_vjp, static_argnames=_STATIC, name=f"tests.test_tune.vjp:{_HERE}")
+grad_fn = persistent_jit(_grad_sum, static_argnames=_STATIC, name=f"tests.test_tune.grad:{_HERE}")
 
 
 @pytest.fixture(scope="module")
@@ -138,16 +179,13 @@ def _gradient_check() -> None:
     _, inputs, truth = simulated_batch(MEMS.replace(duration=3.0, max_features=12), [3])
     inp, tr = jax.tree.map(lambda x: x[0], (inputs, truth))
     p = NoiseParams.from_noise(filter_noise(MEMS)).scaled(2.0)
-
-    @jax.jit
-    def losses(q: NoiseParams) -> jax.Array:
-        out = filter_with(q, inp, NO_GATE)
-        return jnp.stack([finish_loss(n, jnp.divide(*loss_terms(n, out, tr))) for n in LOSSES])
+    kw = dict(inp=inp, tr=tr, cfg=NO_GATE, names=tuple(LOSSES))
+    losses = lambda q: losses_fn(q, **kw)  # noqa: E731
+    jvp = lambda q, v: jvp_fn(q, v, **kw)  # noqa: E731
+    vjp = lambda q, w: vjp_fn(q, w, **kw)  # noqa: E731
 
     assert np.all(np.isfinite(np.asarray(losses(p))))
     rng = np.random.default_rng(0)
-    jvp = jax.jit(lambda q, v: jax.jvp(losses, (q,), (v,))[1])
-    vjp = jax.jit(lambda q, w: jax.vjp(losses, q)[1](w)[0])
     eps = 1e-4
     for _ in range(2):
         v = NoiseParams(*(jnp.asarray(x) for x in rng.standard_normal(6)))  # random walks: no tau leaves
@@ -186,14 +224,9 @@ def _gated_gradient_check() -> None:
     # every σ 30 % low: the gate rejects one of the 20 features of the two updates
     p = NoiseParams.from_noise(filter_noise(MEMS)).scaled(0.7)
     names = ("position", "nees")
-
-    def losses(q: NoiseParams, cfg: FilterConfig) -> jax.Array:
-        out = filter_with(q, inp, cfg)
-        return jnp.stack([finish_loss(n, jnp.divide(*loss_terms(n, out, tr))) for n in names])
-
-    cfg = FilterConfig()
-    fwd = jax.jit(lambda q: (losses(q, cfg), filter_with(q, inp, cfg)))
-    jvp = jax.jit(lambda q, v: jax.jvp(lambda x: losses(x, cfg), (q,), (v,))[1])
+    kw = dict(inp=inp, tr=tr, names=names)
+    fwd = lambda q: fwd_fn(q, cfg=FilterConfig(), **kw)  # noqa: E731
+    jvp = lambda q, v: jvp_fn(q, v, cfg=FilterConfig(), **kw)  # noqa: E731
     eps = 1e-4
     v = NoiseParams(*(jnp.asarray(x) for x in np.random.default_rng(1).standard_normal(6)))
     vals = {}
@@ -211,10 +244,7 @@ def _gated_gradient_check() -> None:
     np.testing.assert_allclose(np.asarray(jvp(p, v)), fd, rtol=1e-5, atol=1e-8)
 
     cheap = dict(method="epipolar", iterations=1, consensus=0, joint_gate_probability=None)
-    g = {
-        c: jax.jit(jax.grad(lambda q, c=c: jnp.sum(losses(q, FilterConfig(checkpoint=c, **cheap)))))(p)
-        for c in (True, False)
-    }
+    g = {c: grad_fn(p, cfg=FilterConfig(checkpoint=c, **cheap), **kw) for c in (True, False)}
     for a, b in zip(jax.tree.leaves(g[True]), jax.tree.leaves(g[False]), strict=True):
         assert float(a) == pytest.approx(float(b), rel=1e-9, abs=1e-15), (float(a), float(b))
     assert max(abs(float(a)) for a in jax.tree.leaves(g[True])) > 1e-3  # not a vacuous zero
