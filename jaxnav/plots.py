@@ -241,7 +241,10 @@ def _finish_log_panels(fig: Any, axes: Any, title: str, path: Path, ncol: int) -
     axes[0].set_title(title)
     axes[0].legend(fontsize=7, ncol=ncol, loc="upper left")
     axes[-1].set_xlabel("time [s]")
-    fig.tight_layout()
+    # fixed margins for the stacked panels: tight_layout measured every tick label of every
+    # log axis first (most of the figure's time); these fit the labels the panels carry
+    h = fig.get_figheight()
+    fig.subplots_adjust(left=0.11, right=0.98, top=1.0 - 0.45 / h, bottom=0.5 / h, hspace=0.12)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
