@@ -39,15 +39,19 @@ RECOVERY = TuneConfig(steps=60, learning_rate=0.15)
 _HERE = _code_digest(Path(__file__).read_bytes(), __file__)[:16]
 
 
-def _losses(q: NoiseParams, inp: FilterInputs, tr: NavState, cfg: FilterConfig, names: tuple[str, ...]) -> jax.Array:
-    """The losses ``names`` of one filtered sequence, stacked (one set of compiles)."""
-    out = filter_with(q, inp, cfg)
+def _losses_of(out: FilterOutput, tr: NavState, names: tuple[str, ...]) -> jax.Array:
+    """The losses ``names`` of one filtered sequence ``out``, stacked (one set of compiles)."""
     return jnp.stack([finish_loss(n, jnp.divide(*loss_terms(n, out, tr))) for n in names])
+
+
+def _losses(q: NoiseParams, inp: FilterInputs, tr: NavState, cfg: FilterConfig, names: tuple[str, ...]) -> jax.Array:
+    return _losses_of(filter_with(q, inp, cfg), tr, names)
 
 
 def _losses_and_output(q: NoiseParams, inp: FilterInputs, tr: NavState, cfg: FilterConfig,
                        names: tuple[str, ...]) -> tuple[jax.Array, FilterOutput]:  # fmt: skip
-    return _losses(q, inp, tr, cfg, names), filter_with(q, inp, cfg)
+    out = filter_with(q, inp, cfg)  # filtered once for both
+    return _losses_of(out, tr, names), out
 
 
 def _jvp(q: NoiseParams, v: NoiseParams, inp: FilterInputs, tr: NavState, cfg: FilterConfig,
