@@ -8,7 +8,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
@@ -21,6 +20,7 @@ from jaxnav.filter import (
     FilterOutput,
     FilterReference,
     make_schedule,
+    on_host,
     run_filter,
     with_independent_noise,
 )
@@ -46,13 +46,14 @@ FILTER_METHODS = ("ins", "epipolar", "threeview", "trifocal")
 def filter_camera(world: World) -> Camera:
     """The world's camera as the filter's :class:`~jaxnav.filter.Camera` pytree."""
     cam = world.camera
-    f = lambda x: jnp.asarray(float(x))  # noqa: E731
-    return Camera(f(cam.fx), f(cam.fy), f(cam.cx), f(cam.cy), jnp.asarray(world.R_cb), jnp.asarray(world.lever_arm))
+    f = lambda x: jax.device_put(float(x))  # noqa: E731  (weak-typed scalars, as jnp.asarray(float) gives)
+    return Camera(f(cam.fx), f(cam.fy), f(cam.cx), f(cam.cy), *jax.device_put((np.asarray(world.R_cb),
+                  np.asarray(world.lever_arm))))  # fmt: skip
 
 
 def filter_noise(cfg: SimConfig) -> FilterNoise:
     """The simulation's true noise as the filter's :class:`~jaxnav.filter.FilterNoise`."""
-    return FilterNoise(cfg.imu_noise, jnp.asarray(cfg.pixel_sigma))
+    return FilterNoise(cfg.imu_noise, jax.device_put(cfg.pixel_sigma))
 
 
 def filter_inputs(
@@ -81,17 +82,19 @@ def filter_inputs(
         sched = with_independent_noise(clean, fresh_noise_key, cfg.pixel_sigma)
     ref = None
     if reference:
-        kf = jnp.asarray(world.schedule.kf_imu)
-        ref = FilterReference(arrays.p[kf], arrays.C[kf], clean.seq_uv, clean.loop_uv)
-    P0 = jnp.asarray(initial_covariance(cfg))
-    return FilterInputs(run.nav0, P0, jnp.diff(arrays.t), run.gyro[:-1], run.accel[:-1],
-                        jnp.array([0.0, 0.0, -cfg.gravity]), filter_camera(world), sched, ref)  # fmt: skip
+        kf = np.asarray(world.schedule.kf_imu)
+        p_kf, C_kf = on_host(lambda xp, p, C: (p[kf], C[kf]), arrays.p, arrays.C)
+        ref = FilterReference(p_kf, C_kf, clean.seq_uv, clean.loop_uv)
+    P0 = jax.device_put(initial_covariance(cfg))
+    dt, gyro, accel = on_host(lambda xp, t, w, f: (xp.diff(t), w[:-1], f[:-1]), arrays.t, run.gyro, run.accel)
+    return FilterInputs(run.nav0, P0, dt, gyro, accel, jax.device_put(np.array([0.0, 0.0, -cfg.gravity])),
+                        filter_camera(world), sched, ref)  # fmt: skip
 
 
 def keyframe_truth(world: World, arrays: WorldArrays, run: SimRun) -> NavState:
     """True states (biases included) at the keyframes, leading axis ``K``."""
-    kf = jnp.asarray(world.schedule.kf_imu)
-    return NavState(arrays.p[kf], arrays.v[kf], arrays.C[kf], run.ba[kf], run.bg[kf])
+    kf = np.asarray(world.schedule.kf_imu)
+    return NavState(*on_host(lambda xp, *xs: tuple(x[kf] for x in xs), arrays.p, arrays.v, arrays.C, run.ba, run.bg))
 
 
 #: suffix of a method name that asks for the truth-Jacobian reference ("ideal EKF") of that
@@ -331,7 +334,7 @@ def run_filter_seeds(
 
 
 _SIM = persistent_jit(simulate_run, static_argnames=("cfg",), name="jaxnav.sim.simulate_run")
-_NAV_ERROR = jax.jit(nav_error)  # one program instead of a dozen eager ops per run (so3_log's branches)
+_NAV_ERROR = persistent_jit(nav_error, name="jaxnav.error_state.nav_error")  # one program, not a dozen eager ops
 
 
 def simulate_once(arrays: WorldArrays, seed: int, cfg: SimConfig) -> SimRun:

@@ -25,7 +25,8 @@ update's joint NIS and inflate the image noise of an update the model cannot exp
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -49,21 +50,36 @@ from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, triplet_update_c
 
 __all__ = [
     "METHODS", "Camera", "FilterConfig", "FilterInputs", "FilterNoise", "FilterOutput", "FilterReference",
-    "FilterSchedule", "TripletUpdate", "make_schedule", "ring_slots", "run_filter", "triplet_update", "validate",
-    "with_independent_noise",
+    "FilterSchedule", "TripletUpdate", "make_schedule", "on_host", "ring_slots", "run_filter", "triplet_update",
+    "validate", "with_independent_noise",
 ]  # fmt: skip
 
 
-def _gather_triplets(kf_uv: Array, idx: Array, slots: Array) -> Array:
-    """``(K, M, 3, 2)`` pixels of triplets ``(idx[k, 0], idx[k, 1], k)`` from ``kf_uv (K, M, 2)``."""
+def on_host(fn: Callable[..., Any], *xs: Any) -> Any:
+    """``fn(np, *xs)`` in NumPy on the host, the result moved to the device in one
+    ``jax.device_put``, for concrete ``xs``; ``fn(jnp, *xs)`` when any of them is a tracer.
+
+    For host glue (gathers, slices, ``diff``) in front of a compiled program: an eager ``jnp``
+    op, and ``jnp.asarray`` of a NumPy array, each compile or load a small program of its own
+    (in a warm process, a compilation-cache read each: issue 15); NumPy and one ``device_put``
+    need none."""
+    if not _concrete(*xs):
+        return fn(jnp, *xs)
+    return jax.device_put(fn(np, *(np.asarray(x) for x in xs)))
+
+
+def _gather_triplets(xp: Any, kf_uv: Any, idx: np.ndarray, slots: np.ndarray) -> Any:
+    """``(K, M, 3, 2)`` pixels of triplets ``(idx[k, 0], idx[k, 1], k)`` from ``kf_uv (K, M, 2)``
+    (``xp``: ``numpy`` or ``jax.numpy``, see :func:`on_host`)."""
     K = kf_uv.shape[0]
-    frames = jnp.concatenate([idx, jnp.arange(K)[:, None]], axis=1)  # (K, 3)
+    frames = xp.concatenate([idx, xp.arange(K)[:, None]], axis=1)  # (K, 3)
     return kf_uv[frames[:, None, :], slots]
 
 
 def make_schedule(schedule, kf_uv: Array, updates: str) -> FilterSchedule:  # noqa: ANN001
     """:class:`FilterSchedule` from a simulator :class:`~jaxnav.sim.Schedule` and the
-    keyframe pixels ``kf_uv (K, M, 2)`` (pure JAX in ``kf_uv``: jit/vmap it freely)."""
+    keyframe pixels ``kf_uv (K, M, 2)`` (pure JAX in ``kf_uv``: jit/vmap it freely; for a
+    concrete ``kf_uv`` the gathers run in NumPy, :func:`on_host`)."""
     first = np.asarray(schedule.kf_pass) == 0
     seq = np.asarray(schedule.seq_valid)
     loop = np.asarray(schedule.loop_valid)
@@ -76,13 +92,16 @@ def make_schedule(schedule, kf_uv: Array, updates: str) -> FilterSchedule:  # no
         do_seq, do_loop = seq, loop
     else:
         raise ValueError(f"updates must be 'sequential', 'loop' or 'both', got {updates!r}")
-    kf_uv = jnp.asarray(kf_uv)
-    seq_idx, loop_idx = jnp.asarray(schedule.seq_idx), jnp.asarray(schedule.loop_idx)
-    return FilterSchedule(
-        jnp.asarray(do_seq), seq_idx, _gather_triplets(kf_uv, seq_idx, jnp.asarray(schedule.seq_slots)),
-        jnp.asarray(schedule.seq_mask), jnp.asarray(do_loop), loop_idx,
-        _gather_triplets(kf_uv, loop_idx, jnp.asarray(schedule.loop_slots)), jnp.asarray(schedule.loop_mask),
-    )  # fmt: skip
+    seq_idx, loop_idx = np.asarray(schedule.seq_idx), np.asarray(schedule.loop_idx)
+    seq_slots, loop_slots = np.asarray(schedule.seq_slots), np.asarray(schedule.loop_slots)
+    seq_mask, loop_mask = np.asarray(schedule.seq_mask), np.asarray(schedule.loop_mask)
+
+    def build(xp: Any, uv: Any) -> tuple:
+        a = xp.asarray
+        return (a(do_seq), a(seq_idx), _gather_triplets(xp, uv, seq_idx, seq_slots), a(seq_mask), a(do_loop),
+                a(loop_idx), _gather_triplets(xp, uv, loop_idx, loop_slots), a(loop_mask))  # fmt: skip
+
+    return FilterSchedule(*on_host(build, kf_uv))
 
 
 def with_independent_noise(sched: FilterSchedule, key: Array, pixel_sigma: float | Array) -> FilterSchedule:

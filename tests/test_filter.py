@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth
-from jaxnav.filter import FilterConfig, run_filter
+from jaxnav.filter import FilterConfig, make_schedule, run_filter
 from jaxnav.ins import nav_error, run_ins
 from jaxnav.metrics import chi2_quantile
 from jaxnav.sim import simulate_run
@@ -69,3 +71,23 @@ def test_second_call_with_new_data_does_not_recompile(short_world):
     out = run_filter(inputs2, cfg, noise2)
     assert _run_filter.cache_size() == before
     assert bool(np.all(np.asarray(out.finite)))
+
+
+def test_host_glue_equals_the_traced_schedule_and_compiles_nothing(short_world, caplog):
+    """The schedule of concrete pixels (NumPy gathers and one ``device_put``) equals the one
+    traced under ``jit``, leaf for leaf and dtype for dtype; building a run's filter inputs
+    and keyframe truth compiles no program (an eager ``jnp`` op would load one each)."""
+    w, arrays, run, _, _ = _setup(short_world, clean=False)
+    host = make_schedule(w.schedule, run.kf_uv, "both")
+    traced = jax.jit(lambda uv: make_schedule(w.schedule, uv, "both"))(run.kf_uv)
+    for name, a, b in zip(host._fields, host, traced, strict=True):
+        assert isinstance(a, jax.Array) and a.dtype == b.dtype, name
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+    jax.clear_caches()  # an eager op compiled earlier in this process would not log again
+    with caplog.at_level(logging.WARNING), jax.log_compiles(True):
+        inputs = filter_inputs(w, arrays, run, "both", reference=True)
+        keyframe_truth(w, arrays, run)
+    compiles = [r.getMessage() for r in caplog.records if r.getMessage().startswith("Compiling")]
+    assert compiles == []
+    assert isinstance(inputs.dts, jax.Array) and inputs.dts.dtype == arrays.t.dtype
+    np.testing.assert_array_equal(np.asarray(inputs.dts), np.diff(np.asarray(arrays.t)))

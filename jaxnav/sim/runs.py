@@ -42,18 +42,11 @@ class WorldArrays(NamedTuple):
 
 
 def world_arrays(world: World) -> WorldArrays:
-    """Move the traced part of a world to device arrays."""
+    """Move the traced part of a world to device arrays (one ``jax.device_put``: ``jnp.asarray``
+    of a NumPy array loads a small compiled program per shape)."""
     kf = world.schedule.kf_frame
-    return WorldArrays(
-        t=jnp.asarray(world.t),
-        p=jnp.asarray(world.p),
-        v=jnp.asarray(world.v),
-        C=jnp.asarray(world.C),
-        omega=jnp.asarray(world.omega),
-        f=jnp.asarray(world.f),
-        kf_uv=jnp.asarray(world.obs_uv[kf]),
-        kf_mask=jnp.asarray(world.obs_mask[kf]),
-    )
+    host = (world.t, world.p, world.v, world.C, world.omega, world.f, world.obs_uv[kf], world.obs_mask[kf])
+    return WorldArrays(*jax.device_put(tuple(np.asarray(x) for x in host)))
 
 
 @functools.lru_cache(maxsize=8)
