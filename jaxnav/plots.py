@@ -1,16 +1,22 @@
-"""Matplotlib figures written as PNG files (headless: the Agg backend)."""
+"""Matplotlib figures written as PNG files (headless: :class:`matplotlib.figure.Figure` drawn by
+the Agg canvas, without ``pyplot``: no global figure registry to close, and a shorter import)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib import ticker
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import ticker  # noqa: E402
+
+def _subplots(*grid: int, figsize: tuple[float, float], **kw: Any) -> tuple[Figure, Any]:
+    """``plt.subplots`` without pyplot: a :class:`Figure` on an Agg canvas and its axes."""
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(*grid, **kw)
 
 
 def _plain_log_labels(ax: Any) -> None:
@@ -18,6 +24,9 @@ def _plain_log_labels(ax: Any) -> None:
     (``10⁻²``): parsing mathtext labels took most of a figure's time."""
     ax.yaxis.set_major_formatter(ticker.LogFormatter())
     ax.yaxis.set_minor_formatter(ticker.LogFormatter(labelOnlyBase=False))
+    # minor ticks at 2 and 5 of each decade (not 2-9): a tick is an artist of its own, and
+    # making them was most of the rest; 2, 5, 10, 20 still label an axis under a decade
+    ax.yaxis.set_minor_locator(ticker.LogLocator(subs=(2.0, 5.0)))
 
 
 def plot_top_view(
@@ -30,7 +39,7 @@ def plot_top_view(
     """Top view (x east, y north, m): left the world (truth, landmarks, estimates clipped to
     it), right the full extent of the estimates (INS-only drift leaves the world quickly)."""
     path = Path(path)
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
+    fig, axes = _subplots(1, 2, figsize=(13, 5.5))
     for k, ax in enumerate(axes):
         if k == 0 and landmarks is not None and len(landmarks):
             ax.scatter(landmarks[:, 0], landmarks[:, 1], s=1, c="0.75", label="landmarks",
@@ -57,7 +66,6 @@ def plot_top_view(
     axes[1].set_title(f"{title}: full extent of the estimates")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
@@ -93,7 +101,7 @@ def plot_monte_carlo(
     if runs:
         k = 3 * runs
         band = (np.sqrt(chi2_quantile(0.025, k) / k), np.sqrt(chi2_quantile(0.975, k) / k))
-    fig, axes = plt.subplots(len(_GROUPS), 1, figsize=(8.5, 12), sharex=True)
+    fig, axes = _subplots(len(_GROUPS), 1, figsize=(8.5, 12), sharex=True)
     for (name, sl, scale), ax in zip(_GROUPS, axes, strict=True):
         for k, (method, (e2, var)) in enumerate(curves.items()):
             col = f"C{k}"
@@ -116,7 +124,7 @@ def plot_tuning(
     """Loss against step (left) and each parameter against step (right), as the ratio to its
     true value when ``true`` is given, else to its initial value (log scale)."""
     path = Path(path)
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
+    fig, axes = _subplots(1, 2, figsize=(13, 4.8))
     steps = np.arange(len(loss))
     axes[0].plot(steps, loss, "k-")
     axes[0].set_xlabel("step")
@@ -135,7 +143,6 @@ def plot_tuning(
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
 
 
@@ -167,7 +174,7 @@ def plot_nees(
     from jaxnav.stats import nees_band
 
     path = Path(path)
-    fig, axes = plt.subplots(len(_NEES_BLOCKS), 1, figsize=(8.5, 14), sharex=True)
+    fig, axes = _subplots(len(_NEES_BLOCKS), 1, figsize=(8.5, 14), sharex=True)
     for (name, sl), ax in zip(_NEES_BLOCKS, axes, strict=True):
         d = sl.stop - sl.start
         lo, hi = nees_band(d, runs)
@@ -204,9 +211,8 @@ def plot_run_figures(out: Path, name: str, features: str, t: np.ndarray, results
         fig.tight_layout()
         paths.append(out / file)
         fig.savefig(paths[-1], dpi=110)
-        plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = _subplots(figsize=(8, 4))
     for m in aided:
         r = results[m]
         ax.plot(t[r.ran], r.features[r.ran], ".", ms=4, color=col[m], label=f"{m}: handed in")
@@ -214,7 +220,7 @@ def plot_run_figures(out: Path, name: str, features: str, t: np.ndarray, results
     finish(fig, ax, "features per update", f"matched features per update ({features})", "features_per_update.png",
            7 if aided else None)  # fmt: skip
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = _subplots(figsize=(8, 4))
     for m in aided:
         r = results[m]
         if len(r.update_ms):
@@ -222,7 +228,7 @@ def plot_run_figures(out: Path, name: str, features: str, t: np.ndarray, results
     finish(fig, ax, "update time [ms]", "computation time per update (one jitted update, CPU)", "update_time.png",
            8 if any(len(results[m].update_ms) for m in aided) else None)  # fmt: skip
 
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = _subplots(figsize=(8, 4))
     for meth in ("ins", "epipolar", "threeview", "trifocal"):
         if meth in results and results[meth].finite:
             ax.semilogy(t, np.maximum(results[meth].pos_err, 1e-4), lw=1.2, color=col[meth], label=meth)
@@ -233,7 +239,7 @@ def plot_run_figures(out: Path, name: str, features: str, t: np.ndarray, results
 
 def _finish_log_panels(fig: Any, axes: Any, title: str, path: Path, ncol: int) -> Path:
     """Log y axes and grids on every panel, title and legend on the first, time label on the
-    last; save at 110 dpi and close.  Returns ``path``."""
+    last; save at 110 dpi.  Returns ``path``."""
     for ax in axes:
         ax.set_yscale("log")
         _plain_log_labels(ax)
@@ -246,5 +252,4 @@ def _finish_log_panels(fig: Any, axes: Any, title: str, path: Path, ncol: int) -
     h = fig.get_figheight()
     fig.subplots_adjust(left=0.11, right=0.98, top=1.0 - 0.45 / h, bottom=0.5 / h, hspace=0.12)
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return path
