@@ -277,6 +277,7 @@ def run_filter_seeds(
     noise: FilterNoise | None = None,
     filter_kw: dict | None = None,
     batched: bool = False,
+    start: int = 0,
 ) -> dict[tuple[str, str], FilterStats]:
     """Run every ``(mode, method)`` on every seed of one world in this process.
 
@@ -288,7 +289,10 @@ def run_filter_seeds(
     configuration together with :func:`jaxnav.batch.run_many` (one program over the batch,
     sharded over every device; e.g. the host devices of ``jaxnav.batch.configure_host_devices``
     or a GPU) instead of one :func:`~jaxnav.filter.run_filter` call per seed; the statistics
-    are the same.
+    are the same.  ``start``: begin with configuration ``start`` of the ``(mode, method)`` list
+    (modes outer, INS only left out: it runs first, once) and wrap around; workers that start
+    at different configurations compile different programs first and later load each other's
+    from the shared cache.
     """
     check_methods(tuple(methods))
     filter_kw = filter_kw or {}
@@ -313,23 +317,25 @@ def run_filter_seeds(
         if mode != "sequential" and meth != "ins":
             st.loop += _loop_rows(np.asarray(_NAV_ERROR(truth, out.nav_prior)), err, out, kf_t)
 
-    ins_done: dict[int, FilterOutput] = {}  # INS only does not depend on the update mode: once per seed
-    for mode in modes:
-        inputs = [filter_inputs(world, arrays, run, mode, fresh_noise_key=key, reference=need_ref)
-                  for run, key in zip(runs, keys, strict=True)]  # fmt: skip
-        stacked = stack_inputs(inputs) if batched else None
-        for meth in methods:
-            if meth == "ins" and ins_done:
-                outs = [ins_done[s] for s in seeds]
-            elif stacked is not None:
-                host = to_host(run_many(stacked, filter_config(meth, mode, **filter_kw), noise))
-                outs = [jax.tree.map(lambda x, b=b: x[b], host) for b in range(len(seeds))]
-            else:
-                outs = [run_filter(inp, filter_config(meth, mode, **filter_kw), noise) for inp in inputs]
-            if meth == "ins":
-                ins_done = dict(zip(seeds, outs, strict=True))
+    # INS only does not depend on the update mode: once per seed (first, in modes[0]) for all modes
+    configs = [(mode, meth) for mode in modes for meth in methods if meth != "ins"]
+    configs = configs[start % max(len(configs), 1) :] + configs[: start % max(len(configs), 1)]
+    configs = ([(modes[0], "ins")] if "ins" in methods else []) + configs
+    mode_inputs: dict[str, tuple[list[FilterInputs], FilterInputs | None]] = {}
+    for mode, meth in configs:
+        if mode not in mode_inputs:
+            inputs = [filter_inputs(world, arrays, run, mode, fresh_noise_key=key, reference=need_ref)
+                      for run, key in zip(runs, keys, strict=True)]  # fmt: skip
+            mode_inputs[mode] = (inputs, stack_inputs(inputs) if batched else None)
+        inputs, stacked = mode_inputs[mode]
+        if stacked is not None:
+            host = to_host(run_many(stacked, filter_config(meth, mode, **filter_kw), noise))
+            outs = [jax.tree.map(lambda x, b=b: x[b], host) for b in range(len(seeds))]
+        else:
+            outs = [run_filter(inp, filter_config(meth, mode, **filter_kw), noise) for inp in inputs]
+        for m in modes if meth == "ins" else (mode,):
             for seed, truth, out in zip(seeds, truths, outs, strict=True):
-                add(mode, meth, seed, truth, out)
+                add(m, meth, seed, truth, out)
     return stats
 
 
@@ -381,8 +387,8 @@ def _worker(args: tuple) -> dict:
     from jaxnav.jax_setup import configure_jax
 
     configure_jax()  # float64 and the parent's compilation cache (JAXNAV_CACHE_DIR is inherited)
-    cfg, seeds, methods, modes, indep, batched = args
-    return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep, batched=batched)
+    cfg, seeds, methods, modes, indep, batched, start = args
+    return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep, batched=batched, start=start)
 
 
 def monte_carlo_filter(
@@ -400,12 +406,17 @@ def monte_carlo_filter(
     """The Monte Carlo of the filter: every ``(mode, method)`` over ``seeds``, in ``workers``
     processes, folded into one :class:`FilterStats` per ``(mode, method)``.
 
-    Each worker process compiles every configuration once and filters its chunks of ``chunk``
-    seeds (:func:`run_filter_seeds`): one run at a time by default (a single run keeps the
-    unbatched path, and batched LAPACK under ``vmap`` was seen to deadlock on small CPU
-    machines, README "Notes"), or with ``batched=True`` each chunk as one batch through
-    :func:`jaxnav.batch.run_many` (sharded over the process's devices: the way to use a GPU or
-    several host devices).  ``workers=1`` runs in this process.
+    Each worker process filters its chunks of ``chunk`` seeds (:func:`run_filter_seeds`): one
+    run at a time by default (a single run keeps the unbatched path, and batched LAPACK under
+    ``vmap`` was seen to deadlock on small CPU machines, README "Notes"), or with
+    ``batched=True`` each chunk as one batch through :func:`jaxnav.batch.run_many` (sharded
+    over the process's devices: the way to use a GPU or several host devices).  ``workers=1``
+    runs in this process.
+
+    A chunk runs every configuration in turn; chunk ``i`` starts at configuration
+    ``i n / workers`` of the ``n``.  So at first each worker compiles its own share, and later
+    loads the others' from the shared compilation cache, instead of every worker compiling
+    the same programs at the same time (README, issue 15's table: ``jaxnav simulate`` cold).
     """
     seeds = np.asarray(seeds, dtype=np.int64)
     if len(seeds) < 1:
@@ -431,7 +442,11 @@ def monte_carlo_filter(
     import multiprocessing as mp
 
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
-        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched)): len(c) for c in chunks}
+        # chunk i starts at configuration i * n / workers: at first each worker compiles its own
+        # share of the configurations, and it loads the others' from the shared cache later
+        n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates
+        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers)): len(c)
+                for i, c in enumerate(chunks)}  # fmt: skip
         for fut in cf.as_completed(futs):
             fold(fut.result(), futs[fut])
     return total

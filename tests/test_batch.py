@@ -288,6 +288,24 @@ def test_batched_monte_carlo_matches_one_run_at_a_time() -> None:
     assert one[("sequential", "epipolar")].updates > 0
 
 
+def test_monte_carlo_configuration_order_changes_nothing() -> None:
+    """Workers start at different configurations (``run_filter_seeds(start=...)``, so that
+    each compiles its own share first): the statistics of every ``(mode, method)`` are the
+    same whatever the order, INS only run once per seed and counted in every mode."""
+    from jaxnav.experiments import run_filter_seeds
+
+    kw = dict(methods=("ins", "epipolar"), modes=("sequential", "loop"), independent_noise=True)
+    first = run_filter_seeds(CFG, [0, 1], start=0, **kw)  # type: ignore[arg-type]
+    later = run_filter_seeds(CFG, [0, 1], start=1, **kw)  # type: ignore[arg-type]  (loop mode first)
+    assert list(first) == list(later) == [(m, meth) for m in kw["modes"] for meth in kw["methods"]]
+    for key, st in first.items():
+        assert st.runs == later[key].runs == 2, key
+        np.testing.assert_array_equal(later[key].err_sq, st.err_sq, err_msg=str(key))
+        np.testing.assert_array_equal(later[key].nees, st.nees, err_msg=str(key))
+        assert later[key].updates == st.updates and later[key].nis == st.nis, key
+    np.testing.assert_array_equal(first[("loop", "ins")].err_sq, first[("sequential", "ins")].err_sq)
+
+
 def test_worker_pool_matches_single_runs(reference) -> None:  # noqa: ANN001
     inputs, ref, _ = reference
     with batch.WorkerPool(2) as pool:

@@ -85,7 +85,7 @@ def _simulate_filter(  # noqa: ANN001
     print(f"[jaxnav] world '{cfg.name}': {cfg.duration:g} s, {len(sch.kf_t)} keyframes, "
           f"{int(sch.seq_valid.sum())} sequential and {int(sch.loop_valid.sum())} loop triplets; "
           f"{args.runs} runs of {', '.join(methods)} in {'/'.join(modes)} mode on {args.workers} worker(s) "
-          "(each worker compiles every configuration once first)", flush=True)  # fmt: skip
+          "(the workers share compiled programs through the cache)", flush=True)  # fmt: skip
     t1 = time.perf_counter()
 
     def progress(done: int, total: int) -> None:
