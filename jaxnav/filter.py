@@ -57,13 +57,15 @@ __all__ = [
 
 def on_host(fn: Callable[..., Any], *xs: Any) -> Any:
     """``fn(np, *xs)`` in NumPy on the host, the result moved to the device in one
-    ``jax.device_put``, for concrete ``xs``; ``fn(jnp, *xs)`` when any of them is a tracer.
+    ``jax.device_put``, for concrete ``xs``; ``fn(jnp, *xs)`` when any of them is a tracer or
+    a typed PRNG key.
 
     For host glue (gathers, slices, ``diff``) in front of a compiled program: an eager ``jnp``
     op, and ``jnp.asarray`` of a NumPy array, each compile or load a small program of its own
     (in a warm process, a compilation-cache read each: issue 15); NumPy and one ``device_put``
     need none."""
-    if not _concrete(*xs):
+    keys = any(jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key) for x in xs)
+    if keys or not _concrete(*xs):  # typed PRNG keys have no NumPy form
         return fn(jnp, *xs)
     return jax.device_put(fn(np, *(np.asarray(x) for x in xs)))
 

@@ -40,7 +40,7 @@ import numpy as np
 import optax
 from jax import Array
 
-from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter, validate
+from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, on_host, run_filter, validate
 from jaxnav.ins import nav_error
 from jaxnav.program_cache import persistent_jit
 from jaxnav.types import ImuNoise, NavState
@@ -234,10 +234,18 @@ def nees_loss(params: NoiseParams, inputs: FilterInputs, cfg: FilterConfig, trut
 
 
 def stack_inputs(items: list) -> Any:
-    """Stack a list of equal-shape pytrees (e.g. :class:`FilterInputs`) along a new axis 0."""
+    """Stack a list of equal-shape pytrees (e.g. :class:`FilterInputs`) along a new axis 0
+    (in NumPy on the host for concrete leaves, :func:`jaxnav.filter.on_host`; weakly typed
+    leaves with ``jnp.stack``, which keeps them weak: the programs they go to stay the same)."""
     if not items:
         raise ValueError("need at least one sequence")
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+
+    def stack(*xs: Any) -> Any:
+        if any(getattr(x, "weak_type", False) for x in xs):
+            return jnp.stack(xs)
+        return on_host(lambda xp, *ys: xp.stack(ys), *xs)
+
+    return jax.tree.map(stack, *items)
 
 
 @dataclass(frozen=True)
