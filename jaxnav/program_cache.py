@@ -260,8 +260,15 @@ def _export(
         out_trees.append(tree)
         return out
 
+    limit = jax.config.jax_traceback_in_locations_limit  # type: ignore[attr-defined]
     try:
-        exported = jax.export.export(jax.jit(flat))(*avals)
+        # op names but no file:line in the program's locations: otherwise an edit that only
+        # moves lines gives another module, whose compile the compilation cache misses
+        jax.config.update("jax_traceback_in_locations_limit", 0)
+        try:
+            exported = jax.export.export(jax.jit(flat))(*avals)
+        finally:
+            jax.config.update("jax_traceback_in_locations_limit", limit)
         blob = pickle.dumps(out_trees[-1])
         data = len(blob).to_bytes(8, "little") + blob + bytes(exported.serialize())
     except Exception as e:  # noqa: BLE001 - an unexportable op, a missing serializer, or a bad call

@@ -150,3 +150,42 @@ def test_program_dir_follows_the_compilation_cache_and_the_switch(monkeypatch):
     assert folder and pc.program_dir() == __import__("pathlib").Path(folder) / "programs"
     monkeypatch.setenv("JAXNAV_PROGRAM_CACHE", "off")
     assert pc.program_dir() is None
+
+
+def _halve(x: jax.Array) -> jax.Array:
+    return jnp.cos(x) * 0.5
+
+
+# the same computation, defined lines further down: a code edit that only moves lines
+
+
+def _halve_moved(x: jax.Array) -> jax.Array:
+    return jnp.cos(x) * 0.5
+
+
+def test_exported_programs_carry_no_file_lines(folder):
+    """A program's locations keep op names but no file:line, so that an edit which only moves
+    lines re-traces to the same module (the compilation cache then still holds its compile);
+    the caller's location setting is restored."""
+    limit = jax.config.jax_traceback_in_locations_limit
+    x = jnp.linspace(0.0, 1.0, 5)
+    in_tree = jax.tree.structure({"x": x})
+    avals = [jax.ShapeDtypeStruct(x.shape, x.dtype)]
+    texts = []
+    for fun in (_halve, _halve_moved):
+        prog, why = pc._export(fun, {}, in_tree, avals, folder / f"{fun.__name__}.jaxprog")
+        assert prog is not None, why
+        loaded = pc._load(folder / f"{fun.__name__}.jaxprog")
+        assert loaded is not None
+        np.testing.assert_array_equal(np.asarray(loaded([x])), np.asarray(_halve(x)))
+        exported = jax.export.deserialize(bytearray(_payload(folder / f"{fun.__name__}.jaxprog")))
+        texts.append(exported.mlir_module())
+    assert texts[0] == texts[1]
+    assert "test_program_cache.py" not in texts[0] and "cos" in texts[0]
+    assert jax.config.jax_traceback_in_locations_limit == limit
+
+
+def _payload(path) -> bytes:  # noqa: ANN001
+    """The serialized ``Exported`` of a ``.jaxprog`` file (after the length-prefixed tree)."""
+    data = path.read_bytes()
+    return data[8 + int.from_bytes(data[:8], "little") :]
