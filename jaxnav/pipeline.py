@@ -123,7 +123,7 @@ def initial_state(truth, t0: float):  # noqa: ANN001, ANN201
 def nav_state_at(at, k: int):  # noqa: ANN001, ANN201
     """:class:`~jaxnav.types.NavState` of row ``k`` of interpolated ground truth
     (:class:`jaxnav.sim.along.TruthAt`; biases zero where the dataset has none)."""
-    import jax.numpy as jnp
+    import jax
 
     from jaxnav.types import NavState
 
@@ -132,19 +132,19 @@ def nav_state_at(at, k: int):  # noqa: ANN001, ANN201
     z = np.zeros(3)
     ba = at.ba[k] if at.ba is not None else z
     bg = at.bg[k] if at.bg is not None else z
-    return NavState(jnp.asarray(at.p[k]), jnp.asarray(at.v[k]), jnp.asarray(at.C[k]), jnp.asarray(ba),
-                    jnp.asarray(bg))  # fmt: skip
+    # one device_put, not jnp.asarray per array (each loads a one-op program: jaxnav.filter.on_host)
+    return NavState(*jax.device_put(tuple(np.asarray(x) for x in (at.p[k], at.v[k], at.C[k], ba, bg))))
 
 
 def filter_camera_from(camera, R_cb: np.ndarray, lever_arm: np.ndarray):  # noqa: ANN001, ANN201
     """The filter's :class:`~jaxnav.filter.Camera` from a :class:`~jaxnav.camera.PinholeCamera`."""
-    import jax.numpy as jnp
+    import jax
 
     from jaxnav.filter import Camera
 
-    f = lambda x: jnp.asarray(float(x))  # noqa: E731
-    return Camera(f(camera.fx), f(camera.fy), f(camera.cx), f(camera.cy), jnp.asarray(np.asarray(R_cb, float)),
-                  jnp.asarray(np.asarray(lever_arm, float)))  # fmt: skip
+    f = lambda x: jax.device_put(float(x))  # noqa: E731  (weak-typed scalars, as jnp.asarray(float) gives)
+    return Camera(f(camera.fx), f(camera.fy), f(camera.cx), f(camera.cy),
+                  *jax.device_put((np.asarray(R_cb, float), np.asarray(lever_arm, float))))  # fmt: skip
 
 
 def sequence_noise(seq, *, scale: float = 1.0):  # noqa: ANN001, ANN201
@@ -174,7 +174,7 @@ def filter_inputs_from_sequence(seq, kf_times: np.ndarray, schedule, camera, P0:
         ``(inputs, intervals, notes)``: the inputs, the :class:`ImuIntervals` and what
         :func:`clean_imu` dropped or found.
     """
-    import jax.numpy as jnp
+    import jax
 
     from jaxnav.filter import FilterInputs
 
@@ -187,10 +187,10 @@ def filter_inputs_from_sequence(seq, kf_times: np.ndarray, schedule, camera, P0:
     if P0 is None:
         P0 = initial_covariance(truth_biases=seq.truth is not None and seq.truth.ba is not None)
     n = iv.dts.size
-    inputs = FilterInputs(
-        nav0, jnp.asarray(P0), jnp.asarray(iv.dts.reshape(n)), jnp.asarray(iv.gyro.reshape(n, 3)),
-        jnp.asarray(iv.accel.reshape(n, 3)), jnp.array([0.0, 0.0, -float(seq.gravity)]), camera, schedule,
-    )  # fmt: skip
+    host = (np.asarray(P0), iv.dts.reshape(n), iv.gyro.reshape(n, 3), iv.accel.reshape(n, 3),
+            np.array([0.0, 0.0, -float(seq.gravity)]))  # fmt: skip
+    P0d, dts, gyro_d, accel_d, g_n = jax.device_put(host)  # one device_put: jaxnav.filter.on_host
+    inputs = FilterInputs(nav0, P0d, dts, gyro_d, accel_d, g_n, camera, schedule)
     return inputs, iv, notes
 
 
@@ -401,17 +401,23 @@ def time_updates(ep: Episode, cfg, out, *, max_updates: int | None = None) -> tu
         ks = ks[:max_updates]
     if len(ks) == 0:
         return np.zeros(0), np.zeros(0, np.int64)
+    from scipy.linalg import block_diag
+
     f = _update_fn(cfg)
-    P = jnp.asarray(out.P)
-    pose = np.array([0, 1, 2, 6, 7, 8])
+    # each update's arguments are gathered in NumPy and moved in one device_put (eager jnp ops
+    # would each load a program: jaxnav.filter.on_host)
+    P, p_kf, C_kf = np.asarray(out.P), np.asarray(out.nav.p), np.asarray(out.nav.C)
+    nav_prior = jax.tree.map(np.asarray, out.nav_prior)
+    uv, mask, idx = np.asarray(sched.seq_uv), np.asarray(sched.seq_mask), np.asarray(sched.seq_idx)
+    sigma = jnp.asarray(ep.noise.pixel_sigma)
+    pose = np.ix_([0, 1, 2, 6, 7, 8], [0, 1, 2, 6, 7, 8])
 
     def args(k: int) -> tuple:
-        i1, i2 = (int(x) for x in np.asarray(sched.seq_idx[k]))
-        joint = jax.scipy.linalg.block_diag(P[k - 1], P[i2][pose][:, pose], P[i1][pose][:, pose])
-        nav = jax.tree.map(lambda a: a[k], out.nav_prior)
-        return (ep.inputs.camera, jnp.asarray(ep.noise.pixel_sigma), nav, joint,
-                jnp.asarray(out.nav.p)[jnp.array([i1, i2])], jnp.asarray(out.nav.C)[jnp.array([i1, i2])],
-                sched.seq_uv[k], sched.seq_mask[k])  # fmt: skip
+        i1, i2 = (int(x) for x in idx[k])
+        joint = block_diag(P[k - 1], P[i2][pose], P[i1][pose])
+        nav = jax.tree.map(lambda a: a[k], nav_prior)
+        host = (nav, joint, p_kf[[i1, i2]], C_kf[[i1, i2]], uv[k], mask[k])
+        return (ep.inputs.camera, sigma, *jax.device_put(host))
 
     jax.block_until_ready(f(*args(int(ks[0]))))  # compile and warm up
     jax.block_until_ready(f(*args(int(ks[0]))))

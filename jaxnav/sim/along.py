@@ -320,12 +320,13 @@ def build_schedule(
 
 
 def to_filter_schedule(arrays: dict[str, np.ndarray]) -> FilterSchedule:
-    """:class:`~jaxnav.filter.FilterSchedule` (``jnp`` arrays) from :func:`build_schedule`'s arrays."""
-    import jax.numpy as jnp
+    """:class:`~jaxnav.filter.FilterSchedule` (device arrays, one ``device_put``) from
+    :func:`build_schedule`'s arrays."""
+    import jax
 
     from jaxnav.filter import FilterSchedule
 
-    return FilterSchedule(**{k: jnp.asarray(v) for k, v in arrays.items()})
+    return FilterSchedule(**jax.device_put({k: np.asarray(v) for k, v in arrays.items()}))
 
 
 def id_loop_finder(
