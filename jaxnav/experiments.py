@@ -45,10 +45,9 @@ FILTER_METHODS = ("ins", "epipolar", "threeview", "trifocal")
 
 def filter_camera(world: World) -> Camera:
     """The world's camera as the filter's :class:`~jaxnav.filter.Camera` pytree."""
-    cam = world.camera
-    f = lambda x: jax.device_put(float(x))  # noqa: E731  (weak-typed scalars, as jnp.asarray(float) gives)
-    return Camera(f(cam.fx), f(cam.fy), f(cam.cx), f(cam.cy), *jax.device_put((np.asarray(world.R_cb),
-                  np.asarray(world.lever_arm))))  # fmt: skip
+    from jaxnav.pipeline import filter_camera_from
+
+    return filter_camera_from(world.camera, world.R_cb, world.lever_arm)
 
 
 def filter_noise(cfg: SimConfig) -> FilterNoise:
@@ -319,7 +318,8 @@ def run_filter_seeds(
 
     # INS only does not depend on the update mode: once per seed (first, in modes[0]) for all modes
     configs = [(mode, meth) for mode in modes for meth in methods if meth != "ins"]
-    configs = configs[start % max(len(configs), 1) :] + configs[: start % max(len(configs), 1)]
+    r = start % len(configs) if configs else 0
+    configs = configs[r:] + configs[:r]
     configs = ([(modes[0], "ins")] if "ins" in methods else []) + configs
     mode_inputs: dict[str, tuple[list[FilterInputs], FilterInputs | None]] = {}
     for mode, meth in configs:

@@ -174,6 +174,7 @@ class _Program:
     """A deserialized (or freshly exported) program: ``jax.jit`` of its ``call``."""
 
     def __init__(self, exported: jax.export.Exported, out_tree: Any) -> None:
+        self.exported = exported
         self.call = jax.jit(exported.call)
         self.out_tree = out_tree
 

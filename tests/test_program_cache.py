@@ -178,14 +178,7 @@ def test_exported_programs_carry_no_file_lines(folder):
         loaded = pc._load(folder / f"{fun.__name__}.jaxprog")
         assert loaded is not None
         np.testing.assert_array_equal(np.asarray(loaded([x])), np.asarray(_halve(x)))
-        exported = jax.export.deserialize(bytearray(_payload(folder / f"{fun.__name__}.jaxprog")))
-        texts.append(exported.mlir_module())
+        texts.append(loaded.exported.mlir_module())
     assert texts[0] == texts[1]
     assert "test_program_cache.py" not in texts[0] and "cos" in texts[0]
     assert jax.config.jax_traceback_in_locations_limit == limit
-
-
-def _payload(path) -> bytes:  # noqa: ANN001
-    """The serialized ``Exported`` of a ``.jaxprog`` file (after the length-prefixed tree)."""
-    data = path.read_bytes()
-    return data[8 + int.from_bytes(data[:8], "little") :]
