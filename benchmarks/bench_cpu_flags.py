@@ -3,19 +3,23 @@
 Run: ``python benchmarks/bench_cpu_flags.py`` (``--duration``, ``--repeats``).
 
 XLA reads ``XLA_FLAGS`` once, when its CPU backend starts, so each flag set runs in a child
-process of its own (no persistent compilation cache: compile times are measured).  Both
-children filter the same ``paper-loop`` run (seed 0, sequential triplets) and print, per
-configuration, the first call (compile + run) and the median of ``--repeats`` warm calls.
+process of its own (no persistent compilation cache: compile times are measured).  Every
+child filters the same ``paper-loop`` run (seed 0, sequential triplets) and prints, per
+configuration, the first call (compile + run) and the median of ``--repeats`` warm calls;
+the last configuration is ``jax.grad`` of :func:`jaxnav.tune.nll_loss` (the default trifocal
+filter) over two ``--grad-duration`` s runs (seeds 0, 1), as ``jaxnav tune`` evaluates it.
 The flag sets:
 
 * ``jaxnav``: :data:`jaxnav.jax_setup.CPU_FLAGS` (what every jaxnav command and test sets);
-* ``xla-default``: only ``--xla_cpu_multi_thread_eigen=false`` (XNNPACK/YNNPACK on, XLA's
-  default).
+* ``fusion-emitters``: the same with XLA's MLIR fusion emitters on (XLA's default for them);
+* ``xla-default``: only ``--xla_cpu_multi_thread_eigen=false`` (XNNPACK/YNNPACK and the
+  fusion emitters on, XLA's default).
 
-The table gives each configuration's run time under both flag sets, their ratio, the largest
-difference of the estimated positions between the two (the flags change which kernels run,
-not the math), and the plain-NumPy reference filter (``tests/reference/numpy_filter.py``, run
-in the ``jaxnav`` child) on the same inputs for the default configuration.
+The table gives each configuration's run time and first call under every flag set, the
+largest difference of the estimated positions from the ``jaxnav`` set's (the flags change
+which kernels run, not the math; for the gradient, of its largest component, relative), and
+the plain-NumPy reference filter (``tests/reference/numpy_filter.py``, run in the ``jaxnav``
+child) on the same inputs for the default configuration.
 """
 
 from __future__ import annotations
@@ -35,7 +39,10 @@ CONFIGS = {
 }
 
 
-def _child(duration: float, repeats: int, numpy: bool) -> None:
+GRAD = "trifocal, jax.grad of the NLL"
+
+
+def _child(duration: float, repeats: int, numpy: bool, grad_duration: float) -> None:
     import statistics
     import time
 
@@ -44,8 +51,9 @@ def _child(duration: float, repeats: int, numpy: bool) -> None:
 
     jax.config.update("jax_enable_x64", True)
     from jaxnav.experiments import filter_inputs, filter_noise, simulate_once
-    from jaxnav.filter import FilterConfig, run_filter
+    from jaxnav.filter import FilterConfig, run_filter, validate
     from jaxnav.sim import cached_world, get_preset
+    from jaxnav.tune import NoiseParams, nll_loss, stack_inputs
 
     cfg = get_preset("paper-loop").replace(duration=duration)
     world, arrays = cached_world(cfg)
@@ -63,6 +71,24 @@ def _child(duration: float, repeats: int, numpy: bool) -> None:
             jax.block_until_ready(run_filter(inputs, fc, noise))
             ts.append(time.perf_counter() - t0)
         res["configs"][name] = {"first_s": first, "run_s": statistics.median(ts), "p": np.asarray(out.nav.p).tolist()}
+    if grad_duration > 0:
+        gcfg = cfg.replace(duration=grad_duration)
+        gworld, garrays = cached_world(gcfg)
+        batch = stack_inputs([filter_inputs(gworld, garrays, simulate_once(garrays, s, gcfg), "sequential")
+                              for s in (0, 1)])  # fmt: skip
+        params = NoiseParams.from_noise(filter_noise(gcfg))
+        fc = validate(batch, FilterConfig(), params.to_noise(), batched=True)
+        g = jax.jit(jax.grad(lambda q, b: nll_loss(q, b, fc)))  # the inputs as arguments, as jaxnav.tune does
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(g(params, batch))
+        first = time.perf_counter() - t0
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(g(params, batch))
+            ts.append(time.perf_counter() - t0)
+        leaves = np.concatenate([np.ravel(x) for x in jax.tree.leaves(out)])
+        res["configs"][GRAD] = {"first_s": first, "run_s": statistics.median(ts), "p": leaves.tolist()}
     if numpy:
         sys.path.insert(0, str(ROOT))
         from tests.reference import numpy_filter as nf
@@ -77,25 +103,29 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=100.0, help="s of paper-loop")
     ap.add_argument("--repeats", type=int, default=5, help="warm calls per configuration (median)")
+    ap.add_argument("--grad-duration", type=float, default=12.0, help="s of each gradient run (0: no gradient)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--numpy", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
-        _child(a.duration, a.repeats, a.numpy)
+        _child(a.duration, a.repeats, a.numpy, a.grad_duration)
         return
     import numpy as np
 
     from jaxnav.cli.common import print_table
     from jaxnav.jax_setup import CPU_FLAGS
 
+    emitters = dict(CPU_FLAGS, xla_cpu_use_fusion_emitters="true")
     sets = {
         "jaxnav": " ".join(f"--{k}={v}" for k, v in CPU_FLAGS.items()),
+        "fusion-emitters": " ".join(f"--{k}={v}" for k, v in emitters.items()),
         "xla-default": "--xla_cpu_multi_thread_eigen=false",
     }
     res = {}
     for name, flags in sets.items():
         env = dict(os.environ, XLA_FLAGS=flags, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-        cmd = [sys.executable, __file__, "--child", "--duration", str(a.duration), "--repeats", str(a.repeats)]
+        cmd = [sys.executable, __file__, "--child", "--duration", str(a.duration), "--repeats", str(a.repeats),
+               "--grad-duration", str(a.grad_duration)]  # fmt: skip
         cmd += ["--numpy"] if name == "jaxnav" else []
         print(f"[bench_cpu_flags] {name}: XLA_FLAGS={flags}", flush=True)
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
@@ -103,16 +133,20 @@ def main() -> None:
         if r.returncode != 0 or not line:
             raise SystemExit(f"child {name} failed:\n{r.stderr[-3000:]}")
         res[name] = json.loads(line[0][len("RESULT ") :])
-    rows = [("configuration", "jaxnav run [s]", "XLA default run [s]", "ratio", "first call jaxnav / XLA [s]",
-             "max |Δp| [m]")]  # fmt: skip
-    for c in CONFIGS:
-        j, x = res["jaxnav"]["configs"][c], res["xla-default"]["configs"][c]
-        dp = float(np.max(np.abs(np.asarray(j["p"]) - np.asarray(x["p"]))))
-        rows.append((c, f"{j['run_s']:.3f}", f"{x['run_s']:.3f}", f"{x['run_s'] / j['run_s']:.2f}x",
-                     f"{j['first_s']:.1f} / {x['first_s']:.1f}", f"{dp:.1e}"))  # fmt: skip
+    names = list(sets)
+    rows = [("configuration", *(f"{n} run [s]" for n in names), "first call " + " / ".join(names) + " [s]",
+             "max |Δ| vs jaxnav")]  # fmt: skip
+    for c in res["jaxnav"]["configs"]:
+        j = res["jaxnav"]["configs"][c]
+        ref = np.asarray(j["p"])
+        scale = float(np.max(np.abs(ref))) if c == GRAD else 1.0  # the gradient: relative to its largest entry
+        dp = max(float(np.max(np.abs(np.asarray(res[n]["configs"][c]["p"]) - ref))) / scale for n in names[1:])
+        rows.append((c, *(f"{res[n]['configs'][c]['run_s']:.3f}" for n in names),
+                     " / ".join(f"{res[n]['configs'][c]['first_s']:.1f}" for n in names),
+                     f"{dp:.1e}" + (" (rel.)" if c == GRAD else " m")))  # fmt: skip
     t_np = res["jaxnav"]["numpy_s"]
     tri = res["jaxnav"]["configs"]["trifocal (default)"]["run_s"]
-    rows.append(("NumPy reference (default config)", f"{t_np:.3f}", "-", f"{t_np / tri:.1f}x JAX", "-", "-"))
+    rows.append(("NumPy reference (default config)", f"{t_np:.3f}", f"{t_np / tri:.1f}x jaxnav's", *["-"] * len(names)))
     print(f"\n{a.duration:g} s paper-loop, median of {a.repeats} warm calls, one process per flag set\n")
     print_table(rows)
 

@@ -14,6 +14,10 @@ XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not nam
   15×15 and 27×27 matrices, a few hundred feature slots); a library call per such op costs
   more than XLA's own emitted loop (``benchmarks/bench_cpu_flags.py`` compares the two flag
   sets; its figures are in the README).
+* ``--xla_cpu_use_fusion_emitters=false``: XLA's elemental IR emitter for the loop fusions
+  instead of the MLIR fusion emitters.  The filter's programs hold hundreds of small
+  fusions; emitting them through MLIR took a third to a half of their compile time, and the
+  code they run is as fast (the same benchmark, README "Notes").
 
 The flags take effect only before JAX starts its CPU backend, and they are part of the
 persistent cache's key (programs compiled under other flags are not reused).
@@ -56,6 +60,7 @@ CPU_FLAGS: dict[str, str] = {
     "xla_cpu_multi_thread_eigen": "false",
     "xla_cpu_use_xnnpack": "false",
     "xla_cpu_experimental_ynn_fusion_type": "",
+    "xla_cpu_use_fusion_emitters": "false",
 }
 
 
