@@ -289,7 +289,7 @@ def run_filter_seeds(
     sharded over every device; e.g. the host devices of ``jaxnav.batch.configure_host_devices``
     or a GPU) instead of one :func:`~jaxnav.filter.run_filter` call per seed; the statistics
     are the same.  ``start``: begin with configuration ``start`` of the ``(mode, method)`` list
-    (modes outer, INS only left out: it runs first, once) and wrap around; workers that start
+    (methods outer, INS only left out: it runs first, once) and wrap around; workers that start
     at different configurations compile different programs first and later load each other's
     from the shared cache.
     """
@@ -316,8 +316,10 @@ def run_filter_seeds(
         if mode != "sequential" and meth != "ins":
             st.loop += _loop_rows(np.asarray(_NAV_ERROR(truth, out.nav_prior)), err, out, kf_t)
 
-    # INS only does not depend on the update mode: once per seed (first, in modes[0]) for all modes
-    configs = [(mode, meth) for mode in modes for meth in methods if meth != "ins"]
+    # INS only does not depend on the update mode: once per seed (first, in modes[0]) for all
+    # modes; the other configurations methods outer, so that when workers split them, each
+    # share mixes the cheaper sequential programs with the loop-mode ones (two traced updates)
+    configs = [(mode, meth) for meth in methods if meth != "ins" for mode in modes]
     r = start % len(configs) if configs else 0
     configs = configs[r:] + configs[:r]
     configs = ([(modes[0], "ins")] if "ins" in methods else []) + configs
@@ -417,6 +419,8 @@ def monte_carlo_filter(
     ``i n / workers`` of the ``n``.  So at first each worker compiles its own share, and later
     loads the others' from the shared compilation cache, instead of every worker compiling
     the same programs at the same time (README, issue 15's table: ``jaxnav simulate`` cold).
+    With a persistent compilation cache, the programs every worker runs first (simulator,
+    keyframe truth, INS only) are run once here while the workers start.
     """
     seeds = np.asarray(seeds, dtype=np.int64)
     if len(seeds) < 1:
@@ -447,6 +451,13 @@ def monte_carlo_filter(
         n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates
         futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers)): len(c)
                 for i, c in enumerate(chunks)}  # fmt: skip
+        if jax.config.jax_compilation_cache_dir:
+            # while the workers start (spawn, imports, the world), this process runs what every
+            # worker runs first: the simulator, the keyframe truth and INS only, on one seed.
+            # Cold, that puts those programs in the shared cache once instead of every worker
+            # compiling them at the same time; warm, it loads them.  The results are not used.
+            warm = ("ins",) if "ins" in methods and not batched else ()
+            run_filter_seeds(cfg, seeds[:1], warm, modes[:1], independent_noise=independent_noise, batched=batched)
         for fut in cf.as_completed(futs):
             fold(fut.result(), futs[fut])
     return total
