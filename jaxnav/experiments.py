@@ -451,7 +451,7 @@ def monte_carlo_filter(
         n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates
         futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers)): len(c)
                 for i, c in enumerate(chunks)}  # fmt: skip
-        if jax.config.jax_compilation_cache_dir:
+        if getattr(jax.config, "jax_compilation_cache_dir", None):  # a persistent cache in this process
             # while the workers start (spawn, imports, the world), this process runs what every
             # worker runs first: the simulator, the keyframe truth and INS only, on one seed.
             # Cold, that puts those programs in the shared cache once instead of every worker
