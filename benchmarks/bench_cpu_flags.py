@@ -1,6 +1,6 @@
 """jaxnav's XLA:CPU flags against XLA's defaults (issue 15; ``jaxnav.jax_setup.CPU_FLAGS``).
 
-Run: ``python benchmarks/bench_cpu_flags.py`` (``--duration``, ``--repeats``).
+Run: ``python benchmarks/bench_cpu_flags.py`` (``--duration``, ``--repeats``, ``--grad-duration``).
 
 XLA reads ``XLA_FLAGS`` once, when its CPU backend starts, so each flag set runs in a child
 process of its own (no persistent compilation cache: compile times are measured).  Every
