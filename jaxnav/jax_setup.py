@@ -12,12 +12,13 @@ XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not nam
 * ``--xla_cpu_use_xnnpack=false --xla_cpu_experimental_ynn_fusion_type=``: no XNNPACK/YNNPACK
   library calls for dots and elementwise fusions.  The filter's operands are tiny (3-vectors,
   15×15 and 27×27 matrices, a few hundred feature slots); a library call per such op costs
-  more than XLA's own emitted loop (``benchmarks/bench_cpu_flags.py`` compares the two flag
-  sets; its figures are in the README).
+  more than XLA's own emitted loop (``benchmarks/bench_cpu_flags.py`` compares the flag
+  sets; its figures are in the README, "Numbers").
 * ``--xla_cpu_use_fusion_emitters=false``: XLA's elemental IR emitter for the loop fusions
   instead of the MLIR fusion emitters.  The filter's programs hold hundreds of small
   fusions; emitting them through MLIR took a third to a half of their compile time, and the
-  code they run is as fast (the same benchmark, README "Notes").
+  run time moved by a few per cent at most, either way (``benchmarks/bench_compile.py`` and
+  the same benchmark; README, "Numbers").
 
 The flags take effect only before JAX starts its CPU backend, and they are part of the
 persistent cache's key (programs compiled under other flags are not reused).
