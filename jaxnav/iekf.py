@@ -10,7 +10,7 @@ N = 1000).  Instead each feature is whitened with the Cholesky factor of its own
     A = Σ_i H̃_iᵀ H̃_i,     b = Σ_i H̃_iᵀ z̃_i                       O(N r n²)
     P⁺ = (P⁻¹ + A)⁻¹ = L (I + Lᵀ A L)⁻¹ Lᵀ,    δX = P⁺ b              O(n³)
 
-with ``P = L Lᵀ`` an eigen square root, so no ``P⁻¹`` is needed (``P`` may be singular right
+with ``P = L Lᵀ`` a square root (:func:`prior_sqrt`), so no ``P⁻¹`` is needed (``P`` may be singular right
 after a stochastic clone).  This square-root form is as stable as the Joseph form and is
 positive semi-definite by construction: ``P⁺ = Wᵀ W`` with ``W = chol(I + LᵀAL)⁻¹ Lᵀ``, even
 when a row's noise is tiny and ``A`` has entries of 1e17 (a Joseph form built from
@@ -20,7 +20,11 @@ comes from Woodbury, ``zᵀ S⁻¹ z = z̃ᵀ z̃ − bᵀ P⁺ b``; the NIS of 
 
 All small per-feature factorizations are written out in closed form (``r ≤ 4``), so that no
 batched LAPACK kernel runs under ``vmap`` (jaxlib's batched LAPACK was seen to deadlock on
-this 2-core machine).
+this 2-core machine), and the ``n × n`` ones are plain XLA loops (:mod:`jaxnav.linalg`):
+with no LAPACK call in it, XLA:CPU compiles each into one kernel (``jaxnav.jax_setup``).
+A feature's Jacobian may hold only the state columns it can be nonzero in (``spans``,
+:func:`select`); ``A`` and ``b`` are then ``k × k`` and ``k`` (``k = 18`` of ``n = 27`` in the
+filter), which saves most of the products with ``H``.
 """
 
 from __future__ import annotations
@@ -32,8 +36,22 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from jaxnav.linalg import cholesky, lower_solve_dense, psd_sqrt
 from jaxnav.smallmat import mm, mmt, tmm
 from jaxnav.stats import chi2_quantile
+
+#: column spans ``((start, stop), ...)`` of the state that a Jacobian holds (``None``: all)
+Spans = tuple[tuple[int, int], ...] | None
+
+
+def select(x: Array, spans: Spans, axis: int = -1) -> Array:
+    """The entries of ``x`` along ``axis`` in ``spans`` (static slices, concatenated; no gather);
+    ``x`` itself for ``spans = None``."""
+    if spans is None:
+        return x
+    ax = axis % x.ndim
+    parts = [jax.lax.slice_in_dim(x, a, b, axis=ax) for a, b in spans]
+    return parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=ax)
 
 
 class UpdateResult(NamedTuple):
@@ -148,16 +166,24 @@ def leave_one_out_corrections(P_post: ArrayLike, H: ArrayLike, e: ArrayLike, R: 
 
 
 def leave_one_out(
-    P_post: Array, Ht: Array, et: Array, valid: Array, *, nis: bool = True, corrections: bool = True
+    P_post: Array,
+    Ht: Array,
+    et: Array,
+    valid: Array,
+    *,
+    nis: bool = True,
+    corrections: bool = True,
+    spans: Spans = None,
 ) -> tuple[Array | None, Array | None]:
     """:func:`leave_one_out_nis` and :func:`leave_one_out_corrections` from one whitening
     (:func:`whiten`) and one ``G_i = H̃_i P⁺ H̃_iᵀ``: ``(nis (N,), corrections (N, n))``, either
-    ``None`` when not asked for.  ``Ht (N, r, n)``, ``et (N, r)``: the whitened Jacobians and
+    ``None`` when not asked for.  ``Ht (N, r, k)``, ``et (N, r)``: the whitened Jacobians (in
+    the state columns ``spans``, all ``n`` for ``None``: :func:`information_update`) and
     post-fit residuals; rows of invalid features are 0 in both outputs."""
     r = Ht.shape[1]
     eye = jnp.eye(r, dtype=P_post.dtype)
-    HP = Ht @ P_post  # (N, r, n): H̃ P⁺ (P⁺ symmetric)
-    G = mmt(HP, Ht)
+    HP = Ht @ select(P_post, spans, axis=0)  # (N, r, n): H̃ P⁺ (P⁺ symmetric)
+    G = mmt(select(HP, spans), Ht)
     Lm = small_cholesky(eye - 0.5 * (G + jnp.swapaxes(G, -1, -2)) + 1e-12 * eye)
     u = lower_solve(Lm, et[..., None])  # (N, r, 1): L⁻¹ ẽ
     out_nis = out_corr = None
@@ -197,6 +223,7 @@ def structured_update(
     *,
     mask: ArrayLike | None = None,
     gate: float | None = None,
+    spans: Spans = None,
 ) -> UpdateResult:
     """Kalman update with block-diagonal measurement noise, linear in the number of blocks.
 
@@ -208,6 +235,8 @@ def structured_update(
             for valid features.
         mask: ``(N,)`` valid features (default all).
         gate: per-feature NIS threshold (e.g. :func:`chi2_gate`); ``None`` disables gating.
+        spans: when ``H`` holds only some state columns (the others are zero), their spans
+            ``((start, stop), ...)``: ``H (N, r, k)`` with ``k`` their total (:func:`select`).
 
     Returns:
         :class:`UpdateResult`.  It equals the dense Kalman update on the stacked rows of the
@@ -218,42 +247,45 @@ def structured_update(
     z = jnp.asarray(z)
     R = jnp.asarray(R)
     valid = jnp.ones(H.shape[0], dtype=bool) if mask is None else jnp.asarray(mask, dtype=bool)
-    nis_i = feature_nis(P, H, z, R, valid)
+    nis_i = feature_nis(select(select(P, spans, 0), spans, 1), H, z, R, valid)
     used = valid if gate is None else valid & (nis_i <= gate)
     # whiten gives invalid blocks a harmless identity noise: nothing sees a zero pivot
-    res = information_update(P, whiten(H, z, R, valid), used)
+    res = information_update(P, whiten(H, z, R, valid), used, spans=spans)
     return res._replace(nis_per_feature=nis_i)
 
 
 def prior_sqrt(P: Array) -> Array:
-    """``L (n, n)`` with ``L Lᵀ = P``: the eigen square root of the symmetrized prior (valid for
-    the singular ``P`` of a fresh clone), as :func:`information_update` uses it."""
-    lam, V = jnp.linalg.eigh(0.5 * (P + P.T))
-    return V * jnp.sqrt(jnp.maximum(lam, 0.0))[None, :]
+    """``L (n, n)`` with ``L Lᵀ = P``: the semi-definite Cholesky factor of the symmetrized
+    prior (:func:`jaxnav.linalg.psd_sqrt`; valid for the singular ``P`` of a fresh clone), as
+    :func:`information_update` uses it."""
+    return psd_sqrt(0.5 * (P + P.T))
 
 
-def information_update(P: Array, w: Whitened, used: Array, L: Array | None = None) -> UpdateResult:
+def information_update(P: Array, w: Whitened, used: Array, L: Array | None = None, spans: Spans = None) -> UpdateResult:
     """The update of :func:`structured_update` from whitened features (:func:`whiten`) and the
     features ``used (N,)`` to fuse; ``nis_per_feature`` is returned as zeros (not computed).
     ``L``: :func:`prior_sqrt` of ``P`` when the caller already has it (an iterated solve
-    updates from the same prior at every step)."""
+    updates from the same prior at every step).  ``spans``: the state columns ``w.H`` holds
+    (:func:`structured_update`); ``A`` and ``b`` are then formed in those columns only and
+    ``Lᵀ A L = L_kᵀ A_k L_k`` with ``L_k`` the rows of ``L`` in them."""
     Ht, zt = w.H, w.z
-    r, n = Ht.shape[1], Ht.shape[2]
+    r, n = Ht.shape[1], P.shape[0]
     u = used.astype(P.dtype)
     A = jnp.einsum("f,fri,frj->ij", u, Ht, Ht)
     b = jnp.einsum("f,fri,fr->i", u, Ht, zt)
 
-    # square-root form: P = L Lᵀ (eigen square root, valid for a singular P after cloning),
+    # square-root form: P = L Lᵀ (psd_sqrt, valid for a singular P after cloning),
     # M = I + Lᵀ A L ≥ I, P⁺ = L M⁻¹ Lᵀ = Wᵀ W with W = chol(M)⁻¹ Lᵀ: symmetric positive
     # semi-definite by construction however large A is (measurement rows with tiny noise)
     if L is None:
         L = prior_sqrt(P)
-    M = jnp.eye(n, dtype=P.dtype) + L.T @ A @ L
-    Lm = jnp.linalg.cholesky(0.5 * (M + M.T))
-    W = jax.scipy.linalg.solve_triangular(Lm, L.T, lower=True)
+    Lk = select(L, spans, axis=0)  # (k, n)
+    M = jnp.eye(n, dtype=P.dtype) + Lk.T @ A @ Lk
+    Lm = cholesky(0.5 * (M + M.T))
+    W = lower_solve_dense(Lm, L.T)
     P_post = W.T @ W
-    dx = P_post @ b
-    nis = jnp.sum(u[:, None] * zt * zt) - b @ P_post @ b
+    dx = select(P_post, spans) @ b
+    nis = jnp.sum(u[:, None] * zt * zt) - b @ select(dx, spans)
     dof = r * jnp.sum(used)
     # log det S = log det R + log det M (determinant lemma with P = L Lᵀ)
     logdet_R = 2.0 * jnp.sum(u[:, None] * w.log_diag)

@@ -19,6 +19,16 @@ XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not nam
   fusions; emitting them through MLIR took a third to a half of their compile time, and the
   run time moved by a few per cent at most, either way (``benchmarks/bench_compile.py`` and
   the same benchmark; README, "Numbers").
+* ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=`` :data:`SMALL_LOOP_BYTES`:
+  XLA:CPU runs a program as a sequence of thunks, one per fused op, and a ``while`` loop
+  dispatches its body's thunks on every iteration.  A loop that accesses fewer bytes than
+  the threshold (by XLA's cost analysis) and holds no custom call (LAPACK) is instead
+  compiled into one kernel.  The INS step between two keyframes is 80 thunks of a few
+  hundred flops each; as one kernel the INS-only run is about twice as fast.  The small
+  dense loops of the update (:mod:`jaxnav.linalg`) go the same way.  XLA's default threshold
+  hoists none of them; far above 100 KB it also hoists the update's Gauss-Newton loop and
+  the keyframe scan, which then compile 1.5-3× longer and run slower.  A user who names
+  ``xla_backend_extra_options`` in ``XLA_FLAGS`` replaces this option with theirs.
 
 The flags take effect only before JAX starts its CPU backend, and they are part of the
 persistent cache's key (programs compiled under other flags are not reused).
@@ -56,12 +66,17 @@ def cache_dir_from_env() -> Path | None:
     return None if value.strip().lower() in _DISABLED else Path(value).expanduser()
 
 
+#: XLA:CPU compiles a ``while`` loop that accesses fewer bytes than this (its cost analysis)
+#: and holds no custom call into one kernel (module docstring)
+SMALL_LOOP_BYTES = 100_000
+
 #: XLA:CPU flags jaxnav sets (see the module docstring): flag name -> value
 CPU_FLAGS: dict[str, str] = {
     "xla_cpu_multi_thread_eigen": "false",
     "xla_cpu_use_xnnpack": "false",
     "xla_cpu_experimental_ynn_fusion_type": "",
     "xla_cpu_use_fusion_emitters": "false",
+    "xla_backend_extra_options": f"xla_cpu_small_while_loop_byte_threshold={SMALL_LOOP_BYTES}",
 }
 
 
@@ -102,4 +117,12 @@ def configure_jax(*, compile_cache: bool = True) -> str | None:
     return str(folder)
 
 
-__all__ = ["CACHE_MAX_BYTES", "CPU_FLAGS", "cache_dir_from_env", "configure_jax", "default_cache_dir", "set_cpu_flags"]
+__all__ = [
+    "CACHE_MAX_BYTES",
+    "CPU_FLAGS",
+    "SMALL_LOOP_BYTES",
+    "cache_dir_from_env",
+    "configure_jax",
+    "default_cache_dir",
+    "set_cpu_flags",
+]
