@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxnav.constraints import epipolar_residual, residual_and_jacobians, threeview_residual, trifocal_residual
+from jaxnav.constraints.analytic import full_jacobians, pose_jacobians, residual_and_pose_jacobians
 from jaxnav.constraints.autodiff import residual_and_point_jacobian
 from jaxnav.constraints.common import scale_normalized
 from jaxnav.constraints.trifocal import row_basis
@@ -99,17 +100,21 @@ def sampson_points(r: Array, D: Array, y: Array, sig: Array, mask: Array) -> Arr
 
 
 class Features(NamedTuple):
-    """Linearized features: ``r (M, rows)``, ``H1..H3 (M, rows, 15)`` (standard coordinates,
-    MATH.md §2.2), ``D (M, rows, 6)``, and the image points ``y_lin (M, 3, 2)`` and IMU
-    positions ``p_lin (3, 3)`` they were evaluated at."""
+    """Linearized features: ``r (M, rows)``, ``Hp (M, rows, 3, 6)`` the pose Jacobians
+    ``[∂r/∂δp_k | ∂r/∂φ_k]`` of views t1, t2, t3 (standard coordinates, MATH.md §2.2; the
+    velocity and bias columns of ``H_k`` are zero), ``D (M, rows, 6)``, and the image points
+    ``y_lin (M, 3, 2)`` and IMU positions ``p_lin (3, 3)`` they were evaluated at."""
 
     r: Array
-    H1: Array
-    H2: Array
-    H3: Array
+    Hp: Array
     D: Array
     y_lin: Array
     p_lin: Array
+
+    @property
+    def H(self) -> tuple[Array, Array, Array]:
+        """``H1, H2, H3 (M, rows, 15)``: the Jacobians in all 15 error-state columns."""
+        return full_jacobians(self.Hp)
 
 
 def linearize_features(
@@ -138,6 +143,7 @@ def linearize_features(
     fn = raw_residual_fn(cfg)
     kw: dict[str, Any] = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
     proj = _projects(cfg)
+    jacobians = _jacobians_fn(cfg, cam)
 
     def basis(D: Array) -> Array | None:
         return jax.vmap(row_basis)(D) if proj else None
@@ -145,23 +151,43 @@ def linearize_features(
     if truth is not None:
         yt = jnp.stack([(truth.uv[..., 0] - cam.cx) / cam.fx, (truth.uv[..., 1] - cam.cy) / cam.fy], axis=-1)
         yt = jnp.where(mask[:, None, None], yt, 0.0)
-        _, H1, H2, H3, D = residual_and_jacobians(fn, truth.p, truth.C, yt, mask=mask, **kw)
+        _, Hp, D = jacobians(truth.p, truth.C, yt, mask)
         Q = basis(D)
         r = jnp.where(mask[:, None], fn(positions, rotations, y, **kw), 0.0)
-        r, H1, H2, H3, D = _project(Q, r, H1, H2, H3, D)
-        return Features(r, H1, H2, H3, D, yt, truth.p)
+        r, Hp, D = _project(Q, r, Hp, D)
+        return Features(r, Hp, D, yt, truth.p)
     y_lin = y
     if cfg.image_points == "sampson":
-        r0, D0 = residual_and_point_jacobian(fn, positions, rotations, y, mask=mask, **kw)
+        if cfg.jacobians == "analytic":
+            r0, _, D0 = jacobians(positions, rotations, y, mask)
+        else:  # the image columns alone
+            r0, D0 = residual_and_point_jacobian(fn, positions, rotations, y, mask=mask, **kw)
         # the Sampson step needs independent rows: the trifocal rows are projected for it
         # whatever cfg.rows is (four rows have a near-singular D R_y Dᵀ, MATH.md §6.6)
         r0, D0 = _project(jax.vmap(row_basis)(D0) if cfg.method == "trifocal" else None, r0, D0)
         y_lin = sampson_points(r0, D0, y, sig, mask)
-    r, H1, H2, H3, D = residual_and_jacobians(fn, positions, rotations, y_lin, mask=mask, **kw)
+    r, Hp, D = jacobians(positions, rotations, y_lin, mask)
     if cfg.image_points == "sampson":
         r = r + mv(D, (y - y_lin).reshape(y.shape[0], 6))
-    r, H1, H2, H3, D = _project(basis(D), r, H1, H2, H3, D)
-    return Features(r, H1, H2, H3, D, y_lin, positions)
+    r, Hp, D = _project(basis(D), r, Hp, D)
+    return Features(r, Hp, D, y_lin, positions)
+
+
+def _jacobians_fn(cfg: FilterConfig, cam: Camera) -> Callable[[Array, Array, Array, Array], tuple[Array, Array, Array]]:
+    """``(positions, rotations, y, mask) -> (r, Hp, D)`` of the raw rows of
+    :func:`raw_residual_fn` with ``cam``'s extrinsics (``Hp (M, q, 3, 6)`` as in
+    :class:`Features`), in closed form or by autodiff (``cfg.jacobians``)."""
+    kw: dict[str, Any] = dict(R_cb=cam.R_cb, lever_arm=cam.lever_arm)
+    if cfg.jacobians == "analytic":
+        method, normalize = cfg.method, cfg.normalize_scale
+        return lambda p, C, y, m: residual_and_pose_jacobians(method, p, C, y, mask=m, normalize=normalize, **kw)
+    fn = raw_residual_fn(cfg)
+
+    def autodiff(p: Array, C: Array, y: Array, m: Array) -> tuple[Array, Array, Array]:
+        r, H1, H2, H3, D = residual_and_jacobians(fn, p, C, y, mask=m, **kw)
+        return r, pose_jacobians(H1, H2, H3), D
+
+    return autodiff
 
 
 def second_order_noise(

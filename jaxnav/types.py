@@ -247,6 +247,13 @@ class FilterConfig:
             (MATH.md §9.8): ``"leave_one_out"`` (default: at the iterate without that feature's
             own influence, so that its Jacobian is independent of its own image noise) or
             ``"iterate"`` (every feature at the iterate, the classic iterated EKF).
+        jacobians: how each feature's ``H`` and ``D`` are computed: ``"analytic"`` (default:
+            the closed forms of MATH.md §11, §7.2 and §8 chained through the scale
+            normalization, :mod:`jaxnav.constraints.analytic`) or ``"autodiff"``
+            (``jax.jacrev`` / ``jax.jacfwd`` of the residual,
+            :mod:`jaxnav.constraints.autodiff`).  The two agree to rounding; the analytic
+            form is several times cheaper per feature.  The second-order noise terms
+            always differentiate the residual by autodiff (Hessians).
         state_second_order: add the Gaussian second-order filter's state term
             ``½ tr(A P A P)`` to each feature's noise (:func:`jaxnav.linearize.state_second_order_noise`;
             off by default: measured to change little, MATH.md §9.8).
@@ -276,6 +283,7 @@ class FilterConfig:
     on_inconsistent: str = "inflate"
     mean_jacobian: str = "leave_one_out"
     state_second_order: bool = False
+    jacobians: str = "analytic"
     ring_slots: int | None = None
 
     @property
@@ -296,6 +304,7 @@ class FilterConfig:
         _choice("jacobians_at", self.jacobians_at, ("estimate", "truth"))
         _choice("on_inconsistent", self.on_inconsistent, ("inflate", "skip"))
         _choice("mean_jacobian", self.mean_jacobian, ("leave_one_out", "iterate"))
+        _choice("jacobians", self.jacobians, ("analytic", "autodiff"))
         if not isinstance(self.consensus, int) or isinstance(self.consensus, bool) or self.consensus < 0:
             raise ValueError(f"consensus must be an int >= 0 (rounds of the re-gate), got {self.consensus!r}")
         if self.iterations < 1:

@@ -41,11 +41,13 @@ import numpy as np
 from jax import Array
 
 from jaxnav.iekf import (
+    Spans,
     effective_noise,
     feature_nis,
     information_update,
     leave_one_out,
     prior_sqrt,
+    select,
     structured_update,
     whiten,
 )
@@ -60,7 +62,7 @@ from jaxnav.linearize import (  # noqa: F401  (re-exported: step 3 of the update
     state_second_order_noise,
 )
 from jaxnav.rotations import skew, so3_exp
-from jaxnav.smallmat import mm, mv
+from jaxnav.smallmat import mv
 from jaxnav.stats import chi2_quantile, chi2_quantile_table
 from jaxnav.types import Camera, FilterConfig, NavState
 
@@ -118,10 +120,10 @@ class UpdateInfo(NamedTuple):
 class _Loop(NamedTuple):
     """The state of an update's iteration loop (:func:`solve`, steps 4-5a): the
     features in the solve, each feature's linearization point ``dd (M, n)``, the current
-    correction and posterior, the last linear problem (``H``, ``R``, post-fit residuals ``e``),
-    the NIS and ``log det S`` at the prior linearization, the iteration within the current
-    solve, the consensus drops so far, whether the update is finished, and ``(r, H, R)`` of
-    the linearization at the prior (the first step's, reused by every restart)."""
+    correction and posterior, the last linear problem (``H (M, rows, k)`` in the columns of
+    :func:`joint_spans`, ``R``, post-fit residuals ``e``), the NIS and ``log det S`` at the
+    prior linearization, the iteration within the current solve, the consensus drops so far,
+    and whether the update is finished."""
 
     used: Array
     dd: Array
@@ -135,7 +137,6 @@ class _Loop(NamedTuple):
     it: Array
     dropped: Array
     done: Array
-    prior: tuple[Array, Array, Array]
 
 
 # ---- joint state, coordinates and injection --------------------------------------------------------
@@ -194,18 +195,27 @@ def inject_live(nav: NavState, dx: Array, invariant: bool) -> NavState:
 # ---- the update --------------------------------------------------------------------------------------
 
 
+def joint_spans(o: int) -> tuple[tuple[int, int], ...]:
+    """The columns of the joint error state that a feature's Jacobian can be nonzero in
+    (:func:`joint_jacobian`): the live ``δp`` and ``φ``, pose(t2) and pose(t1) at offset ``o``
+    (``jaxnav.iekf.select``)."""
+    return ((0, 3), (6, 9), (o, o + 12))
+
+
 def joint_jacobian(feats: Features, o: int, invariant: bool) -> Array:
-    """``H (M, rows, o + 12)`` of the joint error state ``[δx(t3) (15), (live clones, o − 15),
-    pose(t2) (6), pose(t1) (6)]`` from one triplet's :class:`Features` (zero in the live
-    clones' columns).  In invariant coordinates ``H′ = H T⁻¹``, i.e. ``H′_φ = H_φ − H_p [p]×``
-    per pose at the positions ``H`` was evaluated at (MATH.md §9.6, step 2): it annihilates
-    the constant directions of a global translation and a global rotation."""
-    Hs = [feats.H1, feats.H2, feats.H3]
+    """``H (M, rows, 18)``: the Jacobian of one triplet's :class:`Features` in the columns
+    :func:`joint_spans` of the joint error state ``[δx(t3) (15), (live clones, o − 15),
+    pose(t2) (6), pose(t1) (6)]`` (the live velocity, biases and clones do not enter a
+    residual).  In invariant coordinates ``H′ = H T⁻¹``, i.e. ``H′_φ = H_φ − H_p [p]×`` per
+    pose at the positions ``H`` was evaluated at (MATH.md §9.6, step 2): it annihilates the
+    constant directions of a global translation and a global rotation."""
+    Hp = feats.Hp  # (M, rows, 3 views, 6)
     if invariant:  # p_lin (3, 3) shared, or (M, 3, 3) one linearization point per feature
-        pl = feats.p_lin if feats.p_lin.ndim == 3 else jnp.broadcast_to(feats.p_lin, (Hs[0].shape[0], 3, 3))
-        Hs = [Hk.at[..., 6:9].add(-mm(Hk[..., 0:3], skew(pl[:, j]))) for j, Hk in enumerate(Hs)]
-    zc = jnp.zeros((*feats.H3.shape[:-1], o - 15), dtype=feats.H3.dtype)  # live clones' columns
-    return jnp.concatenate([Hs[2], zc, Hs[1][..., POSE], Hs[0][..., POSE]], axis=-1)
+        pl = feats.p_lin if feats.p_lin.ndim == 3 else jnp.broadcast_to(feats.p_lin, (Hp.shape[0], 3, 3))
+        # a row vector times [p]× is a cross product: h [p]× = h × p
+        Hphi = Hp[..., 3:] - jnp.cross(Hp[..., :3], pl[:, None, :, :])
+        Hp = jnp.concatenate([Hp[..., :3], Hphi], axis=-1)
+    return jnp.concatenate([Hp[:, :, 2], Hp[:, :, 1], Hp[:, :, 0]], axis=-1)
 
 
 def joint_gate_table(cfg: FilterConfig, rows: int, M: int) -> Array | None:
@@ -328,8 +338,8 @@ def triplet_update_carry(
         return feats.r, joint_jacobian(feats, o, invariant), R
 
     # 4-5a. the iterated solve and the consensus rounds; 5b. the joint test
-    L = solve(cfg, P, linearize, mask, loo_points)
-    test = joint_test(cfg, P, L, mask)
+    L = solve(cfg, P, linearize, mask, loo_points, joint_spans(o))
+    test = joint_test(cfg, P, L, mask, joint_spans(o))
     # 6. inject into the live state and the poses, and return to the coordinates of §2.2
     new = inject_joint(cfg, c, lay, test, loop, invariant)
     rows = residual_rows(cfg)
@@ -344,12 +354,14 @@ def solve(
     linearize: Callable[[Array], tuple[Array, Array, Array]],
     mask: Array,
     loo_points: bool,
+    spans: Spans = None,
 ) -> _Loop:
     """Steps 4-5a: the iterated solve and the consensus rounds, one ``fori_loop`` around one
     traced linearization (issue 15: program size).
 
-    ``P (n, n)`` is the joint prior; ``linearize(dd)`` gives ``(r (M, rows), H (M, rows, n),
-    R (M, rows, rows))`` of every feature at its row of the joint corrections ``dd (M, n)``.
+    ``P (n, n)`` is the joint prior; ``linearize(dd)`` gives ``(r (M, rows), H (M, rows, k),
+    R (M, rows, rows))`` of every feature at its row of the joint corrections ``dd (M, n)``,
+    ``H`` in the ``k`` state columns ``spans`` (all ``n`` for ``None``; :func:`joint_spans`).
     A solve is ``cfg.iterations`` linearizations from the prior with a fixed feature set: the
     first at the prior (its per-feature NIS gates, its NIS and log det S are reported), every
     later one at the points that ``mean_jacobian`` chooses (MATH.md §9.8, docs/consistency.md):
@@ -372,36 +384,38 @@ def solve(
     gate = None if cfg.gate_probability is None else chi2_quantile(cfg.gate_probability, rows)
     rounds = cfg.consensus if gate is not None else 0
     M, n = mask.shape[0], P.shape[0]
+    k = n if spans is None else sum(b - a for a, b in spans)
+    P_kk = select(select(P, spans, 0), spans, 1)  # the prior in the columns H holds
     zero_pts = jnp.zeros((M, n), P.dtype)
     zf = jnp.zeros((), P.dtype)
     init = _Loop(
-        used=mask, dd=zero_pts, dx=jnp.zeros(n, P.dtype), P=P, H=jnp.zeros((M, rows, n), P.dtype),
+        used=mask, dd=zero_pts, dx=jnp.zeros(n, P.dtype), P=P, H=jnp.zeros((M, rows, k), P.dtype),
         R=jnp.broadcast_to(jnp.eye(rows, dtype=P.dtype), (M, rows, rows)), e=jnp.zeros((M, rows), P.dtype),
         nis=zf, logdet=zf, it=jnp.asarray(0), dropped=jnp.asarray(0), done=jnp.asarray(False),
-        prior=(jnp.zeros((M, rows), P.dtype), jnp.zeros((M, rows, n), P.dtype), jnp.zeros((M, rows, rows), P.dtype)),
     )  # fmt: skip
 
-    sqrtP = prior_sqrt(P)  # every step updates from the same prior: one eigen square root
+    sqrtP = prior_sqrt(P)  # every step updates from the same prior: one square root
 
     def step(s: Array, L: _Loop) -> _Loop:
         def work() -> _Loop:
-            # the linearization at the prior does not depend on which features are used: the
-            # first step computes it, a restart after a consensus drop reuses it (one traced
-            # copy of linearize either way)
-            r, H, R = jax.lax.cond((L.it == 0) & (s > 0), lambda: L.prior, lambda: linearize(L.dd))
-            z = -r + jnp.einsum("frn,fn->fr", H, L.dd)
+            # a restart after a consensus drop linearizes at the prior again (dd = 0): the same
+            # values as the first step's, recomputed rather than carried through every step
+            r, H, R = linearize(L.dd)
+            z = -r + jnp.einsum("frk,fk->fr", H, select(L.dd, spans))
             used = L.used
             if gate is not None:  # the per-feature χ² gate, at the very first linearization only
-                used = jax.lax.cond(s == 0, lambda: mask & (feature_nis(P, H, z, R, mask) <= gate), lambda: used)
+                used = jax.lax.cond(s == 0, lambda: mask & (feature_nis(P_kk, H, z, R, mask) <= gate), lambda: used)
             w = whiten(H, z, R, mask)  # one whitening for the solve and the leave-one-out terms
-            res = information_update(P, w, used, sqrtP)
-            e = z - jnp.einsum("frn,n->fr", H, res.dx)
+            res = information_update(P, w, used, sqrtP, spans)
+            dx_k = select(res.dx, spans)
+            e = z - mv(H, dx_k)
             start = L.it == 0
             nis, logdet = jnp.where(start, res.nis, L.nis), jnp.where(start, res.logdet, L.logdet)
             snoop = bool(rounds) and gate is not None  # the consensus rounds need the leave-one-out NIS
             loo = corr = None
             if snoop or loo_points:  # both from one G_i = H̃_i P⁺ H̃_iᵀ of the whitened post-fit problem
-                loo, corr = leave_one_out(res.P, w.H, w.z - mv(w.H, res.dx), used, nis=snoop, corrections=loo_points)
+                loo, corr = leave_one_out(res.P, w.H, w.z - mv(w.H, dx_k), used, nis=snoop, corrections=loo_points,
+                                          spans=spans)  # fmt: skip
             if corr is not None:
                 dd = res.dx[None, :] - corr
             else:
@@ -414,11 +428,10 @@ def solve(
                 worst = jnp.argmax(loo)
                 drop = end & (loo[worst] > gate) & (L.dropped < rounds)
                 used = used.at[worst].set(used[worst] & ~drop)
-            prior = jax.tree.map(lambda a, b: jnp.where(s == 0, a, b), (r, H, R), L.prior)
             return _Loop(
                 used=used, dd=jnp.where(drop, zero_pts, dd), dx=res.dx, P=res.P, H=H, R=R, e=e, nis=nis,
                 logdet=logdet, it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype),
-                done=end & ~drop, prior=prior,
+                done=end & ~drop,
             )  # fmt: skip
 
         return jax.lax.cond(L.done, lambda: L, work)
@@ -426,12 +439,12 @@ def solve(
     return jax.lax.fori_loop(0, cfg.iterations * (rounds + 1), step, init)
 
 
-def joint_test(cfg: FilterConfig, P: Array, L: _Loop, mask: Array) -> JointTest:
+def joint_test(cfg: FilterConfig, P: Array, L: _Loop, mask: Array, spans: Spans = None) -> JointTest:
     """Step 5b: the joint NIS test of the accepted features against ``χ²(dof)`` at
     ``cfg.joint_gate_probability``, with a defined response (``cfg.on_inconsistent``):
     ``"inflate"`` solves the last linear problem again with the image noise scaled by
     ``λ = NIS/dof`` (covariance matching), ``"skip"`` leaves the state as it was.  ``P`` is
-    the joint prior, ``L`` the solve's final state."""
+    the joint prior, ``L`` the solve's final state, ``spans`` the columns ``L.H`` holds."""
     rows = residual_rows(cfg)
     dx, P_post = L.dx, L.P
     response = jnp.asarray(RESPONSE_NONE, dtype=jnp.int32)
@@ -448,8 +461,9 @@ def joint_test(cfg: FilterConfig, P: Array, L: _Loop, mask: Array) -> JointTest:
         lam = jnp.where(fails, L.nis / jnp.maximum(rows * n_used, 1), 1.0)
 
         def inflate() -> tuple[Array, Array]:
-            z = L.e + jnp.einsum("frn,n->fr", L.H, dx)
-            res = structured_update(P, L.H, z, jnp.where(mask[:, None, None], lam * L.R, L.R), mask=L.used)
+            z = L.e + mv(L.H, select(dx, spans))
+            res = structured_update(P, L.H, z, jnp.where(mask[:, None, None], lam * L.R, L.R), mask=L.used,
+                                    spans=spans)  # fmt: skip
             return res.dx, res.P
 
         dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))

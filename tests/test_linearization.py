@@ -15,10 +15,11 @@ import pytest
 
 from jaxnav.experiments import filter_camera, filter_inputs, filter_noise, keyframe_truth
 from jaxnav.filter import FilterConfig, run_filter, triplet_update
+from jaxnav.iekf import select
 from jaxnav.ins import nav_error
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
 from jaxnav.types import NavState
-from jaxnav.update import joint_jacobian, linearize_features
+from jaxnav.update import joint_jacobian, joint_spans, linearize_features
 
 SIM = jax.jit(simulate_run, static_argnames="cfg")
 # 3 px and 0.2 s keyframes: the errors-in-variables bias of the measured-point linearization
@@ -128,6 +129,7 @@ def test_invariant_jacobian_annihilates_translation_and_yaw(method, loop):
         Nu[off : off + 3, :3] = np.eye(3)  # translation: δp′ = t for every pose
         phi = 6 if off == 0 else off + 3
         Nu[phi + 2, 3] = 1.0  # yaw: φ = e₃ for every pose
+    Nu = np.asarray(select(jnp.asarray(Nu), joint_spans(o), axis=0))  # the columns H holds
     Hi = np.asarray(joint_jacobian(feats, o, invariant=True))[np.asarray(mask)]
     Hs = np.asarray(joint_jacobian(feats, o, invariant=False))[np.asarray(mask)]
     scale = np.abs(Hi).max()
