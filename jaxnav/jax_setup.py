@@ -25,9 +25,11 @@ XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not nam
   the threshold (by XLA's cost analysis) and holds no custom call (LAPACK) is instead
   compiled into one kernel.  The INS step between two keyframes is 80 thunks of a few
   hundred flops each; as one kernel the INS-only run is about twice as fast.  The small
-  dense loops of the update (:mod:`jaxnav.linalg`) go the same way.  XLA's default threshold
-  hoists none of them; far above 100 KB it also hoists the update's Gauss-Newton loop and
-  the keyframe scan, which then compile 1.5-3× longer and run slower.  A user who names
+  dense loops of the update (:mod:`jaxnav.linalg`) go the same way; the INS loop stays
+  below the threshold for 100 to 400 IMU steps per keyframe.  XLA's default threshold hoists
+  none of them.  At 1 MB it also hoists the update's Gauss-Newton loop (its bytes grow with
+  the feature slots: it stays a loop of thunks from 12 slots up), at 10 MB the keyframe scan
+  as well; the 215 s filter then compiles 1.5× longer and runs 15 % slower.  A user who names
   ``xla_backend_extra_options`` in ``XLA_FLAGS`` replaces this option with theirs.
 
 The flags take effect only before JAX starts its CPU backend, and they are part of the

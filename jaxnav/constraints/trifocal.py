@@ -195,16 +195,19 @@ def _left_null_vector(D: Array) -> Array:
     coordinates here).
     """
     G = D @ D.T
-    sub = G[_OTHER3[:, None, :, None], _OTHER3[None, :, None, :]]  # (4, 4, 3, 3) minors
-    minors = (
-        sub[..., 0, 0] * (sub[..., 1, 1] * sub[..., 2, 2] - sub[..., 1, 2] * sub[..., 2, 1])
-        - sub[..., 0, 1] * (sub[..., 1, 0] * sub[..., 2, 2] - sub[..., 1, 2] * sub[..., 2, 0])
-        + sub[..., 0, 2] * (sub[..., 1, 0] * sub[..., 2, 1] - sub[..., 1, 1] * sub[..., 2, 0])
+    g = [[G[..., a, b] for b in range(4)] for a in range(4)]  # static picks: no gather
+
+    def minor(i: int, j: int) -> Array:  # det of G without row i and column j
+        (a, b, c), (x, y, z) = _OTHER3[i], _OTHER3[j]
+        return (g[a][x] * (g[b][y] * g[c][z] - g[b][z] * g[c][y]) - g[a][y] * (g[b][x] * g[c][z] - g[b][z] * g[c][x])
+                + g[a][z] * (g[b][x] * g[c][y] - g[b][y] * g[c][x]))  # fmt: skip
+
+    # adj(G)[i, j] = (−1)^(i+j) minor(j, i); G is symmetric, so adj is too
+    adj = jnp.stack(
+        [jnp.stack([(-1.0) ** (i + j) * minor(j, i) for j in range(4)], axis=-1) for i in range(4)], axis=-2
     )
-    sign = (-1.0) ** (np.arange(4)[:, None] + np.arange(4)[None, :])
-    adj = (sign * minors).T
     j = jnp.argmax(jnp.abs(jnp.diagonal(adj)))
-    u = adj[:, j]
+    u = jnp.sum(jnp.where(jnp.arange(4) == j, adj, 0.0), axis=-1)  # column j
     n = jnp.linalg.norm(u)
     # D = 0 (no motion at all) has no preferred direction: any unit vector will do
     ok = n > jnp.finfo(D.dtype).tiny ** 0.5
@@ -217,7 +220,8 @@ def _complement_basis(u: Array) -> Array:
     m = jnp.argmax(jnp.abs(u))
     w = u + jnp.where(u[m] < 0, -1.0, 1.0) * jax.nn.one_hot(m, 4, dtype=u.dtype)
     Hh = jnp.eye(4, dtype=u.dtype) - 2.0 * jnp.outer(w, w) / (w @ w)
-    return Hh[:, jnp.asarray(_OTHER3)[m]]
+    # the columns other than m, by selects (no gather): column t is Hh's t (t < m) or t + 1
+    return jnp.stack([jnp.where(t < m, Hh[:, t], Hh[:, t + 1]) for t in range(3)], axis=-1)
 
 
 def row_basis(D: Array) -> Array:
