@@ -11,6 +11,8 @@ filter) over two ``--grad-duration`` s runs (seeds 0, 1), as ``jaxnav tune`` eva
 The flag sets:
 
 * ``jaxnav``: :data:`jaxnav.jax_setup.CPU_FLAGS` (what every jaxnav command and test sets);
+* ``thunk-loops``: the same without the small-while-loop threshold (every loop body runs
+  thunk by thunk, XLA's default);
 * ``fusion-emitters``: the same with XLA's MLIR fusion emitters on (XLA's default for them);
 * ``xla-default``: only ``--xla_cpu_multi_thread_eigen=false`` (XNNPACK/YNNPACK and the
   fusion emitters on, XLA's default).
@@ -36,6 +38,7 @@ CONFIGS = {
     "ins": {"method": "ins"},
     "trifocal (default)": {},
     "trifocal, mean_jacobian=iterate": {"mean_jacobian": "iterate"},
+    "trifocal, jacobians=autodiff": {"jacobians": "autodiff"},
 }
 
 
@@ -116,8 +119,10 @@ def main() -> None:
     from jaxnav.jax_setup import CPU_FLAGS
 
     emitters = dict(CPU_FLAGS, xla_cpu_use_fusion_emitters="true")
+    thunk_loops = {k: v for k, v in CPU_FLAGS.items() if k != "xla_backend_extra_options"}
     sets = {
         "jaxnav": " ".join(f"--{k}={v}" for k, v in CPU_FLAGS.items()),
+        "thunk-loops": " ".join(f"--{k}={v}" for k, v in thunk_loops.items()),
         "fusion-emitters": " ".join(f"--{k}={v}" for k, v in emitters.items()),
         "xla-default": "--xla_cpu_multi_thread_eigen=false",
     }
