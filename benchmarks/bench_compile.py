@@ -34,6 +34,7 @@ CONFIGS = {
     "epipolar": FilterConfig(method="epipolar"),
     "threeview": FilterConfig(method="threeview"),
     "trifocal": FilterConfig(),
+    "trifocal, jacobians=autodiff": FilterConfig(jacobians="autodiff"),
     "trifocal, loop updates": FilterConfig(updates="both"),
     "trifocal, before issue 13": FilterConfig(
         image_points="measured", coordinates="standard", mean_jacobian="iterate", joint_gate_probability=None
