@@ -3,6 +3,9 @@ against automatic differentiation of the same residuals (MATH.md §11.5, §13 it
 
 from __future__ import annotations
 
+from functools import partial
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -19,9 +22,12 @@ from tests.test_constraints import _configs
 METHODS = ["trifocal", "threeview", "epipolar"]
 
 
+@partial(jax.jit, static_argnames=("method", "normalize"))
 def _both(method: str, normalize: bool, p, C, y, Rcb, lev, mask=None):
+    """Both forms in one compiled program per method and shape (eager autodiff would compile
+    every primitive on its own)."""
     cfg = FilterConfig(method=method, normalize_scale=normalize)
-    kw = dict(R_cb=jnp.asarray(Rcb), lever_arm=jnp.asarray(lev), mask=mask)
+    kw = dict(R_cb=Rcb, lever_arm=lev, mask=mask)
     ana = residual_and_jacobians_analytic(method, p, C, y, normalize=normalize, **kw)
     ad = residual_and_jacobians(raw_residual_fn(cfg), p, C, y, **kw)
     return ana, ad

@@ -110,7 +110,10 @@ def test_sharded_batch_matches_single_device_and_is_split(tmp_path: Path, refere
         if a.dtype == bool:
             np.testing.assert_array_equal(a, ref)
         else:
-            np.testing.assert_allclose(a, ref, rtol=0, atol=1e-12)
+            # two rows per device against eight on one: XLA compiles the two batch sizes into
+            # different kernels, whose sums round differently (measured: 1.1e-12 relative,
+            # positions); an error in the sharding would differ at the metre level
+            np.testing.assert_allclose(a, ref, rtol=1e-10, atol=1e-12)
 
 
 def test_two_process_distributed_matches_one_process(tmp_path: Path, reference) -> None:  # noqa: ANN001
