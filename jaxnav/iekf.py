@@ -271,8 +271,9 @@ def information_update(P: Array, w: Whitened, used: Array, L: Array | None = Non
     Ht, zt = w.H, w.z
     r, n = Ht.shape[1], P.shape[0]
     u = used.astype(P.dtype)
-    A = jnp.einsum("f,fri,frj->ij", u, Ht, Ht)
-    b = jnp.einsum("f,fri,fr->i", u, Ht, zt)
+    Hu = u[:, None, None] * Ht  # the used features' rows (a three-operand einsum is slower)
+    A = jnp.einsum("fri,frj->ij", Hu, Ht)
+    b = jnp.einsum("fri,fr->i", Hu, zt)
 
     # square-root form: P = L Lᵀ (psd_sqrt, valid for a singular P after cloning),
     # M = I + Lᵀ A L ≥ I, P⁺ = L M⁻¹ Lᵀ = Wᵀ W with W = chol(M)⁻¹ Lᵀ: symmetric positive
