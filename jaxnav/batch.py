@@ -4,9 +4,10 @@
 :func:`jaxnav.filter.run_filter`'s program.  The batch is split over a 1-D device mesh
 (``jax.sharding.Mesh`` with axis ``"batch"``) with ``jax.shard_map``; **each device filters
 its own slice one run after another with ``lax.map`` — there is no ``vmap``** by default: on
-CPU, batched small ``eigh``/``cholesky`` kernels are slower than one at a time, and ``vmap``
+CPU, batched small ``eigh``/``cholesky`` kernels were slower than one at a time, and ``vmap``
 over two host devices was seen to hang (README, "Many sequences", for the figures and
-``benchmarks/bench_batch.py``).  ``vmap`` stays available as ``strategy="vmap"`` (for
+``benchmarks/bench_batch.py``; measured while the update still called LAPACK, before
+:mod:`jaxnav.linalg`, and not measured again since).  ``vmap`` stays available as ``strategy="vmap"`` (for
 accelerators, where it may pay).  A batch of one on one device keeps the plain unbatched
 :func:`~jaxnav.filter.run_filter` path.
 
