@@ -23,8 +23,8 @@ XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not nam
   XLA:CPU runs a program as a sequence of thunks, one per fused op, and a ``while`` loop
   dispatches its body's thunks on every iteration.  A loop that accesses fewer bytes than
   the threshold (by XLA's cost analysis) and holds no custom call (LAPACK) is instead
-  compiled into one kernel.  The INS step between two keyframes is 80 thunks of a few
-  hundred flops each; as one kernel the INS-only run is about twice as fast.  The small
+  compiled into one kernel.  Each IMU step of the INS loop between two keyframes is 80
+  thunks of a few hundred flops each; as one kernel the INS-only run is about twice as fast.  The small
   dense loops of the update (:mod:`jaxnav.linalg`) go the same way; the INS loop stays
   below the threshold for 100 to 400 IMU steps per keyframe.  XLA's default threshold hoists
   none of them.  At 1 MB it also hoists the update's Gauss-Newton loop (its bytes grow with

@@ -10,6 +10,8 @@ model of MATH.md §11.2 (``p_k ← p_k + δp_k``, ``C_k ← Exp(φ_k) C_k``) and
 the scale normalization (:func:`jaxnav.constraints.common.scale_normalized`).  They agree
 with automatic differentiation to rounding (``tests/test_analytic.py``); one feature costs a
 few hundred flops instead of the several passes of ``jax.jacrev`` through the residual.
+The filter takes :func:`residual_and_pose_jacobians`: the same with only the nonzero
+``δp`` and ``φ`` columns of each ``H_k``.
 
 Each method's rows come as :class:`Partials` of one feature: the residual ``h (q,)``, the
 gradient with respect to the three camera centres ``G_c (q, 3, 3)``, the attitude gradient
