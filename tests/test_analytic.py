@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnav.constraints.analytic import full_jacobians, pose_jacobians, residual_and_jacobians_analytic
+from jaxnav.constraints.analytic import full_jacobians, pose_jacobians, residual_and_pose_jacobians
 from jaxnav.constraints.autodiff import residual_and_jacobians
 from jaxnav.experiments import filter_inputs, filter_noise, simulate_once
 from jaxnav.filter import FilterConfig, run_filter
@@ -28,7 +28,8 @@ def _both(method: str, normalize: bool, p, C, y, Rcb, lev, mask=None):
     every primitive on its own)."""
     cfg = FilterConfig(method=method, normalize_scale=normalize)
     kw = dict(R_cb=Rcb, lever_arm=lev, mask=mask)
-    ana = residual_and_jacobians_analytic(method, p, C, y, normalize=normalize, **kw)
+    r, Hp, D = residual_and_pose_jacobians(method, p, C, y, normalize=normalize, **kw)
+    ana = (r, *full_jacobians(Hp), D)
     ad = residual_and_jacobians(raw_residual_fn(cfg), p, C, y, **kw)
     return ana, ad
 

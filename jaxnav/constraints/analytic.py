@@ -2,16 +2,17 @@
 them (MATH.md §11 for the trifocal rows, §7.2 for the three-view rows, §8 for the epipolar
 row; issue 15: run time).
 
-:func:`residual_and_jacobians_analytic` returns what
+:func:`residual_and_pose_jacobians` returns what
 :func:`jaxnav.constraints.autodiff.residual_and_jacobians` returns for the same residual,
-``(r, H1, H2, H3, D)``, from the gradients of each row with respect to the geometric vectors
+``(r, H1, H2, H3, D)``, in the nonzero ``δp`` and ``φ`` columns of each ``H_k``
+(:func:`full_jacobians` gives all 15), from the gradients of each row with respect to the geometric vectors
 (line-of-sight vectors, plane normals, camera centres) chained through the perturbation
 model of MATH.md §11.2 (``p_k ← p_k + δp_k``, ``C_k ← Exp(φ_k) C_k``) and, on request, through
 the scale normalization (:func:`jaxnav.constraints.common.scale_normalized`).  They agree
 with automatic differentiation to rounding (``tests/test_analytic.py``); one feature costs a
 few hundred flops instead of the several passes of ``jax.jacrev`` through the residual.
-The filter takes :func:`residual_and_pose_jacobians`: the same with only the nonzero
-``δp`` and ``φ`` columns of each ``H_k``.
+:mod:`jaxnav.constraints.jacobians` gives the 15-column forms the constraint tests check
+against autodiff and finite differences.
 
 Each method's rows come as :class:`Partials` of one feature: the residual ``h (q,)``, the
 gradient with respect to the three camera centres ``G_c (q, 3, 3)``, the attitude gradient
@@ -23,6 +24,7 @@ of view ``k``), and ``D (q, 6)``.  Then ``∂h/∂δp_k = G_c[:, k]`` and
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -170,6 +172,25 @@ def residual_and_pose_jacobians(
     ``positions (3, 3)``, ``rotations (3, 3, 3)`` (``C_b^n`` at t1, t2, t3), ``points (N, 3, 2)``
     normalized; masked features are zero in every output.
     """
+    views = NORMALIZED_VIEWS[method] if normalize else None
+    return partials_jacobians(PARTIALS[method], positions, rotations, points, mask=mask, normalize_views=views,
+                              R_cb=R_cb, lever_arm=lever_arm)  # fmt: skip
+
+
+def partials_jacobians(
+    partials: Callable[[Array, Array, Array], Partials],
+    positions: ArrayLike,
+    rotations: ArrayLike,
+    points: ArrayLike,
+    *,
+    mask: ArrayLike | None = None,
+    normalize_views: tuple[int, ...] | None = None,
+    R_cb: ArrayLike | None = None,
+    lever_arm: ArrayLike | None = None,
+) -> tuple[Array, Array, Array]:
+    """:func:`residual_and_pose_jacobians` for any per-feature ``partials(R, c, y)`` (one of
+    :data:`PARTIALS`, or :func:`epipolar_partials` of other views), divided by the baseline
+    scale of the centres ``normalize_views`` (``None``: raw rows)."""
     p = jnp.asarray(positions)
     C = jnp.asarray(rotations)
     Rcb = jnp.eye(3, dtype=C.dtype) if R_cb is None else jnp.asarray(R_cb, dtype=C.dtype)
@@ -177,12 +198,11 @@ def residual_and_pose_jacobians(
     R = mm(C, Rcb[None])  # camera-to-n rotations and centres (MATH.md §1.2)
     Cl = mv(C, lever[None])  # (3, 3): the rotated lever arms
     c = p + Cl
-    partials = PARTIALS[method]
 
     def one(y: Array) -> tuple[Array, Array, Array]:
         f = partials(R, c, y)
-        if normalize:
-            f = normalize_partials(f, c, NORMALIZED_VIEWS[method])
+        if normalize_views is not None:
+            f = normalize_partials(f, c, normalize_views)
         H_phi = f.G_R + jnp.cross(Cl[None], f.G_c)  # (q, 3, 3)
         return f.h, jnp.concatenate([f.G_c, H_phi], axis=-1), f.D
 
@@ -207,27 +227,6 @@ def pose_jacobians(H1: Array, H2: Array, H3: Array) -> Array:
     return jnp.stack([jnp.concatenate([H[..., IDX_P], H[..., IDX_PHI]], axis=-1) for H in (H1, H2, H3)], axis=-2)
 
 
-def residual_and_jacobians_analytic(
-    method: str,
-    positions: ArrayLike,
-    rotations: ArrayLike,
-    points: ArrayLike,
-    *,
-    mask: ArrayLike | None = None,
-    normalize: bool = False,
-    R_cb: ArrayLike | None = None,
-    lever_arm: ArrayLike | None = None,
-) -> tuple[Array, Array, Array, Array, Array]:
-    """``(r (N, q), H1, H2, H3 (N, q, 15), D (N, q, 6))``: :func:`residual_and_pose_jacobians`
-    with the 15 error-state columns of each view, as
-    :func:`jaxnav.constraints.autodiff.residual_and_jacobians` returns them for the same
-    residual (arguments as there)."""
-    r, Hp, D = residual_and_pose_jacobians(
-        method, positions, rotations, points, mask=mask, normalize=normalize, R_cb=R_cb, lever_arm=lever_arm
-    )
-    return (r, *full_jacobians(Hp), D)
-
-
 __all__ = [
     "NORMALIZED_VIEWS",
     "PARTIALS",
@@ -235,8 +234,8 @@ __all__ = [
     "epipolar_partials",
     "full_jacobians",
     "normalize_partials",
+    "partials_jacobians",
     "pose_jacobians",
-    "residual_and_jacobians_analytic",
     "residual_and_pose_jacobians",
     "threeview_partials",
     "trifocal_partials",
