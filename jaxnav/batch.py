@@ -271,13 +271,16 @@ def local_rows(x: Array) -> np.ndarray:
 # ---- worker processes (the CPU alternative to host devices) ----------------------------------
 
 
-def _worker_init() -> None:
-    """Runs first in each spawned worker: one CPU device, single-threaded Eigen and BLAS."""
+def _worker_init(counter: Any = None, cores: list[int] | None = None) -> None:
+    """Runs first in each spawned worker: its own core of ``cores``
+    (:func:`jaxnav.jax_setup.claim_core`), one CPU device, single-threaded Eigen and BLAS."""
+    from jaxnav.jax_setup import claim_core, configure_jax
+
+    if counter is not None:
+        claim_core(counter, cores)
     flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", ""))
     os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=1").strip()
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
-    from jaxnav.jax_setup import configure_jax
-
     # float64, single-threaded Eigen and the parent's JAXNAV_CACHE_DIR (or "off"), inherited
     configure_jax()
 
@@ -304,7 +307,11 @@ class WorkerPool:
         self.workers = workers or os.cpu_count() or 1
         if self.workers < 1:
             raise ValueError("workers must be at least 1")
-        self._ex = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+        from jaxnav.jax_setup import worker_cores
+
+        ctx = mp.get_context("spawn")
+        pin = (ctx.Value("i", 0), worker_cores(self.workers))  # each worker on its own core
+        self._ex = cf.ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_worker_init, initargs=pin)
 
     def run(self, inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -> FilterOutput:
         """Like :func:`run_many` (outputs as NumPy arrays)."""

@@ -382,6 +382,13 @@ def fresh_noise_key(seed: int, independent_noise: bool) -> Array | None:
     return jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
 
 
+def _pin_worker(counter: object, cores: list[int] | None) -> None:
+    """A worker's pool initializer: pin it to its own core before JAX starts (jax_setup)."""
+    from jaxnav.jax_setup import claim_core
+
+    claim_core(counter, cores)
+
+
 def _worker(args: tuple) -> dict:
     import os
 
@@ -413,7 +420,9 @@ def monte_carlo_filter(
     ``vmap`` was seen to deadlock on small CPU machines, README "Notes"), or with
     ``batched=True`` each chunk as one batch through :func:`jaxnav.batch.run_many` (sharded
     over the process's devices: the way to use a GPU or several host devices).  ``workers=1``
-    runs in this process.
+    runs in this process.  Each worker pins itself to one core of this process's CPU set
+    (:func:`jaxnav.jax_setup.worker_cores`; two unpinned workers on 2 cores each ran 1.5×
+    slower than one alone).
 
     A chunk runs every configuration in turn; chunk ``i`` starts at configuration
     ``i n / workers`` of the ``n``.  So at first each worker compiles its own share, and later
@@ -445,7 +454,11 @@ def monte_carlo_filter(
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+    from jaxnav.jax_setup import worker_cores
+
+    ctx = mp.get_context("spawn")
+    pin = (ctx.Value("i", 0), worker_cores(workers))  # each worker on its own core (jax_setup)
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pin_worker, initargs=pin) as ex:
         # chunk i starts at configuration i * n / workers: at first each worker compiles its own
         # share of the configurations, and it loads the others' from the shared cache later
         n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates

@@ -35,6 +35,16 @@ XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not nam
 The flags take effect only before JAX starts its CPU backend, and they are part of the
 persistent cache's key (programs compiled under other flags are not reused).
 
+Worker processes (:func:`claim_core`): the Monte Carlo workers and :class:`jaxnav.batch.WorkerPool`
+each pin themselves to one core of the parent's CPU set before JAX starts.  XLA:CPU sizes its
+thread pool by the process's CPU affinity and runs independent thunks of a program on it; for
+the filter's small ops that buys nothing and costs spinning threads.  Measured (215 s
+``paper-loop`` trifocal, warm, 2 cores): one process 0.37 s wall with 0.53 s of CPU, pinned
+0.366 s with 0.37 s of CPU; two processes at once 0.57 s each unpinned, 0.366 s each pinned.
+A worker is pinned only when the parent's CPU set has a core for every worker;
+``JAXNAV_PIN_WORKERS=0`` turns it off.  The parent process is never pinned (its compiles use
+every core).
+
 Cache folder: ``$JAXNAV_CACHE_DIR`` if set (``off`` or an empty value disables the cache),
 else ``$XDG_CACHE_HOME/jaxnav/xla`` (default ``~/.cache/jaxnav/xla``).  The folder is shared
 safely by concurrent processes (worker pools, pytest-xdist workers): a size limit is set,
@@ -48,6 +58,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 #: the cache's size limit; JAX evicts the least recently used programs beyond it
 CACHE_MAX_BYTES = 4 * 1024**3
@@ -119,12 +130,46 @@ def configure_jax(*, compile_cache: bool = True) -> str | None:
     return str(folder)
 
 
+#: ``JAXNAV_PIN_WORKERS`` values that turn worker pinning off
+_NO_PIN = ("0", "off", "false", "no")
+
+
+def worker_cores(workers: int) -> list[int] | None:
+    """The cores ``workers`` processes pin themselves to, one each: the first ``workers`` of
+    this process's CPU set, or ``None`` (no pinning) when the set has fewer cores, the
+    platform cannot pin (no ``os.sched_setaffinity``), or ``JAXNAV_PIN_WORKERS`` is off."""
+    if os.environ.get("JAXNAV_PIN_WORKERS", "1").strip().lower() in _NO_PIN:
+        return None
+    if not hasattr(os, "sched_getaffinity") or not hasattr(os, "sched_setaffinity"):
+        return None
+    cores = sorted(os.sched_getaffinity(0))
+    return cores[:workers] if workers >= 1 and len(cores) >= workers else None
+
+
+def claim_core(counter: Any, cores: list[int] | None) -> int | None:
+    """Pin this (spawned worker) process to the next free core of ``cores``
+    (:func:`worker_cores`); ``counter`` is a ``multiprocessing`` ``Value("i")`` shared by
+    the workers of one pool, which hands out the cores in turn.  Call before JAX starts its
+    backend (a process pool's ``initializer``): XLA sizes its thread pool then.  Returns the
+    core, or ``None`` when ``cores`` is ``None``."""
+    if not cores:
+        return None
+    with counter.get_lock():
+        i = counter.value
+        counter.value = i + 1
+    core = cores[i % len(cores)]
+    os.sched_setaffinity(0, {core})
+    return core
+
+
 __all__ = [
     "CACHE_MAX_BYTES",
     "CPU_FLAGS",
     "SMALL_LOOP_BYTES",
     "cache_dir_from_env",
+    "claim_core",
     "configure_jax",
     "default_cache_dir",
     "set_cpu_flags",
+    "worker_cores",
 ]

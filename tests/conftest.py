@@ -15,8 +15,14 @@ from hypothesis import settings
 # float64, single-threaded XLA:CPU Eigen (its pool can wedge on large vmapped scans) and the
 # persistent compilation cache shared by the pytest-xdist workers and every subprocess the
 # tests start ($JAXNAV_CACHE_DIR, default ~/.cache/jaxnav/xla; "off" disables it)
-from jaxnav.jax_setup import configure_jax
+from jaxnav.jax_setup import configure_jax, worker_cores
 
+# each pytest-xdist worker on its own core, as jaxnav's own worker pools do (jax_setup:
+# XLA:CPU sizes its thread pool by the affinity, and two unpinned processes slow each other)
+_xdist = os.environ.get("PYTEST_XDIST_WORKER", "")
+_cores = worker_cores(int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)) if _xdist.startswith("gw") else None
+if _cores:
+    os.sched_setaffinity(0, {_cores[int(_xdist[2:]) % len(_cores)]})
 configure_jax()
 
 # CI replays the same examples every run; local runs keep exploring new ones

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from jaxnav.jax_setup import CPU_FLAGS, set_cpu_flags
+from jaxnav.jax_setup import CPU_FLAGS, claim_core, set_cpu_flags, worker_cores
 
 
 def _named(flags: str) -> dict[str, str]:
@@ -29,3 +29,37 @@ def test_cpu_flags_are_added_once_and_the_users_choice_wins(monkeypatch):
 def test_the_tests_run_under_jaxnavs_flags():
     """conftest.py's configure_jax set every flag of CPU_FLAGS (or CI named it)."""
     assert set(CPU_FLAGS) <= set(_named(os.environ.get("XLA_FLAGS", "")))
+
+
+def test_worker_cores_one_core_each_or_none(monkeypatch):
+    monkeypatch.delenv("JAXNAV_PIN_WORKERS", raising=False)
+    if not hasattr(os, "sched_getaffinity"):
+        assert worker_cores(1) is None
+        return
+    cores = sorted(os.sched_getaffinity(0))
+    assert worker_cores(len(cores)) == cores
+    assert worker_cores(1) == cores[:1]
+    assert worker_cores(len(cores) + 1) is None  # too few cores: nobody is pinned
+    assert worker_cores(0) is None
+    monkeypatch.setenv("JAXNAV_PIN_WORKERS", "0")
+    assert worker_cores(1) is None
+
+
+def test_pool_workers_pin_themselves_to_distinct_cores(monkeypatch):
+    """The Monte Carlo pool's initializer pins each spawned worker to its own core, in turn."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    from jaxnav.experiments import _pin_worker
+
+    monkeypatch.delenv("JAXNAV_PIN_WORKERS", raising=False)
+    cores = worker_cores(1)
+    if cores is None:
+        return  # a platform that cannot pin: worker_cores says so (tested above)
+    ctx = mp.get_context("spawn")
+    counter = ctx.Value("i", 0)
+    with cf.ProcessPoolExecutor(1, mp_context=ctx, initializer=_pin_worker, initargs=(counter, cores)) as ex:
+        seen = ex.submit(os.sched_getaffinity, 0).result()
+    assert seen == {cores[0]}
+    assert counter.value == 1  # the next worker would take the next core
+    assert claim_core(counter, None) is None and counter.value == 1  # no cores: no claim
