@@ -182,8 +182,8 @@ def leave_one_out(
     post-fit residuals; rows of invalid features are 0 in both outputs."""
     r = Ht.shape[1]
     eye = jnp.eye(r, dtype=P_post.dtype)
-    HP = Ht @ select(P_post, spans, axis=0)  # (N, r, n): H̃ P⁺ (P⁺ symmetric)
-    G = mmt(select(HP, spans), Ht)
+    P_kn = select(P_post, spans, axis=0)  # (k, n): the rows of P⁺ that H̃ holds
+    G = mmt(Ht @ select(P_kn, spans, axis=1), Ht)  # H̃ P⁺ H̃ᵀ from the k × k block
     Lm = small_cholesky(eye - 0.5 * (G + jnp.swapaxes(G, -1, -2)) + 1e-12 * eye)
     u = lower_solve(Lm, et[..., None])  # (N, r, 1): L⁻¹ ẽ
     out_nis = out_corr = None
@@ -191,7 +191,8 @@ def leave_one_out(
         out_nis = jnp.where(valid, jnp.sum(u[..., 0] ** 2, axis=-1), 0.0)
     if corrections:
         w = lower_solve(jnp.swapaxes(Lm, -1, -2)[..., ::-1, ::-1], u[..., ::-1, :])[..., ::-1, 0]  # (I − G)⁻¹ ẽ
-        out_corr = jnp.where(valid[:, None], tmm(HP, w[..., None])[..., 0], 0.0)  # P⁺ H̃ᵀ w
+        v = tmm(Ht, w[..., None])[..., 0]  # (N, k): H̃ᵢᵀ wᵢ
+        out_corr = jnp.where(valid[:, None], v @ P_kn, 0.0)  # P⁺ H̃ᵀ w (P⁺ symmetric)
     return out_nis, out_corr
 
 
@@ -261,37 +262,70 @@ def prior_sqrt(P: Array) -> Array:
     return psd_sqrt(0.5 * (P + P.T))
 
 
-def information_update(P: Array, w: Whitened, used: Array, L: Array | None = None, spans: Spans = None) -> UpdateResult:
-    """The update of :func:`structured_update` from whitened features (:func:`whiten`) and the
-    features ``used (N,)`` to fuse; ``nis_per_feature`` is returned as zeros (not computed).
-    ``L``: :func:`prior_sqrt` of ``P`` when the caller already has it (an iterated solve
-    updates from the same prior at every step).  ``spans``: the state columns ``w.H`` holds
-    (:func:`structured_update`); ``A`` and ``b`` are then formed in those columns only and
-    ``Lᵀ A L = L_kᵀ A_k L_k`` with ``L_k`` the rows of ``L`` in them."""
+class Information(NamedTuple):
+    """The information sums of whitened features (:func:`information_sums`): ``A (k, k) =
+    Σ H̃ᵢᵀ H̃ᵢ``, ``b (k,) = Σ H̃ᵢᵀ z̃ᵢ``, ``ztz = Σ z̃ᵢᵀ z̃ᵢ``, ``logdet_R = Σ log det Rᵢ``
+    and ``dof`` (scalar rows) over the used features, in the state columns the Jacobians
+    hold (``spans``)."""
+
+    A: Array
+    b: Array
+    ztz: Array
+    logdet_R: Array
+    dof: Array
+
+    def scaled(self, lam: Array) -> Information:
+        """The sums of the same features with every noise scaled, ``Rᵢ → λ Rᵢ`` (``H̃ᵢ``,
+        ``z̃ᵢ`` divided by ``√λ``): the covariance-matching re-solve needs no features."""
+        return Information(self.A / lam, self.b / lam, self.ztz / lam, self.logdet_R + self.dof * jnp.log(lam),
+                           self.dof)  # fmt: skip
+
+
+def information_sums(w: Whitened, used: Array) -> Information:
+    """:class:`Information` of the features ``used (N,)`` of :func:`whiten`'s output ``w``."""
     Ht, zt = w.H, w.z
-    r, n = Ht.shape[1], P.shape[0]
-    u = used.astype(P.dtype)
+    u = used.astype(Ht.dtype)
     Hu = u[:, None, None] * Ht  # the used features' rows (a three-operand einsum is slower)
     A = jnp.einsum("fri,frj->ij", Hu, Ht)
     b = jnp.einsum("fri,fr->i", Hu, zt)
+    ztz, logdet_R = jnp.sum(u[:, None] * zt * zt), 2.0 * jnp.sum(u[:, None] * w.log_diag)
+    return Information(A, b, ztz, logdet_R, (Ht.shape[1] * jnp.sum(used)).astype(Ht.dtype))
 
+
+def information_posterior(
+    P: Array, info: Information, L: Array | None = None, spans: Spans = None
+) -> tuple[Array, Array, Array, Array]:
+    """``(dx (n,), P⁺ (n, n), nis, log det S)`` of the update with the sums ``info`` from the
+    prior ``P`` (square root ``L``, :func:`prior_sqrt`, computed when ``None``); ``spans``: the
+    state columns of ``info`` (``Lᵀ A L = L_kᵀ A_k L_k`` with ``L_k`` the rows of ``L`` in them)."""
+    n = P.shape[0]
     # square-root form: P = L Lᵀ (psd_sqrt, valid for a singular P after cloning),
     # M = I + Lᵀ A L ≥ I, P⁺ = L M⁻¹ Lᵀ = Wᵀ W with W = chol(M)⁻¹ Lᵀ: symmetric positive
     # semi-definite by construction however large A is (measurement rows with tiny noise)
     if L is None:
         L = prior_sqrt(P)
     Lk = select(L, spans, axis=0)  # (k, n)
-    M = jnp.eye(n, dtype=P.dtype) + Lk.T @ A @ Lk
+    M = jnp.eye(n, dtype=P.dtype) + Lk.T @ info.A @ Lk
     Lm = cholesky(0.5 * (M + M.T))
     W = lower_solve_dense(Lm, L.T)
     P_post = W.T @ W
-    dx = select(P_post, spans) @ b
-    nis = jnp.sum(u[:, None] * zt * zt) - b @ select(dx, spans)
-    dof = r * jnp.sum(used)
+    dx = select(P_post, spans) @ info.b
+    nis = info.ztz - info.b @ select(dx, spans)
     # log det S = log det R + log det M (determinant lemma with P = L Lᵀ)
-    logdet_R = 2.0 * jnp.sum(u[:, None] * w.log_diag)
-    logdet = logdet_R + 2.0 * jnp.sum(jnp.log(jnp.diagonal(Lm)))
-    return UpdateResult(dx, P_post, nis, jnp.zeros_like(u), used, dof, logdet)
+    logdet = info.logdet_R + 2.0 * jnp.sum(jnp.log(jnp.diagonal(Lm)))
+    return dx, P_post, nis, logdet
+
+
+def information_update(P: Array, w: Whitened, used: Array, L: Array | None = None, spans: Spans = None) -> UpdateResult:
+    """The update of :func:`structured_update` from whitened features (:func:`whiten`) and the
+    features ``used (N,)`` to fuse; ``nis_per_feature`` is returned as zeros (not computed).
+    ``L``: :func:`prior_sqrt` of ``P`` when the caller already has it (an iterated solve
+    updates from the same prior at every step).  ``spans``: the state columns ``w.H`` holds
+    (:func:`structured_update`); ``A`` and ``b`` are then formed in those columns only.
+    It is :func:`information_sums` followed by :func:`information_posterior`."""
+    dx, P_post, nis, logdet = information_posterior(P, information_sums(w, used), L, spans)
+    dof = w.H.shape[1] * jnp.sum(used)
+    return UpdateResult(dx, P_post, nis, jnp.zeros(used.shape, P.dtype), used, dof, logdet)
 
 
 def effective_noise(D: ArrayLike, pixel_sigma_normalized: ArrayLike) -> Array:

@@ -15,8 +15,8 @@ A triplet ``(t1, t2, t3)`` with ``t3`` the current keyframe is fused in six step
    pixels, their Sampson correction (Gauss-Helmert, MATH.md §9.7; default) or, for the
    simulation reference, the true states and pixels;
 4. **solve** (:func:`solve`): the structured information-form update
-   (:func:`jaxnav.iekf.structured_update`) with the per-feature χ² gate, iterated
-   Gauss-Newton from the prior;
+   (:func:`jaxnav.iekf.information_sums`, :func:`~jaxnav.iekf.information_posterior`) with
+   the per-feature χ² gate, iterated Gauss-Newton from the prior;
 5. **consensus and joint test** (:func:`solve`, :func:`joint_test`): data snooping (one worst
    feature per round, leave-one-out NIS), then a joint NIS test of the whole update against
    ``χ²(dof)`` with a defined, reported response (:data:`RESPONSES`): inflate the image noise
@@ -41,14 +41,15 @@ import numpy as np
 from jax import Array
 
 from jaxnav.iekf import (
+    Information,
     Spans,
     effective_noise,
     feature_nis,
-    information_update,
+    information_posterior,
+    information_sums,
     leave_one_out,
     prior_sqrt,
     select,
-    structured_update,
     whiten,
 )
 from jaxnav.linearize import (  # noqa: F401  (re-exported: step 3 of the update)
@@ -120,18 +121,18 @@ class UpdateInfo(NamedTuple):
 class _Loop(NamedTuple):
     """The state of an update's iteration loop (:func:`solve`, steps 4-5a): the
     features in the solve, each feature's linearization point ``dd (M, n)``, the current
-    correction and posterior, the last linear problem (``H (M, rows, k)`` in the columns of
-    :func:`joint_spans`, ``R``, post-fit residuals ``e``), the NIS and ``log det S`` at the
-    prior linearization, the iteration within the current solve, the consensus drops so far,
-    and whether the update is finished."""
+    correction and posterior, the information sums of the last linear problem
+    (:class:`~jaxnav.iekf.Information`, ``k × k`` in the columns of :func:`joint_spans`:
+    all the joint test's re-solve needs, and far smaller to carry than the features' ``H``,
+    ``R`` and residuals), the NIS and ``log det S`` at the prior linearization, the iteration
+    within the current solve, the consensus drops so far, and whether the update is
+    finished."""
 
     used: Array
     dd: Array
     dx: Array
     P: Array
-    H: Array
-    R: Array
-    e: Array
+    info: Information
     nis: Array
     logdet: Array
     it: Array
@@ -338,8 +339,9 @@ def triplet_update_carry(
         return feats.r, joint_jacobian(feats, o, invariant), R
 
     # 4-5a. the iterated solve and the consensus rounds; 5b. the joint test
-    L = solve(cfg, P, linearize, mask, loo_points, joint_spans(o))
-    test = joint_test(cfg, P, L, mask, joint_spans(o))
+    sqrtP = prior_sqrt(P)  # every solve and re-solve updates from this prior: one square root
+    L = solve(cfg, P, linearize, mask, loo_points, joint_spans(o), sqrtP)
+    test = joint_test(cfg, P, L, mask, joint_spans(o), sqrtP)
     # 6. inject into the live state and the poses, and return to the coordinates of §2.2
     new = inject_joint(cfg, c, lay, test, loop, invariant)
     rows = residual_rows(cfg)
@@ -355,13 +357,15 @@ def solve(
     mask: Array,
     loo_points: bool,
     spans: Spans = None,
+    sqrtP: Array | None = None,
 ) -> _Loop:
     """Steps 4-5a: the iterated solve and the consensus rounds, one ``fori_loop`` around one
     traced linearization (issue 15: program size).
 
     ``P (n, n)`` is the joint prior; ``linearize(dd)`` gives ``(r (M, rows), H (M, rows, k),
     R (M, rows, rows))`` of every feature at its row of the joint corrections ``dd (M, n)``,
-    ``H`` in the ``k`` state columns ``spans`` (all ``n`` for ``None``; :func:`joint_spans`).
+    ``H`` in the ``k`` state columns ``spans`` (all ``n`` for ``None``; :func:`joint_spans`);
+    ``sqrtP``: :func:`~jaxnav.iekf.prior_sqrt` of ``P`` (computed when ``None``).
     A solve is ``cfg.iterations`` linearizations from the prior with a fixed feature set: the
     first at the prior (its per-feature NIS gates, its NIS and log det S are reported), every
     later one at the points that ``mean_jacobian`` chooses (MATH.md §9.8, docs/consistency.md):
@@ -389,12 +393,13 @@ def solve(
     zero_pts = jnp.zeros((M, n), P.dtype)
     zf = jnp.zeros((), P.dtype)
     init = _Loop(
-        used=mask, dd=zero_pts, dx=jnp.zeros(n, P.dtype), P=P, H=jnp.zeros((M, rows, k), P.dtype),
-        R=jnp.broadcast_to(jnp.eye(rows, dtype=P.dtype), (M, rows, rows)), e=jnp.zeros((M, rows), P.dtype),
-        nis=zf, logdet=zf, it=jnp.asarray(0), dropped=jnp.asarray(0), done=jnp.asarray(False),
+        used=mask, dd=zero_pts, dx=jnp.zeros(n, P.dtype), P=P, info=Information(jnp.zeros((k, k), P.dtype),
+        jnp.zeros(k, P.dtype), zf, zf, zf), nis=zf, logdet=zf, it=jnp.asarray(0), dropped=jnp.asarray(0),
+        done=jnp.asarray(False),
     )  # fmt: skip
 
-    sqrtP = prior_sqrt(P)  # every step updates from the same prior: one square root
+    if sqrtP is None:  # every step updates from the same prior: one square root
+        sqrtP = prior_sqrt(P)
 
     def step(s: Array, L: _Loop) -> _Loop:
         def work() -> _Loop:
@@ -406,20 +411,20 @@ def solve(
             if gate is not None:  # the per-feature χ² gate, at the very first linearization only
                 used = jax.lax.cond(s == 0, lambda: mask & (feature_nis(P_kk, H, z, R, mask) <= gate), lambda: used)
             w = whiten(H, z, R, mask)  # one whitening for the solve and the leave-one-out terms
-            res = information_update(P, w, used, sqrtP, spans)
-            dx_k = select(res.dx, spans)
-            e = z - mv(H, dx_k)
+            info = information_sums(w, used)
+            dx, P_post, nis_now, logdet_now = information_posterior(P, info, sqrtP, spans)
+            dx_k = select(dx, spans)
             start = L.it == 0
-            nis, logdet = jnp.where(start, res.nis, L.nis), jnp.where(start, res.logdet, L.logdet)
+            nis, logdet = jnp.where(start, nis_now, L.nis), jnp.where(start, logdet_now, L.logdet)
             snoop = bool(rounds) and gate is not None  # the consensus rounds need the leave-one-out NIS
             loo = corr = None
             if snoop or loo_points:  # both from one G_i = H̃_i P⁺ H̃_iᵀ of the whitened post-fit problem
-                loo, corr = leave_one_out(res.P, w.H, w.z - mv(w.H, dx_k), used, nis=snoop, corrections=loo_points,
+                loo, corr = leave_one_out(P_post, w.H, w.z - mv(w.H, dx_k), used, nis=snoop, corrections=loo_points,
                                           spans=spans)  # fmt: skip
             if corr is not None:
-                dd = res.dx[None, :] - corr
+                dd = dx[None, :] - corr
             else:
-                dd = jnp.broadcast_to(res.dx, (M, n))
+                dd = jnp.broadcast_to(dx, (M, n))
             it = L.it + 1
             end = it >= cfg.iterations
             drop = jnp.asarray(False)
@@ -429,9 +434,8 @@ def solve(
                 drop = end & (loo[worst] > gate) & (L.dropped < rounds)
                 used = used.at[worst].set(used[worst] & ~drop)
             return _Loop(
-                used=used, dd=jnp.where(drop, zero_pts, dd), dx=res.dx, P=res.P, H=H, R=R, e=e, nis=nis,
-                logdet=logdet, it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype),
-                done=end & ~drop,
+                used=used, dd=jnp.where(drop, zero_pts, dd), dx=dx, P=P_post, info=info, nis=nis, logdet=logdet,
+                it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype), done=end & ~drop,
             )  # fmt: skip
 
         return jax.lax.cond(L.done, lambda: L, work)
@@ -439,12 +443,17 @@ def solve(
     return jax.lax.fori_loop(0, cfg.iterations * (rounds + 1), step, init)
 
 
-def joint_test(cfg: FilterConfig, P: Array, L: _Loop, mask: Array, spans: Spans = None) -> JointTest:
+def joint_test(
+    cfg: FilterConfig, P: Array, L: _Loop, mask: Array, spans: Spans = None, sqrtP: Array | None = None
+) -> JointTest:
     """Step 5b: the joint NIS test of the accepted features against ``χ²(dof)`` at
     ``cfg.joint_gate_probability``, with a defined response (``cfg.on_inconsistent``):
     ``"inflate"`` solves the last linear problem again with the image noise scaled by
     ``λ = NIS/dof`` (covariance matching), ``"skip"`` leaves the state as it was.  ``P`` is
-    the joint prior, ``L`` the solve's final state, ``spans`` the columns ``L.H`` holds."""
+    the joint prior (square root ``sqrtP``, :func:`~jaxnav.iekf.prior_sqrt`, computed when
+    ``None``), ``L`` the solve's final state, ``spans`` the columns of ``L.info``.
+    The re-solve needs no features: scaling every used ``Rᵢ`` by ``λ`` divides ``A`` and ``b``
+    by ``λ`` (:meth:`~jaxnav.iekf.Information.scaled`)."""
     rows = residual_rows(cfg)
     dx, P_post = L.dx, L.P
     response = jnp.asarray(RESPONSE_NONE, dtype=jnp.int32)
@@ -457,14 +466,11 @@ def joint_test(cfg: FilterConfig, P: Array, L: _Loop, mask: Array, spans: Spans 
     fails = (n_used > 0) & (L.nis > table[n_used])
     if cfg.on_inconsistent == "inflate":
         # covariance matching: the image noise that explains the observed NIS, λ = NIS/dof,
-        # applied to the last linear problem (z = e + H δx⁺)
+        # applied to the last linear problem
         lam = jnp.where(fails, L.nis / jnp.maximum(rows * n_used, 1), 1.0)
 
-        def inflate() -> tuple[Array, Array]:
-            z = L.e + mv(L.H, select(dx, spans))
-            res = structured_update(P, L.H, z, jnp.where(mask[:, None, None], lam * L.R, L.R), mask=L.used,
-                                    spans=spans)  # fmt: skip
-            return res.dx, res.P
+        def inflate() -> tuple[Array, Array]:  # the last linear problem with λ R: A / λ, b / λ
+            return information_posterior(P, L.info.scaled(lam), sqrtP, spans)[:2]
 
         dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))
         response = jnp.where(fails, RESPONSE_INFLATED, RESPONSE_NONE).astype(jnp.int32)

@@ -11,10 +11,13 @@ import pytest
 from jaxnav.iekf import (
     chi2_gate,
     effective_noise,
+    information_posterior,
+    information_sums,
     leave_one_out_nis,
     lower_solve,
     small_cholesky,
     structured_update,
+    whiten,
 )
 from jaxnav.metrics import nees_band
 from tests.reference.dense import dense_update
@@ -60,6 +63,28 @@ def test_structured_equals_dense_reference(r):
     Hs = H.reshape(-1, P.shape[0])
     S = Hs @ P @ Hs.T + np.asarray(jax.scipy.linalg.block_diag(*R))
     assert float(res.logdet) == pytest.approx(np.linalg.slogdet(S)[1], rel=1e-10)
+
+
+def test_scaled_information_is_the_update_with_scaled_noise():
+    """The joint test's covariance-matching re-solve (jaxnav.update.joint_test) scales the
+    information sums instead of re-whitening the features: A / λ, b / λ must give the dense
+    update with every used R_i replaced by λ R_i, NIS and log det S included."""
+    P, H, z, R = _problem(4, N=12)
+    used = np.arange(12) % 5 != 0
+    lam = 2.7
+    info = information_sums(
+        whiten(jnp.asarray(H), jnp.asarray(z), jnp.asarray(R), jnp.asarray(used)), jnp.asarray(used)
+    )
+    dx, Pp, nis, logdet = information_posterior(jnp.asarray(P), info.scaled(jnp.asarray(lam)))
+    Hu, zu, Ru = H[used], z[used], lam * R[used]
+    dxd, Pd, nisd = dense_update(P, Hu, zu, Ru)
+    np.testing.assert_allclose(np.asarray(dx), np.asarray(dxd), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(Pp), np.asarray(Pd), rtol=1e-9, atol=1e-12)
+    assert float(nis) == pytest.approx(float(nisd), rel=1e-9)
+    Hs = Hu.reshape(-1, P.shape[0])
+    S = Hs @ P @ Hs.T + np.asarray(jax.scipy.linalg.block_diag(*Ru))
+    assert float(logdet) == pytest.approx(np.linalg.slogdet(S)[1], rel=1e-10)
+    assert float(info.dof) == 3 * used.sum()
 
 
 def test_leave_one_out_nis_is_the_nis_against_the_other_features():
