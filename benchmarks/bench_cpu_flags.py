@@ -22,6 +22,13 @@ largest difference of the estimated positions from the ``jaxnav`` set's (the fla
 which kernels run, not the math; for the gradient, of its largest component, relative), and
 the plain-NumPy reference filter (``tests/reference/numpy_filter.py``, run in the ``jaxnav``
 child) on the same inputs for the default configuration.
+
+Each child is pinned to one core (``--no-pin``: not).  Unpinned, XLA:CPU runs a program's
+independent thunks on a pool of threads, and single processes of the same program
+disagreed by up to 30 % (215 s trifocal: 0.359-0.382 s in three processes, and 0.464 s in
+one of this benchmark's children); pinned, three processes gave 0.353-0.354 s
+(``jaxnav.jax_setup``).  Pinned, the first call's compile runs on that one core: about 1.5×
+slower than on two (``benchmarks/bench_compile.py`` uses every core).
 """
 
 from __future__ import annotations
@@ -107,6 +114,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=100.0, help="s of paper-loop")
     ap.add_argument("--repeats", type=int, default=5, help="warm calls per configuration (median)")
     ap.add_argument("--grad-duration", type=float, default=12.0, help="s of each gradient run (0: no gradient)")
+    ap.add_argument("--no-pin", action="store_true", help="do not pin each child to one core")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--numpy", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -116,7 +124,9 @@ def main() -> None:
     import numpy as np
 
     from jaxnav.cli.common import print_table
-    from jaxnav.jax_setup import CPU_FLAGS
+    from jaxnav.jax_setup import CPU_FLAGS, worker_cores
+
+    cores = None if a.no_pin else worker_cores(1)
 
     emitters = dict(CPU_FLAGS, xla_cpu_use_fusion_emitters="true")
     thunk_loops = {k: v for k, v in CPU_FLAGS.items() if k != "xla_backend_extra_options"}
@@ -133,7 +143,8 @@ def main() -> None:
                "--grad-duration", str(a.grad_duration)]  # fmt: skip
         cmd += ["--numpy"] if name == "jaxnav" else []
         print(f"[bench_cpu_flags] {name}: XLA_FLAGS={flags}", flush=True)
-        r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+        pin = (lambda: os.sched_setaffinity(0, set(cores))) if cores else None  # before JAX starts
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False, preexec_fn=pin)
         line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]
         if r.returncode != 0 or not line:
             raise SystemExit(f"child {name} failed:\n{r.stderr[-3000:]}")
@@ -152,7 +163,8 @@ def main() -> None:
     t_np = res["jaxnav"]["numpy_s"]
     tri = res["jaxnav"]["configs"]["trifocal (default)"]["run_s"]
     rows.append(("NumPy reference (default config)", f"{t_np:.3f}", f"{t_np / tri:.1f}x jaxnav's", *["-"] * len(names)))
-    print(f"\n{a.duration:g} s paper-loop, median of {a.repeats} warm calls, one process per flag set\n")
+    where = f"each pinned to core {cores[0]}" if cores else "not pinned"
+    print(f"\n{a.duration:g} s paper-loop, median of {a.repeats} warm calls, one process per flag set ({where})\n")
     print_table(rows)
 
 

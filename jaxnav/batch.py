@@ -297,7 +297,9 @@ class WorkerPool:
 
     On a CPU-only machine workers were faster than host devices (README, "Many sequences";
     ``benchmarks/bench_batch.py``); host devices compile once in one process and also run on
-    accelerators, so :func:`run_many` keeps using devices.
+    accelerators, so :func:`run_many` keeps using devices.  Each worker pins itself to its
+    own core of this process's CPU set when there are enough
+    (:func:`jaxnav.jax_setup.worker_cores`).
     """
 
     def __init__(self, workers: int | None = None) -> None:
