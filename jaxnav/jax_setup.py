@@ -35,12 +35,12 @@ XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not nam
 The flags take effect only before JAX starts its CPU backend, and they are part of the
 persistent cache's key (programs compiled under other flags are not reused).
 
-Worker processes (:func:`claim_core`): the Monte Carlo workers and :class:`jaxnav.batch.WorkerPool`
-each pin themselves to one core of the parent's CPU set before JAX starts (and
-``tests/conftest.py`` pins the pytest-xdist workers the same way: the warm suite 4 min 24 s →
-3 min 38 s).  XLA:CPU sizes its
-thread pool by the process's CPU affinity and runs independent thunks of a program on it; for
-the filter's small ops that buys nothing and costs spinning threads.  Measured (215 s
+Worker processes (:func:`claim_core`): the Monte Carlo workers and
+:class:`jaxnav.batch.WorkerPool` each pin themselves to one core of the parent's CPU set
+before JAX starts (``tests/conftest.py`` pins the pytest-xdist workers the same way: the
+warm suite 4 min 24 s → 3 min 38 s).  XLA:CPU sizes its thread pool by the process's CPU
+affinity and runs independent thunks of a program on it; for the filter's small ops that
+buys nothing and costs spinning threads.  Measured (215 s
 ``paper-loop`` trifocal, warm, 2 cores): one process 0.37 s wall with 0.53 s of CPU, pinned
 0.366 s with 0.37 s of CPU; two processes at once 0.57 s each unpinned, 0.366 s each pinned.
 A worker is pinned only when the parent's CPU set has a core for every worker;
