@@ -11,8 +11,9 @@ the speed-up over one device at the same ``B``.
 * ``devices N``: one process with ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
   (set before JAX starts, so each N runs in a child process); ``run_many`` shards the batch
   over the N host devices, each filtering its runs one after another (``lax.map``).
-* ``workers N``: N child processes with one device each, each filtering ``B / N`` runs with
-  ``run_many``; the parent releases all of them at once for every repeat and times until
+* ``workers N``: N child processes with one device each (each pinned to its own core when
+  the machine has N, as :class:`jaxnav.batch.WorkerPool` pins its workers), each filtering
+  ``B / N`` runs with ``run_many``; the parent releases all of them at once for every repeat and times until
   the last one is done (``B < N``: not run).
 
 "CPU %" is this benchmark's processes' CPU time over wall time during a warm call (200 %:
@@ -30,6 +31,9 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
+
+from jaxnav.jax_setup import worker_cores
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -100,6 +104,11 @@ def _run_devices(args: argparse.Namespace, n: int, batches: list[int]) -> dict[i
     return {r["B"]: r for r in rows if "B" in r}
 
 
+def _pin(core: int | None) -> Callable[[], None] | None:
+    """A ``preexec_fn`` that pins the child to ``core`` before it starts (``None``: none)."""
+    return None if core is None else (lambda: os.sched_setaffinity(0, {core}))
+
+
 def _run_workers(args: argparse.Namespace, n: int, batches: list[int]) -> dict[int, dict]:
     out: dict[int, dict] = {}
     for B in batches:
@@ -107,8 +116,10 @@ def _run_workers(args: argparse.Namespace, n: int, batches: list[int]) -> dict[i
             continue
         per = [B // n + (i < B % n) for i in range(n)]
         seed0 = [sum(per[:i]) for i in range(n)]
+        cores = worker_cores(n)  # each worker on its own core, as jaxnav.batch.WorkerPool does
         procs = [subprocess.Popen(_cmd(args, 1, str(per[i]), seed0[i], True), stdin=subprocess.PIPE,
-                                  stdout=subprocess.PIPE, text=True) for i in range(n)]  # fmt: skip
+                                  stdout=subprocess.PIPE, text=True, preexec_fn=_pin(cores[i] if cores else None))
+                 for i in range(n)]  # fmt: skip
 
         def expect(p: subprocess.Popen, key: str) -> dict:
             while True:

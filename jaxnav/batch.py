@@ -28,10 +28,12 @@ is set **before JAX starts** (:func:`configure_host_devices` does it, and ``jaxn
 calls it).  The alternative is :class:`WorkerPool` (``jaxnav batch --workers N``): N spawned
 processes with one device each.  ``benchmarks/bench_batch.py`` (215 s paper-loop, trifocal,
 B = 32, quiet machine): one device 2.31 runs/s; two host devices 4.04 runs/s (1.75×); two
-workers 4.55 runs/s (1.97×).  Workers ran about 10 % faster, so ``jaxnav batch`` uses one
-per core on a CPU-only machine (``--workers 0`` for host devices); they compile once per
-worker and hold a copy of every program.  :func:`run_many` itself uses the devices it finds,
-so the same call runs on accelerators and under ``jax.distributed``.
+workers 4.55 runs/s (1.97×); again with the cheaper update of 2026-12-18 and the workers
+pinned to their own cores: 2.63, 4.55 (1.73×) and 4.65 runs/s (1.77×).  Workers ran a
+little faster, so ``jaxnav batch`` uses one per core on a CPU-only machine (``--workers 0``
+for host devices); they compile once per worker and hold a copy of every program.
+:func:`run_many` itself uses the devices it finds, so the same call runs on accelerators and
+under ``jax.distributed``.
 
 Several processes or hosts (``jax.distributed``)
 ------------------------------------------------
