@@ -32,7 +32,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from jaxnav.constraints.common import homogeneous
+from jaxnav.constraints.common import baseline_scale, homogeneous
 from jaxnav.smallmat import mm, mv
 from jaxnav.types import IDX_P, IDX_PHI
 
@@ -140,12 +140,11 @@ def normalize_partials(f: Partials, c: Array, views: tuple[int, ...], floor: flo
     """The partials of ``h / s`` with ``s`` the baseline scale of the centres ``c[views]``
     (:func:`jaxnav.constraints.common.baseline_scale`, floored at ``floor`` m, where its
     gradient is zero): ``∂(h/s) = ∂h / s − h ∂s / s²``; ``s`` depends on the centres only."""
-    v = list(views)
-    e = c[jnp.asarray(v[1:])] - c[v[0]]  # (K − 1, 3) baselines from the first view
-    ss = jnp.sum(e * e)
-    s = jnp.sqrt(jnp.maximum(ss, floor * floor))
-    g = jnp.where(ss > floor * floor, 1.0, 0.0) * e / s  # ∂s/∂c of views[1:]
-    grad_s = jnp.zeros((3, 3), dtype=c.dtype).at[jnp.asarray(v[1:])].set(g).at[v[0]].set(-jnp.sum(g, axis=0))
+    cv = jnp.stack([c[k] for k in views])  # (K, 3), static picks
+    s = baseline_scale(cv, floor)
+    g = jnp.where(s > floor, 1.0, 0.0) * (cv[1:] - cv[:1]) / s  # ∂s/∂c of views[1:]
+    by_view = {views[0]: -jnp.sum(g, axis=0), **{k: g[i] for i, k in enumerate(views[1:])}}
+    grad_s = jnp.stack([by_view.get(k, jnp.zeros(3, dtype=c.dtype)) for k in range(3)])
     G_c = f.G_c / s - f.h[:, None, None] * grad_s[None] / (s * s)
     return Partials(f.h / s, G_c, f.G_R / s, f.D / s)
 
