@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxnav.ins import DiscretizationMethod, InsCarry, ins_step_with_transition, resolve_method
+from jaxnav.ins import DiscretizationMethod, InsCarry, ins_step_accumulate, resolve_method
 from jaxnav.program_cache import persistent_jit
 from jaxnav.types import (
     METHODS,
@@ -401,8 +401,7 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
         # keyframe buffers stay outside it, and the clone cross terms take Φ once at the end
         def step(cc: tuple[InsCarry, Array], x: tuple[Array, Array, Array]) -> tuple[tuple[InsCarry, Array], None]:
             w, f, dt = x
-            nxt, Phi = ins_step_with_transition(cc[0], w, f, dt, noise.imu, g_n, method)
-            return (nxt, Phi @ cc[1]), None
+            return ins_step_accumulate(cc[0], cc[1], w, f, dt, noise.imu, g_n, method), None
 
         (ins, Phi), _ = jax.lax.scan(step, (InsCarry(c.nav, c.P_ll), jnp.eye(15, dtype=dtype)), xs)
         return c._replace(nav=ins.nav, P_ll=ins.P, P_lc=Phi @ c.P_lc, Phi=Phi)

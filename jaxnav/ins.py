@@ -258,25 +258,26 @@ def closed_form_transition(
         noise: densities (``tau_a``/``tau_g`` are ignored: random walk assumed).
     """
     C = jnp.asarray(C_bn)
+    u = C @ jnp.asarray(f_b)
+    dt = jnp.asarray(dt)
+    N = closed_form_coupling(C, u, dt)
+    Phi = jnp.eye(15, dtype=C.dtype) + jnp.pad(N, ((0, 6), (3, 0)))
+    return Phi, closed_form_noise(C, u, dt, noise)
+
+
+def closed_form_noise(C_bn: Array, u: Array, dt: Array, noise: ImuNoise) -> Array:
+    """The ``Q_d`` (15×15) of :func:`closed_form_transition`, for ``u = Ĉ f̂`` ``(3,)`` (MATH.md §4.2)."""
+    C = C_bn
     qa, qg, qba, qbg = (
         jnp.asarray(s, dtype=C.dtype) ** 2 for s in (noise.sigma_a, noise.sigma_g, noise.sigma_ba, noise.sigma_bg)
     )
-    u = C @ jnp.asarray(f_b)
     A = -skew(u)
     AAt = jnp.dot(u, u) * jnp.eye(3, dtype=C.dtype) - jnp.outer(u, u)
     AC = A @ C
     I = jnp.eye(3, dtype=C.dtype)
     Z = jnp.zeros((3, 3), dtype=C.dtype)
-    dt = jnp.asarray(dt)
     d2, d3, d4, d5, d6, d7 = dt**2, dt**3, dt**4, dt**5, dt**6, dt**7
     # fmt: off
-    Phi = jnp.block([
-        [I, dt * I, 0.5 * d2 * A, -0.5 * d2 * C, -(d3 / 6) * AC],
-        [Z, I, dt * A, -dt * C, -0.5 * d2 * AC],
-        [Z, Z, I, Z, -dt * C],
-        [Z, Z, Z, I, Z],
-        [Z, Z, Z, Z, I],
-    ])
     pp = (qa * d3 / 3 + qba * d5 / 20) * I + (qg * d5 / 20 + qbg * d7 / 252) * AAt
     pv = (qa * d2 / 2 + qba * d4 / 8) * I + (qg * d4 / 8 + qbg * d6 / 72) * AAt
     pphi = (qg * d3 / 6 + qbg * d5 / 30) * A
@@ -290,7 +291,7 @@ def closed_form_transition(
     phig = -(qbg * d2 / 2) * C
     aa = qba * dt * I
     gg = qbg * dt * I
-    Qd = jnp.block([
+    return jnp.block([
         [pp, pv, pphi, pa, pg],
         [pv.T, vv, vphi, va, vg],
         [pphi.T, vphi.T, phiphi, Z, phig],
@@ -298,7 +299,37 @@ def closed_form_transition(
         [pg.T, vg.T, phig.T, Z, gg],
     ])
     # fmt: on
-    return Phi, Qd
+
+
+def closed_form_coupling(C_bn: Array, u: Array, dt: Array) -> Array:
+    """The coupling block ``N = Φ[0:9, 3:15]`` ``(9, 12)`` of the closed-form ``Φ`` of
+    :func:`closed_form_transition` (``u = Ĉ f̂``): ``Φ = I`` outside it, so ``Φ`` is unit upper
+    triangular and the rows of p, v, φ take ``N`` times the rows of v, φ, b_a, b_g (MATH.md §4.2)."""
+    A = -skew(u)
+    AC = A @ C_bn
+    I = jnp.eye(3, dtype=C_bn.dtype)
+    Z = jnp.zeros((3, 3), dtype=C_bn.dtype)
+    d2, d3 = dt**2, dt**3
+    # fmt: off
+    return jnp.block([
+        [dt * I, 0.5 * d2 * A, -0.5 * d2 * C_bn, -(d3 / 6) * AC],
+        [Z, dt * A, -dt * C_bn, -0.5 * d2 * AC],
+        [Z, Z, Z, -dt * C_bn],
+    ])
+    # fmt: on
+
+
+def apply_coupling(N: Array, X: Array) -> Array:
+    """``Φ X`` for ``Φ = I + [[0, N], [0, 0]]`` (``N = Φ[0:9, 3:15]``,
+    :func:`closed_form_coupling`) and ``X (15, m)``: rows 0:9 become ``X[0:9] + N X[3:15]``,
+    written as 12 broadcast multiply-adds, the bias rows stay.  1,620 multiply-adds for
+    ``m = 15`` instead of the dense 3,375, in one fused loop (issue 15: the INS inner loop;
+    XLA:CPU runs it about 2.5× faster than its dense 15×15 dot).  Equal to ``Φ @ X`` to
+    rounding (``tests/test_ins.py``)."""
+    top = X[0:9]
+    for k in range(12):
+        top = top + N[:, k, None] * X[3 + k][None, :]
+    return jnp.concatenate([top, X[9:]], axis=0)
 
 
 DiscretizationMethod = Literal["closed_form", "series", "van_loan"]
@@ -359,6 +390,42 @@ def ins_step_with_transition(
     return InsCarry(nav_next, 0.5 * (P + P.T)), Phi
 
 
+def ins_step_accumulate(
+    carry: InsCarry,
+    Phi_acc: Array,
+    gyro: ArrayLike,
+    accel: ArrayLike,
+    dt: ArrayLike,
+    noise: ImuNoise,
+    gravity_n: ArrayLike,
+    method: DiscretizationMethod = "closed_form",
+) -> tuple[InsCarry, Array]:
+    """:func:`ins_step_with_transition` that also accumulates ``Φ_j Φ_acc`` (15×15), the
+    transition since the last keyframe (MATH.md §9.3): the filter's inner loop.
+
+    With ``method="closed_form"`` every product with ``Φ_j`` is formed from its coupling block
+    (:func:`apply_coupling`): ``P⁺ = Φ (Φ P)ᵀ + Q_d`` for symmetric ``P``, under half of the
+    dense multiply-adds.  Other methods multiply the dense ``Φ_j``."""
+    if method != "closed_form":
+        nxt, Phi = ins_step_with_transition(carry, gyro, accel, dt, noise, gravity_n, method)
+        return nxt, Phi @ Phi_acc
+    nxt, N = _closed_form_step(carry, gyro, accel, dt, noise, gravity_n)
+    return nxt, apply_coupling(N, Phi_acc)
+
+
+def _closed_form_step(
+    carry: InsCarry, gyro: ArrayLike, accel: ArrayLike, dt: ArrayLike, noise: ImuNoise, gravity_n: ArrayLike
+) -> tuple[InsCarry, Array]:
+    """One closed-form step by Φ's coupling block: the next carry (``P`` symmetrized) and ``N``."""
+    nav_next = mechanize_step(carry.nav, gyro, accel, dt, gravity_n, noise.tau_a, noise.tau_g)
+    C = 0.5 * (carry.nav.C + nav_next.C)  # the step's mean attitude, as step_transition takes it
+    u = C @ (jnp.asarray(accel) - carry.nav.ba)
+    dt = jnp.asarray(dt, dtype=C.dtype)
+    N = closed_form_coupling(C, u, dt)
+    P = apply_coupling(N, apply_coupling(N, carry.P).T) + closed_form_noise(C, u, dt, noise)
+    return InsCarry(nav_next, 0.5 * (P + P.T)), N
+
+
 def ins_step(
     carry: InsCarry,
     gyro: ArrayLike,
@@ -370,8 +437,11 @@ def ins_step(
 ) -> InsCarry:
     """Mechanize one IMU step and propagate ``P⁺ = Φ P Φᵀ + Q_d`` (MATH.md §3.3, §4.2).
 
-    This is the body the filter's scan reuses between updates.  ``P`` is symmetrized.
+    The body of :func:`scan_ins` (the filter's inner loop is :func:`ins_step_accumulate`).
+    ``P`` is symmetrized; ``"closed_form"`` forms the products from Φ's coupling block.
     """
+    if method == "closed_form":
+        return _closed_form_step(carry, gyro, accel, dt, noise, gravity_n)[0]
     return ins_step_with_transition(carry, gyro, accel, dt, noise, gravity_n, method)[0]
 
 

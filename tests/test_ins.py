@@ -96,6 +96,38 @@ def test_closed_form_and_series_equal_van_loan(dt):
     np.testing.assert_allclose(np.asarray(Qd_s), np.asarray(Qd_cf), rtol=1e-12, atol=1e-15 * scale)
 
 
+@pytest.mark.parametrize("dt", [0.005, 0.5])
+def test_structured_step_equals_dense_products(dt):
+    """The filter's inner step (``ins_step_accumulate``) forms ``Φ P Φᵀ`` and ``Φ Φ_acc`` from
+    Φ's coupling block: equal to the dense products of ``ins_step_with_transition`` to the
+    rounding of a 15-term sum (``15 ε`` of the operands' magnitudes, MATH.md §13), and the
+    block is exactly Φ's off-identity part."""
+    r = np.random.default_rng(3)
+    nav = _nav(4)
+    w, f = jnp.asarray(0.3 * r.normal(size=3)), jnp.asarray(r.normal(size=3) + [0, 0, 9.8])
+    X = r.normal(size=(15, 15))
+    P = jnp.asarray(X @ X.T + np.eye(15))
+    Phi_acc = jnp.asarray(np.eye(15) + 0.1 * r.normal(size=(15, 15)))
+    carry = ins.InsCarry(nav, P)
+    dense, Phi = ins.ins_step_with_transition(carry, w, f, dt, NOISE, G_N)
+    fast, acc = ins.ins_step_accumulate(carry, Phi_acc, w, f, dt, NOISE, G_N)
+    eps = 15 * np.finfo(np.float64).eps
+    mag = float(jnp.abs(Phi).max()) ** 2 * float(jnp.abs(P).max())
+    np.testing.assert_allclose(np.asarray(fast.P), np.asarray(dense.P), rtol=0, atol=eps * 15 * mag)
+    np.testing.assert_allclose(np.asarray(acc), np.asarray(Phi @ Phi_acc), rtol=0,
+                               atol=eps * 15 * float(jnp.abs(Phi).max() * jnp.abs(Phi_acc).max()))  # fmt: skip
+    assert np.array_equal(np.asarray(fast.P), np.asarray(fast.P).T)
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), fast.nav, dense.nav)
+    C = 0.5 * (nav.C + dense.nav.C)
+    N = ins.closed_form_coupling(C, C @ (f - nav.ba), jnp.asarray(dt))
+    off = np.asarray(Phi) - np.eye(15)
+    np.testing.assert_array_equal(off[0:9, 3:15], np.asarray(N))
+    off[0:9, 3:15] = 0.0
+    assert not off.any()  # Φ is the identity outside its coupling block
+    np.testing.assert_allclose(np.asarray(ins.apply_coupling(N, Phi_acc)), np.asarray(Phi @ Phi_acc), rtol=0,
+                               atol=eps * float(jnp.abs(Phi).max() * jnp.abs(Phi_acc).max()) * 15)  # fmt: skip
+
+
 def test_gauss_markov_bias_needs_series_or_van_loan():
     gm = NOISE._replace(tau_a=100.0)
     assert ins.resolve_method(gm) == "series"
