@@ -404,7 +404,8 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
             return ins_step_accumulate(cc[0], cc[1], w, f, dt, noise.imu, g_n, method), None
 
         (ins, Phi), _ = jax.lax.scan(step, (InsCarry(c.nav, c.P_ll), jnp.eye(15, dtype=dtype)), xs)
-        return c._replace(nav=ins.nav, P_ll=ins.P, P_lc=Phi @ c.P_lc, Phi=Phi)
+        P_ll = 0.5 * (ins.P + ins.P.T)  # ins_step_accumulate leaves the symmetrizing to the interval's end
+        return c._replace(nav=ins.nav, P_ll=P_ll, P_lc=Phi @ c.P_lc, Phi=Phi)
 
     def at_keyframe(c: Carry, k: Array, first: bool = False) -> tuple[Carry, tuple]:
         nav_prior = c.nav

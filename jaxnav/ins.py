@@ -404,8 +404,11 @@ def ins_step_accumulate(
     transition since the last keyframe (MATH.md §9.3): the filter's inner loop.
 
     With ``method="closed_form"`` every product with ``Φ_j`` is formed from its coupling block
-    (:func:`apply_coupling`): ``P⁺ = Φ (Φ P)ᵀ + Q_d`` for symmetric ``P``, under half of the
-    dense multiply-adds.  Other methods multiply the dense ``Φ_j``."""
+    (:func:`apply_coupling`): ``P⁺ = Φ (Φ P)ᵀ + Q_d``, under half of the dense multiply-adds,
+    and ``P⁺`` is **not** symmetrized: the caller symmetrizes once after the interval (an
+    antisymmetric rounding part ``E`` of ``P`` enters as ``−Φ E Φᵀ``, so it stays at rounding
+    level; 0.15 µs of a step's 1 µs was the per-step transpose).  Other methods multiply the
+    dense ``Φ_j``."""
     if method != "closed_form":
         nxt, Phi = ins_step_with_transition(carry, gyro, accel, dt, noise, gravity_n, method)
         return nxt, Phi @ Phi_acc
@@ -416,14 +419,14 @@ def ins_step_accumulate(
 def _closed_form_step(
     carry: InsCarry, gyro: ArrayLike, accel: ArrayLike, dt: ArrayLike, noise: ImuNoise, gravity_n: ArrayLike
 ) -> tuple[InsCarry, Array]:
-    """One closed-form step by Φ's coupling block: the next carry (``P`` symmetrized) and ``N``."""
+    """One closed-form step by Φ's coupling block: the next carry (``P`` not symmetrized) and ``N``."""
     nav_next = mechanize_step(carry.nav, gyro, accel, dt, gravity_n, noise.tau_a, noise.tau_g)
     C = 0.5 * (carry.nav.C + nav_next.C)  # the step's mean attitude, as step_transition takes it
     u = C @ (jnp.asarray(accel) - carry.nav.ba)
     dt = jnp.asarray(dt, dtype=C.dtype)
     N = closed_form_coupling(C, u, dt)
     P = apply_coupling(N, apply_coupling(N, carry.P).T) + closed_form_noise(C, u, dt, noise)
-    return InsCarry(nav_next, 0.5 * (P + P.T)), N
+    return InsCarry(nav_next, P), N
 
 
 def ins_step(
@@ -441,7 +444,8 @@ def ins_step(
     ``P`` is symmetrized; ``"closed_form"`` forms the products from Φ's coupling block.
     """
     if method == "closed_form":
-        return _closed_form_step(carry, gyro, accel, dt, noise, gravity_n)[0]
+        nxt = _closed_form_step(carry, gyro, accel, dt, noise, gravity_n)[0]
+        return nxt._replace(P=0.5 * (nxt.P + nxt.P.T))
     return ins_step_with_transition(carry, gyro, accel, dt, noise, gravity_n, method)[0]
 
 

@@ -116,7 +116,11 @@ def test_structured_step_equals_dense_products(dt):
     np.testing.assert_allclose(np.asarray(fast.P), np.asarray(dense.P), rtol=0, atol=eps * 15 * mag)
     np.testing.assert_allclose(np.asarray(acc), np.asarray(Phi @ Phi_acc), rtol=0,
                                atol=eps * 15 * float(jnp.abs(Phi).max() * jnp.abs(Phi_acc).max()))  # fmt: skip
-    assert np.array_equal(np.asarray(fast.P), np.asarray(fast.P).T)
+    asym = np.asarray(fast.P) - np.asarray(fast.P).T  # not symmetrized per step: rounding only
+    assert np.abs(asym).max() <= 2 * eps * 15 * mag
+    step = ins.ins_step(carry, w, f, dt, NOISE, G_N)  # the INS-only step symmetrizes
+    assert np.array_equal(np.asarray(step.P), np.asarray(step.P).T)
+    np.testing.assert_array_equal(np.asarray(step.P), 0.5 * (np.asarray(fast.P) + np.asarray(fast.P).T))
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), fast.nav, dense.nav)
     C = 0.5 * (nav.C + dense.nav.C)
     N = ins.closed_form_coupling(C, C @ (f - nav.ba), jnp.asarray(dt))
