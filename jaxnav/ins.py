@@ -449,8 +449,14 @@ def ins_step(
     return ins_step_with_transition(carry, gyro, accel, dt, noise, gravity_n, method)[0]
 
 
+class TracedCorrelationTimeWarning(UserWarning):
+    """``discretization="auto"`` met traced bias correlation times and fell back to the series."""
+
+
 def resolve_method(noise: ImuNoise, method: str = "auto") -> DiscretizationMethod:
-    """Pick the discretization: ``"auto"`` → closed form for random-walk biases, else series.
+    """Pick the discretization: ``"auto"`` → closed form for random-walk biases, else series
+    (with a :class:`TracedCorrelationTimeWarning` when the correlation times are traced, so
+    that which one holds is not known).
 
     Raises ``ValueError`` when ``"closed_form"`` is asked for with a finite bias correlation
     time, which it cannot represent.
@@ -464,7 +470,19 @@ def resolve_method(noise: ImuNoise, method: str = "auto") -> DiscretizationMetho
 
     rw = [is_rw(noise.tau_a), is_rw(noise.tau_g)]
     if method == "auto":
-        return "closed_form" if all(r is True for r in rw) else "series"
+        if all(r is True for r in rw):
+            return "closed_form"
+        if not any(r is False for r in rw):  # traced, so not known to be random walks
+            warnings.warn(
+                "discretization='auto' cannot see the bias correlation times (tau_a, tau_g are traced: "
+                "the noise is an argument of jit/grad/vmap), so it uses the Taylor series, which is right "
+                "for any tau but about 12x slower in the INS loop (3x for a 215 s trifocal run). "
+                "For random-walk biases pass the noise with concrete taus (jaxnav.tune.NoiseParams keeps "
+                "them out of the traced leaves) or set discretization='closed_form'.",
+                TracedCorrelationTimeWarning,
+                stacklevel=3,
+            )
+        return "series"
     if method == "closed_form" and any(r is False for r in rw):
         raise ValueError(
             "method='closed_form' needs random-walk biases (tau_a = tau_g = inf); "

@@ -132,6 +132,27 @@ def test_structured_step_equals_dense_products(dt):
                                atol=eps * float(jnp.abs(Phi).max() * jnp.abs(Phi_acc).max()) * 15)  # fmt: skip
 
 
+def test_auto_with_traced_correlation_times_warns_and_takes_the_series():
+    """Under ``jit`` with the noise as an argument, ``"auto"`` cannot see ``τ = inf``: it takes
+    the series (right for any τ) and says so; with concrete τ it stays silent."""
+    import warnings
+
+    seen = []
+
+    @jax.jit
+    def pick(noise):
+        seen.append(ins.resolve_method(noise))
+        return noise.sigma_a
+
+    with pytest.warns(ins.TracedCorrelationTimeWarning, match="closed_form"):
+        pick(NOISE)
+    assert seen == ["series"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert ins.resolve_method(NOISE) == "closed_form"
+        assert ins.resolve_method(NOISE._replace(tau_a=100.0)) == "series"
+
+
 def test_gauss_markov_bias_needs_series_or_van_loan():
     gm = NOISE._replace(tau_a=100.0)
     assert ins.resolve_method(gm) == "series"
