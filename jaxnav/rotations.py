@@ -71,7 +71,8 @@ def so3_exp(phi: ArrayLike) -> Array:
     b = jnp.where(small, b_small, b_big)[..., None, None]
     k = skew(phi)
     eye = jnp.eye(3, dtype=phi.dtype)
-    return eye + a * k + b * (k @ k)
+    kk = phi[..., :, None] * phi[..., None, :] - theta2[..., None, None] * eye  # [φ]×² = φφᵀ − θ² I
+    return eye + a * k + b * kk
 
 
 def so3_right_jacobian(phi: ArrayLike) -> Array:
