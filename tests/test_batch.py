@@ -156,8 +156,11 @@ def test_two_process_distributed_matches_one_process(tmp_path: Path, reference) 
     got = np.load(dst)
     reference = reference[1]
     assert got["p"].shape[0] == 4
-    np.testing.assert_allclose(got["p"], reference.nav.p[:4], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(got["P"], reference.P[:4], rtol=0, atol=1e-12)
+    # the sharded lax.map program against plain run_filter: different kernels whose sums round
+    # differently, as in the host-device test above (measured: 5.3e-13 relative, positions);
+    # an error in the process split would differ at the metre level
+    np.testing.assert_allclose(got["p"], reference.nav.p[:4], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got["P"], reference.P[:4], rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(got["nis"], reference.nis[:4], rtol=0, atol=1e-9)
     # each process holds its own rows of the global batch
     np.testing.assert_array_equal(got["mine"], got["p"][:2])

@@ -5,6 +5,7 @@ batched inputs, the discretization chosen from the noise, and the lossless noise
 from __future__ import annotations
 
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -14,6 +15,7 @@ import pytest
 from jaxnav.batch import run_many
 from jaxnav.experiments import filter_inputs, filter_noise
 from jaxnav.filter import FilterConfig, run_filter, validate
+from jaxnav.ins import TracedCorrelationTimeWarning
 from jaxnav.sim import cached_world, get_preset, simulate_run
 from jaxnav.tune import NoiseParams, TuneConfig, filter_with, stack_inputs, tune
 
@@ -41,13 +43,16 @@ def test_discretization_is_chosen_from_the_noise(small):
     )
     with pytest.raises(ValueError, match="closed_form.*random-walk"):
         validate(inputs, FilterConfig(discretization="closed_form"), _with_tau(noise, 300.0))
-    # under jit a traced (unknown) tau takes the series, which is right for any tau
+    # under jit a traced (unknown) tau takes the series, which is right for any tau, and says so
     seen = []
-    jax.jit(lambda t: seen.append(validate(inputs, FilterConfig(), _with_tau(noise, t))) or t)(1.0)
+    with pytest.warns(TracedCorrelationTimeWarning):
+        jax.jit(lambda t: seen.append(validate(inputs, FilterConfig(), _with_tau(noise, t))) or t)(1.0)
     assert seen[0].discretization == "series"
-    # random walks as NoiseParams hold them (no tau leaf) stay concrete under jax.grad
+    # random walks as NoiseParams hold them (no tau leaf) stay concrete under jax.grad, silently
     p = NoiseParams.from_noise(noise)
-    jax.grad(lambda q: seen.append(validate(inputs, FilterConfig(), q.to_noise())) or q.log_pixel_sigma)(p)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TracedCorrelationTimeWarning)
+        jax.grad(lambda q: seen.append(validate(inputs, FilterConfig(), q.to_noise())) or q.log_pixel_sigma)(p)
     assert seen[1].discretization == "closed_form"
 
 
