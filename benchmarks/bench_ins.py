@@ -156,7 +156,9 @@ def main() -> None:
     dp = float(np.abs(np.asarray(diag.nav.p) - ref_p).max())
     dP = float(np.abs(np.asarray(diag.P) - ref_P).max() / np.abs(ref_P).max())
 
-    flops_per_step = 2 * 2 * 15**3 + 15**2 * 40 + 300  # Φ P Φᵀ, assembling Φ/Q_d, mechanization
+    # Φ P Φᵀ by Φ's 9 × 12 coupling block (jaxnav.ins.apply_coupling: two products of 9 × 15
+    # entries, 12 multiply-adds each), assembling N and Q_d (~10 FLOP per entry), mechanization
+    flops_per_step = 2 * 2 * 9 * 15 * 12 + (9 * 12 + 15**2) * 10 + 300
     peak = dgemm_rate()
     limit = flops_per_step * args.steps / peak
 
@@ -173,8 +175,8 @@ def main() -> None:
           f"measured DGEMM peak {peak / 1e9:.1f} GFLOP/s (1 thread) -> physical limit {limit:.4f} s")  # fmt: skip
     best = min(r for label, _, r, _ in rows if label.startswith("jaxnav"))
     print(
-        f"best jaxnav / limit = {best / limit:.1f}x (per-step dispatch of ~15 small XLA ops in the "
-        "while loop dominates; 15x15 matmuls reach a fraction of DGEMM peak)"
+        f"best jaxnav / limit = {best / limit:.1f}x (the loop body is one XLA kernel, jaxnav.jax_setup's "
+        "small-loop option; its loops over 9 x 15 and 15 x 15 entries run at about the scalar multiply-add rate)"
     )
 
 

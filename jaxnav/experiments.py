@@ -74,13 +74,14 @@ def filter_inputs(
     (:class:`~jaxnav.types.FilterReference`) for ``FilterConfig(jacobians_at="truth")``.
     """
     cfg = world.cfg
-    clean = make_schedule(world.schedule, arrays.kf_uv, updates)
-    if fresh_noise_key is None:
-        sched = make_schedule(world.schedule, run.kf_uv, updates)
-    else:
+    # the noise-free triplets only where they are needed (independent noise, the reference)
+    clean = make_schedule(world.schedule, arrays.kf_uv, updates) if fresh_noise_key is not None or reference else None
+    if clean is not None and fresh_noise_key is not None:
         sched = with_independent_noise(clean, fresh_noise_key, cfg.pixel_sigma)
+    else:
+        sched = make_schedule(world.schedule, run.kf_uv, updates)
     ref = None
-    if reference:
+    if clean is not None and reference:
         kf = np.asarray(world.schedule.kf_imu)
         p_kf, C_kf = on_host(lambda xp, p, C: (p[kf], C[kf]), arrays.p, arrays.C)
         ref = FilterReference(p_kf, C_kf, clean.seq_uv, clean.loop_uv)

@@ -70,14 +70,6 @@ def on_host(fn: Callable[..., Any], *xs: Any) -> Any:
     return jax.device_put(fn(np, *(np.asarray(x) for x in xs)))
 
 
-def _gather_triplets(xp: Any, kf_uv: Any, idx: np.ndarray, slots: np.ndarray) -> Any:
-    """``(K, M, 3, 2)`` pixels of triplets ``(idx[k, 0], idx[k, 1], k)`` from ``kf_uv (K, M, 2)``
-    (``xp``: ``numpy`` or ``jax.numpy``, see :func:`on_host`)."""
-    K = kf_uv.shape[0]
-    frames = xp.concatenate([idx, xp.arange(K)[:, None]], axis=1)  # (K, 3)
-    return kf_uv[frames[:, None, :], slots]
-
-
 #: the triplet slot counts are multiples of ``ceil(M / SLOT_STEPS)`` (:func:`slot_width`)
 SLOT_STEPS = 8
 
@@ -115,7 +107,46 @@ def make_schedule(schedule, kf_uv: Array, updates: str) -> FilterSchedule:  # no
     The triplets get :func:`slot_width` slots, valid features first, enough for the fullest
     triplet of the schedule (sequential or loop, whichever runs): the schedule is a property
     of the world, so every noisy run of one world, and every update mode, has the same shapes
-    (one program)."""
+    (one program).  What depends on the schedule alone (flags, masks, the packed slot order)
+    is worked out once per schedule object and mode (:func:`_schedule_plan`); each run then
+    only gathers its pixels (issue 15: the Monte Carlo's host work per seed)."""
+    plan = _schedule_plan(schedule, updates)
+
+    def build(xp: Any, uv: Any) -> tuple:
+        a = xp.asarray
+        flat = uv.reshape(-1, uv.shape[-1])  # (K M, 2): pixel [k, m] at row k M + m
+        M = uv.shape[1]
+        seq_uv, loop_uv = (flat[frames * M + slots] for frames, slots in (plan.seq_at, plan.loop_at))
+        return (a(plan.do_seq), a(plan.seq_idx), seq_uv, a(plan.seq_mask), a(plan.do_loop), a(plan.loop_idx),
+                loop_uv, a(plan.loop_mask))  # fmt: skip
+
+    return FilterSchedule(*on_host(build, kf_uv))
+
+
+class _Plan(NamedTuple):
+    """The part of :func:`make_schedule` that depends on the schedule alone (NumPy):
+    ``*_at = (frames (K, 1, 3), slots (K, W, 3))``, the keyframe and slot of every pixel."""
+
+    do_seq: np.ndarray
+    seq_idx: np.ndarray
+    seq_mask: np.ndarray
+    seq_at: tuple[np.ndarray, np.ndarray]
+    do_loop: np.ndarray
+    loop_idx: np.ndarray
+    loop_mask: np.ndarray
+    loop_at: tuple[np.ndarray, np.ndarray]
+
+
+#: plans of the last few schedule objects: ``(id, updates) -> (schedule, plan)``; the entry
+#: holds the schedule itself, so its id is not reused while the plan is kept
+_PLANS: dict[tuple[int, str], tuple[Any, _Plan]] = {}
+
+
+def _schedule_plan(schedule, updates: str) -> _Plan:  # noqa: ANN001
+    key = (id(schedule), updates)
+    hit = _PLANS.get(key)
+    if hit is not None and hit[0] is schedule:
+        return hit[1]
     first = np.asarray(schedule.kf_pass) == 0
     seq = np.asarray(schedule.seq_valid)
     loop = np.asarray(schedule.loop_valid)
@@ -135,13 +166,17 @@ def make_schedule(schedule, kf_uv: Array, updates: str) -> FilterSchedule:  # no
     W = slot_width(seq_mask.shape[1], np.concatenate([seq_mask.sum(1), loop_mask.sum(1)]))
     seq_slots, seq_mask = _take_slots(packed_slots(seq_mask, W), seq_slots, seq_mask)
     loop_slots, loop_mask = _take_slots(packed_slots(loop_mask, W), loop_slots, loop_mask)
+    K = seq_idx.shape[0]
 
-    def build(xp: Any, uv: Any) -> tuple:
-        a = xp.asarray
-        return (a(do_seq), a(seq_idx), _gather_triplets(xp, uv, seq_idx, seq_slots), a(seq_mask), a(do_loop),
-                a(loop_idx), _gather_triplets(xp, uv, loop_idx, loop_slots), a(loop_mask))  # fmt: skip
+    def frames(idx: np.ndarray) -> np.ndarray:  # triplet (idx[k, 0], idx[k, 1], k): (K, 1, 3)
+        return np.concatenate([idx, np.arange(K)[:, None]], axis=1)[:, None, :]
 
-    return FilterSchedule(*on_host(build, kf_uv))
+    plan = _Plan(do_seq, seq_idx, seq_mask, (frames(seq_idx), seq_slots), do_loop, loop_idx, loop_mask,
+                 (frames(loop_idx), loop_slots))  # fmt: skip
+    if len(_PLANS) >= 8:
+        _PLANS.pop(next(iter(_PLANS)))
+    _PLANS[key] = (schedule, plan)
+    return plan
 
 
 def with_independent_noise(sched: FilterSchedule, key: Array, pixel_sigma: float | Array) -> FilterSchedule:

@@ -101,6 +101,22 @@ def test_schedule_keeps_every_matched_feature_in_fewer_slots(short_world):
     assert slot_width(128, np.array([0])) == 16 and slot_width(100, np.array([99])) == 100
 
 
+def test_schedule_plan_belongs_to_its_schedule_object(short_world):
+    """``make_schedule`` works out the schedule-only part once per schedule object: a second
+    call gives the same triplets, and another schedule (here with each triplet cut to its
+    first four features) gets its own width and masks, not the cached ones."""
+    w, _, run, _, _ = _setup(short_world, clean=False)
+    s = w.schedule
+    first = make_schedule(s, run.kf_uv, "sequential")
+    again = make_schedule(s, run.kf_uv, "sequential")
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), first, again)
+    cut = np.asarray(s.seq_mask) & (np.cumsum(np.asarray(s.seq_mask), axis=1) <= 4)
+    fewer = make_schedule(s._replace(seq_mask=cut, loop_mask=np.zeros_like(cut)), run.kf_uv, "sequential")
+    assert fewer.seq_mask.shape[1] < first.seq_mask.shape[1]
+    np.testing.assert_array_equal(np.asarray(fewer.seq_mask).sum(1), cut.sum(1))
+    np.testing.assert_array_equal(np.asarray(fewer.seq_uv)[:, :4], np.asarray(first.seq_uv)[:, :4])
+
+
 def test_host_glue_equals_the_traced_schedule_and_compiles_nothing(short_world, caplog):
     """The schedule of concrete pixels (NumPy gathers and one ``device_put``) equals the one
     traced under ``jit``, leaf for leaf and dtype for dtype; building a run's filter inputs
