@@ -156,7 +156,7 @@ def main() -> None:
     dp = float(np.abs(np.asarray(diag.nav.p) - ref_p).max())
     dP = float(np.abs(np.asarray(diag.P) - ref_P).max() / np.abs(ref_P).max())
 
-    # Φ P Φᵀ by Φ's 9 × 12 coupling block (jaxnav.ins.apply_coupling: two products of 9 × 15
+    # Φ P Φᵀ by Φ's 9 × 12 coupling block (jaxnav.discretize.apply_coupling: two products of 9 × 15
     # entries, 12 multiply-adds each), assembling N and Q_d (~10 FLOP per entry), mechanization
     flops_per_step = 2 * 2 * 9 * 15 * 12 + (9 * 12 + 15**2) * 10 + 300
     peak = dgemm_rate()

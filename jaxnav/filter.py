@@ -33,7 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxnav.ins import DiscretizationMethod, InsCarry, ins_step_accumulate, resolve_method
+from jaxnav.discretize import DiscretizationMethod, resolve_method
+from jaxnav.ins import InsCarry, ins_step_accumulate
 from jaxnav.program_cache import persistent_jit
 from jaxnav.types import (
     METHODS,
@@ -281,7 +282,7 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
     random walk) — each only where the values are concrete.
 
     Returns ``config`` with ``discretization="auto"`` resolved from the noise
-    (:func:`jaxnav.ins.resolve_method`): the closed form when both correlation times are a
+    (:func:`jaxnav.discretize.resolve_method`): the closed form when both correlation times are a
     concrete ``inf`` (random walks; ``jaxnav.tune.NoiseParams`` keeps them out of the traced
     leaves, so this holds under ``jax.grad``), else the series, which is right for any
     ``τ``.  ``"closed_form"`` with a finite correlation time is an error, since the closed

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from jaxnav.batch import run_many
+from jaxnav.discretize import TracedCorrelationTimeWarning
 from jaxnav.experiments import filter_inputs, filter_noise
 from jaxnav.filter import FilterConfig, run_filter, validate
-from jaxnav.ins import TracedCorrelationTimeWarning
 from jaxnav.sim import cached_world, get_preset, simulate_run
 from jaxnav.tune import NoiseParams, TuneConfig, filter_with, stack_inputs, tune
 

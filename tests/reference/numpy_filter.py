@@ -55,7 +55,7 @@ _Z3 = np.zeros((3, 3))
 
 
 def closed_form_transition(C: np.ndarray, f: np.ndarray, dt: float, q: tuple[float, ...]) -> tuple:
-    """``(Φ, Q_d)`` of ``jaxnav.ins.closed_form_transition``; ``q = (σ_a², σ_g², σ_ba², σ_bg²)``."""
+    """``(Φ, Q_d)`` of ``jaxnav.discretize.closed_form_transition``; ``q = (σ_a², σ_g², σ_ba², σ_bg²)``."""
     qa, qg, qba, qbg = q
     u = C @ f
     A = -skew(u)
