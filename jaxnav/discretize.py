@@ -217,6 +217,14 @@ def apply_coupling(N: Array, X: Array) -> Array:
 DiscretizationMethod = Literal["closed_form", "series", "van_loan"]
 
 
+def step_point(nav: NavState, nav_next: NavState, accel: ArrayLike) -> tuple[Array, Array]:
+    """``(Ĉ, f̂)`` at which one IMU step's ``F`` and ``G`` are frozen: the mean attitude
+    ``½ (Ĉ_j + Ĉ_{j+1})`` (the mean the mechanization applies to the specific force, so the
+    linearization matches the discrete mechanization to second order in ``dt``) and the
+    bias-compensated specific force ``f̂ = f̃ − b̂_a`` in b, m/s²."""
+    return 0.5 * (nav.C + nav_next.C), jnp.asarray(accel) - nav.ba
+
+
 def step_transition(
     nav: NavState,
     nav_next: NavState,
@@ -225,18 +233,13 @@ def step_transition(
     noise: ImuNoise,
     method: DiscretizationMethod = "closed_form",
 ) -> tuple[Array, Array]:
-    """``(Φ_j, Q_d,j)`` of one IMU step, with ``F``, ``G`` frozen at the step's mean attitude.
-
-    The attitude used in ``F`` and ``G`` is ``½ (Ĉ_j + Ĉ_{j+1})``, the same mean the
-    mechanization applies to the specific force, so the linearization matches the discrete
-    mechanization to second order in ``dt``.
+    """``(Φ_j, Q_d,j)`` of one IMU step, with ``F``, ``G`` frozen at :func:`step_point`.
 
     ``method``: ``"closed_form"`` (random-walk biases only; exact and fastest),
     ``"series"`` (any ``τ``; truncated Taylor series) or ``"van_loan"`` (any ``τ``; matrix
     exponential of the 30×30 Van Loan matrix).
     """
-    C_mean = 0.5 * (nav.C + nav_next.C)
-    f_hat = jnp.asarray(accel) - nav.ba
+    C_mean, f_hat = step_point(nav, nav_next, accel)
     if method == "closed_form":
         return closed_form_transition(C_mean, f_hat, dt, noise)
     F = error_state_F(C_mean, f_hat, noise.tau_a, noise.tau_g)
@@ -305,6 +308,7 @@ __all__ = [
     "noise_G",
     "noise_Qc",
     "resolve_method",
+    "step_point",
     "step_transition",
     "van_loan",
 ]

@@ -40,6 +40,7 @@ from jaxnav.discretize import (  # noqa: F401
     noise_G,
     noise_Qc,
     resolve_method,
+    step_point,
     step_transition,
     van_loan,
 )
@@ -214,8 +215,8 @@ def _closed_form_step(
 ) -> tuple[InsCarry, Array]:
     """One closed-form step by Φ's coupling block: the next carry (``P`` not symmetrized) and ``N``."""
     nav_next = mechanize_step(carry.nav, gyro, accel, dt, gravity_n, noise.tau_a, noise.tau_g)
-    C = 0.5 * (carry.nav.C + nav_next.C)  # the step's mean attitude, as step_transition takes it
-    u = C @ (jnp.asarray(accel) - carry.nav.ba)
+    C, f = step_point(carry.nav, nav_next, accel)
+    u = C @ f
     dt = jnp.asarray(dt, dtype=C.dtype)
     N = closed_form_coupling(C, u, dt)
     P = apply_coupling(N, apply_coupling(N, carry.P).T) + closed_form_noise(C, u, dt, noise)

@@ -99,9 +99,9 @@ def test_closed_form_and_series_equal_van_loan(dt):
 @pytest.mark.parametrize("dt", [0.005, 0.5])
 def test_structured_step_equals_dense_products(dt):
     """The filter's inner step (``ins_step_accumulate``) forms ``Φ P Φᵀ`` and ``Φ Φ_acc`` from
-    Φ's coupling block: equal to the dense products of ``ins_step_with_transition`` to the
-    rounding of a 15-term sum (``15 ε`` of the operands' magnitudes, MATH.md §13), and the
-    block is exactly Φ's off-identity part."""
+    Φ's coupling block: equal to the dense products of ``ins_step_with_transition`` within
+    ``15 · 15 ε`` of ``max|Φ|² max|P|`` (``15 · 15 ε`` of ``max|Φ| max|Φ_acc|`` for ``Φ Φ_acc``):
+    the rounding of 15-term sums, MATH.md §13, and the block is exactly Φ's off-identity part."""
     r = np.random.default_rng(3)
     nav = _nav(4)
     w, f = jnp.asarray(0.3 * r.normal(size=3)), jnp.asarray(r.normal(size=3) + [0, 0, 9.8])
