@@ -3,12 +3,17 @@
 :func:`run_many` filters a stacked batch of equal-shape sequences (leading axis ``B``) with
 :func:`jaxnav.filter.run_filter`'s program.  The batch is split over a 1-D device mesh
 (``jax.sharding.Mesh`` with axis ``"batch"``) with ``jax.shard_map``; **each device filters
-its own slice one run after another with ``lax.map`` — there is no ``vmap``** by default: on
-CPU, batched small ``eigh``/``cholesky`` kernels were slower than one at a time, and ``vmap``
-over two host devices was seen to hang (README, "Many sequences", for the figures and
-``benchmarks/bench_batch.py``; measured while the update still called LAPACK, before
-:mod:`jaxnav.linalg`, and not measured again since).  ``vmap`` stays available as ``strategy="vmap"`` (for
-accelerators, where it may pay).  A batch of one on one device keeps the plain unbatched
+its own slice one run after another with ``lax.map``** by default.  ``strategy="vmap"``
+vmaps over a device's runs instead (for accelerators, where it may pay).  Either way the
+leaves that every run shares (a Monte Carlo study's schedule flags, masks and indices, the
+camera, the time steps: :func:`shared_leaves`) are passed once, unbatched, and under
+``vmap`` the update's data-dependent steps run while any run needs them
+(``FilterConfig.batch_axis``).  Without both, ``vmap`` turned every ``lax.cond`` of the
+filter into a ``select`` that ran both branches for every run: the 215 s trifocal run took
+0.79 s per run at ``B = 1`` against 0.30 s alone, 0.23 against 0.09 s on 60 s in loop mode.
+With them it costs what ``lax.map`` does, and no less on a CPU core: the update is
+compute-bound, so ``B = 8`` runs at 0.289 s per run against 0.298 s alone
+(``benchmarks/bench_vmap.py``).  A batch of one on one device keeps the plain unbatched
 :func:`~jaxnav.filter.run_filter` path.
 
 Nothing here is CPU-specific: the mesh is made of ``jax.devices()`` whatever their platform
@@ -114,6 +119,8 @@ from jax.sharding import PartitionSpec as P
 from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter, validate
 
 AXIS = "batch"
+#: the ``vmap`` axis over one device's runs (``strategy="vmap"``; ``FilterConfig.batch_axis``)
+RUNS = "runs"
 STRATEGIES = ("map", "vmap")
 
 # ---- devices ---------------------------------------------------------------------------------
@@ -161,21 +168,59 @@ def _batch_size(tree: Any) -> int:
 _COMPILED: dict[tuple, Callable] = {}
 
 
-def _program(mesh: Mesh, config: FilterConfig, strategy: str, chunk: int | None) -> Callable:
-    """The jitted, sharded program (cached per mesh, config and strategy)."""
-    key = (mesh, config, strategy, chunk)
+def shared_leaves(inputs: Any) -> tuple[bool, ...]:
+    """For every leaf of a stacked batch (``jax.tree.leaves`` order): whether all its runs
+    hold the same values (a Monte Carlo study's schedule flags, masks, camera, time steps).
+
+    :func:`run_many` passes such leaves once, unbatched.  Under ``vmap`` that matters for more
+    than memory: a batched schedule flag turns the filter's per-keyframe ``lax.cond`` into a
+    ``select`` that runs the update at every keyframe.  Leaves that are not concrete (under
+    a user's ``jit``) count as batched.
+    """
+    out = []
+    for x in jax.tree.leaves(inputs):
+        try:
+            a = np.asarray(x)
+        except jax.errors.TracerArrayConversionError:
+            out.append(False)
+            continue
+        out.append(a.ndim > 0 and a.shape[0] > 1 and bool(np.array_equal(a, np.broadcast_to(a[:1], a.shape))))
+    return tuple(out)
+
+
+def _program(
+    mesh: Mesh, config: FilterConfig, strategy: str, chunk: int | None, shared: tuple[bool, ...], treedef: Any
+) -> Callable:
+    """The jitted, sharded program (cached per mesh, config, strategy and which input leaves
+    are shared by every run, :func:`shared_leaves`)."""
+    if strategy == "vmap":  # the update's restarts run while any run needs them, not always
+        config = config.replace(batch_axis=RUNS)
+    key = (mesh, config, strategy, chunk, shared, treedef)
     if key not in _COMPILED:
 
-        def per_device(inputs: FilterInputs, noise: FilterNoise) -> FilterOutput:
-            one = lambda x: run_filter(x, config, noise)  # noqa: E731
+        def per_device(batched: list, common: list, noise: FilterNoise) -> FilterOutput:
+            def one(b: list) -> FilterOutput:
+                it_b, it_c = iter(b), iter(common)
+                leaves = [next(it_c) if s else next(it_b) for s in shared]
+                return run_filter(jax.tree.unflatten(treedef, leaves), config, noise)
+
             if strategy == "vmap":
-                return jax.vmap(one)(inputs)
-            return jax.lax.map(one, inputs, batch_size=chunk)
+                return jax.vmap(one, axis_name=RUNS)(batched)
+            return jax.lax.map(one, batched, batch_size=chunk)
 
         # check_vma=False: the filter's lax.cond branches mix per-device and replicated values
-        f = jax.shard_map(per_device, mesh=mesh, in_specs=(P(AXIS), P()), out_specs=P(AXIS), check_vma=False)
+        spec = (P(AXIS), P(), P())
+        f = jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=P(AXIS), check_vma=False)
         _COMPILED[key] = jax.jit(f)
     return _COMPILED[key]
+
+
+def _split(inputs: Any, shared: tuple[bool, ...]) -> tuple[list, list]:
+    """The batched leaves and the shared ones (their first run) of ``inputs``."""
+    leaves = jax.tree.leaves(inputs)
+    return [x for x, s in zip(leaves, shared, strict=True) if not s], [
+        x[0] for x, s in zip(leaves, shared, strict=True) if s
+    ]
 
 
 def _pad_batch(tree: Any, n: int) -> Any:
@@ -202,7 +247,9 @@ def run_many(
         noise: :class:`~jaxnav.filter.FilterNoise`, shared by every run (replicated).
         mesh: 1-D device mesh with axis ``"batch"`` (default :func:`batch_mesh`: all devices).
         strategy: ``"map"`` (default; each device filters its runs one after another with
-            ``lax.map``) or ``"vmap"`` (each device vmaps over its runs).
+            ``lax.map``) or ``"vmap"`` (each device vmaps over its runs, with
+            ``FilterConfig.batch_axis`` set to :data:`RUNS`).  Leaves equal in every run
+            (:func:`shared_leaves`) are passed once with either.
         chunk: with ``"map"``, ``lax.map``'s ``batch_size`` (vmap this many at a time);
             ``None``: strictly one at a time.
         process_local: under ``jax.distributed`` (several processes), ``inputs`` are this
@@ -228,24 +275,31 @@ def run_many(
     if not multi and B == 1 and ndev == 1:  # the unbatched path (vmap of one is ~1.5x slower)
         out = run_filter(jax.tree.map(lambda x: x[0], inputs), config, noise)
         return jax.tree.map(lambda x: x[None], out)
-    prog = _program(mesh, config, strategy, chunk)
+    treedef = jax.tree.structure(inputs)
     if multi and process_local:
         nloc = len([d for d in mesh.devices.flat if d.process_index == jax.process_index()])
         if B % nloc:
             raise ValueError(f"process_local batch of {B} is not a multiple of this process's {nloc} devices")
+        # every leaf batched: a leaf equal across this process's runs may differ in another's
+        shared = (False,) * len(jax.tree.leaves(inputs))
+        prog = _program(mesh, config, strategy, chunk, shared, treedef)
         shard = NamedSharding(mesh, P(AXIS))
         rep = NamedSharding(mesh, P())
-        g_in = jax.tree.map(lambda x: jax.make_array_from_process_local_data(shard, np.asarray(x)), inputs)
+        g_in = [jax.make_array_from_process_local_data(shard, np.asarray(x)) for x in jax.tree.leaves(inputs)]
         g_noise = jax.tree.map(lambda x: jax.make_array_from_process_local_data(rep, np.asarray(x)), noise)
-        return prog(g_in, g_noise)
+        return prog(g_in, [], g_noise)
     if multi:
         raise ValueError("under jax.distributed pass each process's own runs with process_local=True")
+    shared = shared_leaves(inputs)
+    prog = _program(mesh, config, strategy, chunk, shared, treedef)
+    batched, common = _split(inputs, shared)
     padded = -(-B // ndev) * ndev
     if padded != B:
-        inputs = _pad_batch(inputs, padded)
-    inputs = jax.device_put(inputs, NamedSharding(mesh, P(AXIS)))
+        batched = _pad_batch(batched, padded)
+    batched = jax.device_put(batched, NamedSharding(mesh, P(AXIS)))
+    common = jax.device_put(common, NamedSharding(mesh, P()))
     noise = jax.device_put(noise, NamedSharding(mesh, P()))
-    out = prog(inputs, noise)
+    out = prog(batched, common, noise)
     return out if padded == B else jax.tree.map(lambda x: x[:B], out)
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -47,7 +48,7 @@ from jaxnav.types import (
     FilterSchedule,
     NavState,
 )
-from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, triplet_update_carry
+from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, any_run, triplet_update_carry
 
 __all__ = [
     "METHODS", "Camera", "FilterConfig", "FilterInputs", "FilterNoise", "FilterOutput", "FilterReference",
@@ -471,7 +472,14 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
                 def skip(cc: Carry) -> tuple:
                     return cc, none
 
-                c, infos[name] = jax.lax.cond(flag[k], do, skip, c)
+                if cfg.batch_axis is None:
+                    c, infos[name] = jax.lax.cond(flag[k], do, skip, c)
+                else:  # flags batched under vmap (padded sequences): update where any run has one
+
+                    def do_where(cc: Carry, do=do, skip=skip, f=flag[k]) -> tuple:
+                        return jax.tree.map(partial(jnp.where, f), do(cc), skip(cc))
+
+                    c, infos[name] = jax.lax.cond(any_run(cfg, flag[k]), do_where, skip, c)
         # output column 0: sequential, 1: loop
         info = jax.tree.map(lambda a, b: jnp.stack([a, b]), infos["seq"], infos["loop"])
         # store the keyframe record (after its updates) and shift the clones

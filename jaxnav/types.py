@@ -263,6 +263,12 @@ class FilterConfig:
             ``k − i1`` plus one rounded up to a multiple of 8 (fewer programs), at most ``K``;
             ``K`` when the schedule is traced.  A smaller ring is a smaller scan carry, which
             ``jax.grad`` saves once per checkpointed camera interval.
+        batch_axis: ``None`` (default) for a run on its own; under ``jax.vmap(...,
+            axis_name=name)`` over runs, that ``name``.  The update's data-dependent steps
+            (the consensus restarts, the joint test's inflation) then run while any run of
+            the batch needs them, finished runs keeping their state, instead of becoming
+            ``select`` s that run them for every run every time (2.5× the work of the
+            default update).  :func:`jaxnav.batch.run_many` sets it for ``strategy="vmap"``.
     """
 
     method: str = "trifocal"
@@ -285,6 +291,7 @@ class FilterConfig:
     state_second_order: bool = False
     jacobians: str = "analytic"
     ring_slots: int | None = None
+    batch_axis: str | None = None
 
     @property
     def uses_second_order_noise(self) -> bool:
@@ -311,6 +318,8 @@ class FilterConfig:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
         if self.ring_slots is not None and (not isinstance(self.ring_slots, int) or self.ring_slots < 3):
             raise ValueError(f"ring_slots must be None or an int >= 3, got {self.ring_slots!r}")
+        if self.batch_axis is not None and (not isinstance(self.batch_axis, str) or not self.batch_axis):
+            raise ValueError(f"batch_axis must be None or the name of a vmap axis (a str), got {self.batch_axis!r}")
         for name in ("gate_probability", "joint_gate_probability"):
             p = getattr(self, name)
             if p is not None and not 0.0 < p < 1.0:

@@ -438,9 +438,25 @@ def solve(
                 it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype), done=end & ~drop,
             )  # fmt: skip
 
-        return jax.lax.cond(L.done, lambda: L, work)
+        if cfg.batch_axis is None:
+            return jax.lax.cond(L.done, lambda: L, work)
+
+        def work_where() -> _Loop:  # every run of the batch takes the step; finished ones keep L
+            new = work()
+            return jax.tree.map(lambda old, nw: jnp.where(L.done, old, nw), L, new)
+
+        return jax.lax.cond(any_run(cfg, ~L.done), work_where, lambda: L)
 
     return jax.lax.fori_loop(0, cfg.iterations * (rounds + 1), step, init)
+
+
+def any_run(cfg: FilterConfig, pred: Array) -> Array:
+    """``pred`` (a scalar bool), or with ``cfg.batch_axis`` whether it holds for any run of
+    the vmapped batch: then unbatched, so that a ``lax.cond`` on it stays a branch under
+    ``vmap`` (:class:`~jaxnav.types.FilterConfig`, ``batch_axis``)."""
+    if cfg.batch_axis is None:
+        return pred
+    return jax.lax.pmax(pred.astype(jnp.int32), cfg.batch_axis) > 0
 
 
 def joint_test(
@@ -472,7 +488,15 @@ def joint_test(
         def inflate() -> tuple[Array, Array]:  # the last linear problem with λ R: A / λ, b / λ
             return information_posterior(P, L.info.scaled(lam), sqrtP, spans)[:2]
 
-        dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))
+        if cfg.batch_axis is None:
+            dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))
+        else:  # inflate where any run of the batch fails; the others keep their solution
+
+            def inflate_where() -> tuple[Array, Array]:
+                dx_i, P_i = inflate()
+                return jnp.where(fails, dx_i, dx), jnp.where(fails, P_i, P_post)
+
+            dx, P_post = jax.lax.cond(any_run(cfg, fails), inflate_where, lambda: (dx, P_post))
         response = jnp.where(fails, RESPONSE_INFLATED, RESPONSE_NONE).astype(jnp.int32)
         inflation = lam
     else:  # skip

@@ -167,7 +167,44 @@ def test_two_process_distributed_matches_one_process(tmp_path: Path, reference) 
     np.testing.assert_array_equal(np.load(str(dst) + ".1.npz")["mine"], got["p"][2:])
 
 
-def test_padded_sequences_match_each_run_alone() -> None:
+def test_vmap_over_runs_takes_each_runs_own_branches(reference) -> None:  # noqa: ANN001
+    """``strategy="vmap"``: the leaves every run shares are passed once (``shared_leaves``),
+    so the per-keyframe conds stay branches, and the update's consensus restarts and
+    inflation run while any run of the batch needs them (``FilterConfig.batch_axis``), the
+    others keeping their state.  Half the runs get 3x the pixel noise, so the runs take
+    different branches; each run's output must equal the run alone."""
+    inputs, _, _ = reference
+    s = inputs.schedule
+    extra = np.random.default_rng(0).normal(size=s.seq_uv.shape) * 3.0 * float(CFG.pixel_sigma)
+    extra[4:] = 0.0
+    inputs = inputs._replace(schedule=s._replace(seq_uv=s.seq_uv + extra * np.asarray(s.seq_mask)[..., None, None]))
+    shared = dict(zip([jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(inputs)],
+                      batch.shared_leaves(inputs), strict=True))  # fmt: skip
+    assert shared[".schedule.seq_mask"] and shared[".schedule.do_seq"] and shared[".dts"]
+    assert not shared[".schedule.seq_uv"] and not shared[".gyro"] and not shared[".nav0.p"]
+    noise = filter_noise(CFG)
+    alone = [run_filter(jax.tree.map(lambda x: x[b], inputs), FCFG, noise) for b in range(8)]  # noqa: B023
+    no_consensus = [run_filter(jax.tree.map(lambda x: x[b], inputs), FCFG.replace(consensus=0), noise)  # noqa: B023
+                    for b in range(8)]  # fmt: skip
+    inflated = [bool(np.any(np.asarray(a.response) == 1)) for a in alone]
+    dropped = [int(np.sum(a.used)) < int(np.sum(c.used)) for a, c in zip(alone, no_consensus, strict=True)]
+    assert any(inflated) and not all(inflated) and any(dropped) and not all(dropped)  # the premise
+    out = batch.run_many(inputs, FCFG, noise, strategy="vmap")
+    for b, a in enumerate(alone):
+        np.testing.assert_array_equal(np.asarray(out.feature_used)[b], np.asarray(a.feature_used))
+        np.testing.assert_array_equal(np.asarray(out.response)[b], np.asarray(a.response))
+        # a batch of 8 against one run: different kernels, sums rounded differently (measured
+        # 2.4e-13 m); a run that took another run's restart would differ at the metre level
+        for name in ("p", "v", "C", "ba", "bg"):
+            np.testing.assert_allclose(np.asarray(getattr(out.nav, name))[b], np.asarray(getattr(a.nav, name)),
+                                       rtol=1e-10, atol=1e-12)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(out.P)[b], np.asarray(a.P), rtol=1e-10, atol=1e-15)
+
+
+@pytest.mark.parametrize("strategy", ["map", "vmap"])
+def test_padded_sequences_match_each_run_alone(strategy: str) -> None:
+    """Padded keyframes run no update; under ``vmap`` their flags differ between the runs
+    (batched), so the update runs as a branch where any run has one."""
     # K 9 / 13 keyframes, L 100 / 50 IMU steps per interval
     entries = [{"name": "a", "preset": "paper-loop", "seed": 5, "duration": 4.0, "sim": {"max_features": 16}},
                {"name": "b", "preset": "paper-loop", "seed": 6, "duration": 3.0,
@@ -179,7 +216,7 @@ def test_padded_sequences_match_each_run_alone() -> None:
     for leaf in jax.tree.leaves(stacked):
         if np.issubdtype(np.asarray(leaf).dtype, np.floating):
             assert np.all(np.isfinite(np.asarray(leaf)))  # padded, never NaN
-    out = batch.run_many(stacked, FCFG, noise)
+    out = batch.run_many(stacked, FCFG, noise, strategy=strategy)
     for b, s in enumerate(seqs):
         alone = run_filter(s, FCFG, noise)
         k = K[b]
