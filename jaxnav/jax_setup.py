@@ -13,12 +13,12 @@ XLA:CPU flags (:data:`CPU_FLAGS`, each set only where ``XLA_FLAGS`` does not nam
   library calls for dots and elementwise fusions.  The filter's operands are tiny (3-vectors,
   15×15 and 27×27 matrices, a few hundred feature slots); a library call per such op costs
   more than XLA's own emitted loop (``benchmarks/bench_cpu_flags.py`` compares the flag
-  sets; its figures are in the README, "Numbers").
+  sets; its figures are in ``docs/performance.md``).
 * ``--xla_cpu_use_fusion_emitters=false``: XLA's elemental IR emitter for the loop fusions
   instead of the MLIR fusion emitters.  The filter's programs hold hundreds of small
   fusions; emitting them through MLIR took a third to a half of their compile time, and the
   run time moved by a few per cent at most, either way (``benchmarks/bench_compile.py`` and
-  the same benchmark; README, "Numbers").
+  the same benchmark; ``docs/performance.md``).
 * ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=`` :data:`SMALL_LOOP_BYTES`:
   XLA:CPU runs a program as a sequence of thunks, one per fused op, and a ``while`` loop
   dispatches its body's thunks on every iteration.  A loop that accesses fewer bytes than
