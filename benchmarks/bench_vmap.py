@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import time
 
@@ -45,6 +44,7 @@ configure_jax(compile_cache=False)  # float64; no persistent cache: compile time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from benchmarks.bench_filter import _time_jax  # noqa: E402
 from jaxnav.batch import run_many  # noqa: E402
 from jaxnav.experiments import filter_noise, simulated_batch  # noqa: E402
 from jaxnav.filter import FilterConfig, run_filter, validate  # noqa: E402
@@ -54,15 +54,7 @@ from tests.reference import numpy_filter as nf  # noqa: E402
 
 def _timed(f, repeats: int) -> tuple[float, float, object]:  # noqa: ANN001
     """(compile s = first call − median, median of ``repeats`` warm calls, output)."""
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(f())
-    first = time.perf_counter() - t0
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        ts.append(time.perf_counter() - t0)
-    med = statistics.median(ts)
+    first, med, out, _ = _time_jax(f, repeats)
     return first - med, med, out
 
 
