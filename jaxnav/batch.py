@@ -193,7 +193,8 @@ def _program(
 ) -> Callable:
     """The jitted, sharded program (cached per mesh, config, strategy and which input leaves
     are shared by every run, :func:`shared_leaves`)."""
-    if strategy == "vmap":  # the update's restarts run while any run needs them, not always
+    vmapped = strategy == "vmap" or (chunk is not None and chunk > 1)
+    if vmapped:  # the update's restarts run while any run needs them, not always
         config = config.replace(batch_axis=RUNS)
     key = (mesh, config, strategy, chunk, shared, treedef)
     if key not in _COMPILED:
@@ -206,13 +207,30 @@ def _program(
 
             if strategy == "vmap":
                 return jax.vmap(one, axis_name=RUNS)(batched)
-            return jax.lax.map(one, batched, batch_size=chunk)
+            if not vmapped:
+                return jax.lax.map(one, batched)
+            return _chunked_map(jax.vmap(one, axis_name=RUNS), batched, chunk)  # type: ignore[arg-type]
 
         # check_vma=False: the filter's lax.cond branches mix per-device and replicated values
         spec = (P(AXIS), P(), P())
         f = jax.shard_map(per_device, mesh=mesh, in_specs=spec, out_specs=P(AXIS), check_vma=False)
         _COMPILED[key] = jax.jit(f)
     return _COMPILED[key]
+
+
+def _chunked_map(f: Callable, xs: list, chunk: int) -> Any:
+    """``lax.map(f, xs, batch_size=chunk)`` for an ``f`` that is already vmapped (with the axis
+    name :data:`RUNS`, which ``lax.map``'s own ``vmap`` of each chunk would not give): whole
+    chunks one after another, then the remainder as one smaller batch."""
+    B = int(xs[0].shape[0])
+    n, rest = divmod(B, chunk)
+    outs = []
+    if n:
+        head = [x[: n * chunk].reshape(n, chunk, *x.shape[1:]) for x in xs]
+        outs.append(jax.tree.map(lambda y: y.reshape(n * chunk, *y.shape[2:]), jax.lax.map(f, head)))
+    if rest:
+        outs.append(f([x[n * chunk :] for x in xs]))
+    return outs[0] if len(outs) == 1 else jax.tree.map(lambda *ys: jnp.concatenate(ys), *outs)
 
 
 def _split(inputs: Any, shared: tuple[bool, ...]) -> tuple[list, list]:
@@ -250,8 +268,8 @@ def run_many(
             ``lax.map``) or ``"vmap"`` (each device vmaps over its runs, with
             ``FilterConfig.batch_axis`` set to :data:`RUNS`).  Leaves equal in every run
             (:func:`shared_leaves`) are passed once with either.
-        chunk: with ``"map"``, ``lax.map``'s ``batch_size`` (vmap this many at a time);
-            ``None``: strictly one at a time.
+        chunk: with ``"map"``, ``lax.map``'s ``batch_size`` (vmap this many at a time, with
+            ``FilterConfig.batch_axis`` as for ``"vmap"``); ``None``: strictly one at a time.
         process_local: under ``jax.distributed`` (several processes), ``inputs`` are this
             process's runs; every process passes the same number, which must be a multiple
             of its local device count.  The output is then the global batch (process ``i``'s

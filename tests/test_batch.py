@@ -168,7 +168,8 @@ def test_two_process_distributed_matches_one_process(tmp_path: Path, reference) 
 
 
 def test_vmap_over_runs_takes_each_runs_own_branches(reference) -> None:  # noqa: ANN001
-    """``strategy="vmap"``: the leaves every run shares are passed once (``shared_leaves``),
+    """``strategy="vmap"`` and ``lax.map`` in chunks (``chunk=3``: 3, 3 and 2 runs vmapped):
+    the leaves every run shares are passed once (``shared_leaves``),
     so the per-keyframe conds stay branches, and the update's consensus restarts and
     inflation run while any run of the batch needs them (``FilterConfig.batch_axis``), the
     others keeping their state.  Half the runs get 3x the pixel noise, so the runs take
@@ -189,7 +190,13 @@ def test_vmap_over_runs_takes_each_runs_own_branches(reference) -> None:  # noqa
     inflated = [bool(np.any(np.asarray(a.response) == 1)) for a in alone]
     dropped = [int(np.sum(a.used)) < int(np.sum(c.used)) for a, c in zip(alone, no_consensus, strict=True)]
     assert any(inflated) and not all(inflated) and any(dropped) and not all(dropped)  # the premise
-    out = batch.run_many(inputs, FCFG, noise, strategy="vmap")
+    for out in (batch.run_many(inputs, FCFG, noise, strategy="vmap"),
+                batch.run_many(inputs, FCFG, noise, chunk=3)):  # chunks of 3, 3 and 2 runs  # fmt: skip
+        _equal_runs(out, alone)
+
+
+def _equal_runs(out, alone) -> None:  # noqa: ANN001
+    """Each run ``b`` of the batch output ``out`` equals ``alone[b]``, run by itself."""
     for b, a in enumerate(alone):
         np.testing.assert_array_equal(np.asarray(out.feature_used)[b], np.asarray(a.feature_used))
         np.testing.assert_array_equal(np.asarray(out.response)[b], np.asarray(a.response))
