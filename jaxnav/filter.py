@@ -262,8 +262,17 @@ def run_filter(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -
         :class:`FilterOutput`, one entry per keyframe.
 
     Raises:
-        ValueError: from :func:`validate` (before anything is compiled).
+        ValueError: from :func:`validate` (before anything is compiled); when
+            ``config.batch_axis`` names an axis that no enclosing ``jax.vmap`` binds.
     """
+    if config.batch_axis is not None:
+        try:
+            jax.lax.psum(1, config.batch_axis)
+        except NameError:
+            raise ValueError(
+                f"FilterConfig.batch_axis = {config.batch_axis!r}, but run_filter is not called under "
+                f"jax.vmap(..., axis_name={config.batch_axis!r}); leave batch_axis None for runs on their own"
+            ) from None
     config = validate(inputs, config, noise)
     if config.jacobians_at != "truth":
         inputs = inputs._replace(reference=None)  # not traced (and not needed) otherwise

@@ -190,6 +190,8 @@ def test_vmap_over_runs_takes_each_runs_own_branches(reference) -> None:  # noqa
     inflated = [bool(np.any(np.asarray(a.response) == 1)) for a in alone]
     dropped = [int(np.sum(a.used)) < int(np.sum(c.used)) for a, c in zip(alone, no_consensus, strict=True)]
     assert any(inflated) and not all(inflated) and any(dropped) and not all(dropped)  # the premise
+    with pytest.raises(ValueError, match="batch_axis = 'runs', but run_filter is not called under jax.vmap"):
+        run_filter(jax.tree.map(lambda x: x[0], inputs), FCFG.replace(batch_axis="runs"), noise)
     for out in (batch.run_many(inputs, FCFG, noise, strategy="vmap"),
                 batch.run_many(inputs, FCFG, noise, chunk=3)):  # chunks of 3, 3 and 2 runs  # fmt: skip
         _equal_runs(out, alone)
