@@ -3,8 +3,9 @@
 :func:`run_many` filters a stacked batch of equal-shape sequences (leading axis ``B``) with
 :func:`jaxnav.filter.run_filter`'s program.  The batch is split over a 1-D device mesh
 (``jax.sharding.Mesh`` with axis ``"batch"``) with ``jax.shard_map``; **each device filters
-its own slice one run after another with ``lax.map``** by default.  ``strategy="vmap"``
-vmaps over a device's runs instead (for accelerators, where it may pay).  Either way the
+its own slice one run after another with ``lax.map``** by default on CPU devices;
+``strategy="vmap"``, the default on accelerators (:func:`default_strategy`), vmaps over a
+device's runs instead.  Either way the
 leaves that every run shares (a Monte Carlo study's schedule flags, masks and indices, the
 camera, the time steps: :func:`shared_leaves`) are passed once, unbatched, and under
 ``vmap`` the update's data-dependent steps run while any run needs them
@@ -233,6 +234,15 @@ def _chunked_map(f: Callable, xs: list, chunk: int) -> Any:
     return outs[0] if len(outs) == 1 else jax.tree.map(lambda *ys: jnp.concatenate(ys), *outs)
 
 
+def default_strategy(devices: Sequence[Any] | None = None) -> str:
+    """:func:`run_many`'s strategy when none is given: ``"map"`` on CPU devices, where a core
+    runs the update at its arithmetic rate already and batching runs gains 2-7 %
+    (``benchmarks/bench_vmap.py``), ``"vmap"`` on accelerators, where one run at a time
+    would leave the device idle (not measured: no GPU was available)."""
+    devs = list(jax.devices() if devices is None else devices)
+    return "map" if all(d.platform == "cpu" for d in devs) else "vmap"
+
+
 def _split(inputs: Any, shared: tuple[bool, ...]) -> tuple[list, list]:
     """The batched leaves and the shared ones (their first run) of ``inputs``."""
     leaves = jax.tree.leaves(inputs)
@@ -252,7 +262,7 @@ def run_many(
     noise: FilterNoise,
     *,
     mesh: Mesh | None = None,
-    strategy: str = "map",
+    strategy: str | None = None,
     chunk: int | None = None,
     process_local: bool = False,
 ) -> FilterOutput:
@@ -264,10 +274,11 @@ def run_many(
         config: static :class:`~jaxnav.filter.FilterConfig` (one for the whole batch).
         noise: :class:`~jaxnav.filter.FilterNoise`, shared by every run (replicated).
         mesh: 1-D device mesh with axis ``"batch"`` (default :func:`batch_mesh`: all devices).
-        strategy: ``"map"`` (default; each device filters its runs one after another with
+        strategy: ``"map"`` (each device filters its runs one after another with
             ``lax.map``) or ``"vmap"`` (each device vmaps over its runs, with
             ``FilterConfig.batch_axis`` set to :data:`RUNS`).  Leaves equal in every run
-            (:func:`shared_leaves`) are passed once with either.
+            (:func:`shared_leaves`) are passed once with either.  ``None`` (default):
+            :func:`default_strategy` of the mesh's devices.
         chunk: with ``"map"``, ``lax.map``'s ``batch_size`` (vmap this many at a time, with
             ``FilterConfig.batch_axis`` as for ``"vmap"``); ``None``: strictly one at a time.
         process_local: under ``jax.distributed`` (several processes), ``inputs`` are this
@@ -279,8 +290,8 @@ def run_many(
         :class:`~jaxnav.filter.FilterOutput` with the leading axis ``B`` (sharded over the
         mesh when the batch was split; entries for padding runs are removed).
     """
-    if strategy not in STRATEGIES:
-        raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
+    if strategy is not None and strategy not in STRATEGIES:
+        raise ValueError(f"strategy must be one of {STRATEGIES} or None, got {strategy!r}")
     B = _batch_size(inputs)
     if B < 1:
         raise ValueError("need at least one sequence")
@@ -290,6 +301,7 @@ def run_many(
         devs = jax.devices()
         mesh = batch_mesh(devs if multi or B >= len(devs) else devs[:B])
     ndev = mesh.devices.size
+    strategy = strategy or default_strategy(list(mesh.devices.flat))
     if not multi and B == 1 and ndev == 1:  # the unbatched path (vmap of one is ~1.5x slower)
         out = run_filter(jax.tree.map(lambda x: x[0], inputs), config, noise)
         return jax.tree.map(lambda x: x[None], out)

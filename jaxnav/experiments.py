@@ -417,10 +417,10 @@ def monte_carlo_filter(
     processes, folded into one :class:`FilterStats` per ``(mode, method)``.
 
     Each worker process filters its chunks of ``chunk`` seeds (:func:`run_filter_seeds`): one
-    run at a time by default (a single run keeps the unbatched path, and batched LAPACK under
-    ``vmap`` was seen to deadlock on small CPU machines, README "Notes"), or with
-    ``batched=True`` each chunk as one batch through :func:`jaxnav.batch.run_many` (sharded
-    over the process's devices: the way to use a GPU or several host devices).  ``workers=1``
+    run at a time by default (a single run keeps the unbatched path, and on a CPU core
+    batching runs gains 2-7 %, ``benchmarks/bench_vmap.py``), or with ``batched=True`` each
+    chunk as one batch through :func:`jaxnav.batch.run_many` (sharded over the process's
+    devices, vmapped on an accelerator: the way to use a GPU or several host devices).  ``workers=1``
     runs in this process.  Each worker pins itself to one core of this process's CPU set
     (:func:`jaxnav.jax_setup.worker_cores`; two unpinned workers on 2 cores each ran 1.5×
     slower than one alone).

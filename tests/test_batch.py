@@ -210,6 +210,15 @@ def _equal_runs(out, alone) -> None:  # noqa: ANN001
         np.testing.assert_allclose(np.asarray(out.P)[b], np.asarray(a.P), rtol=1e-10, atol=1e-15)
 
 
+def test_default_strategy_maps_on_cpu_and_vmaps_on_accelerators() -> None:
+    class Gpu:
+        platform = "gpu"
+
+    assert jax.devices()[0].platform == "cpu" and batch.default_strategy() == "map"
+    assert batch.default_strategy([Gpu()]) == "vmap"
+    assert batch.default_strategy([jax.devices()[0], Gpu()]) == "vmap"
+
+
 @pytest.mark.parametrize("strategy", ["map", "vmap"])
 def test_padded_sequences_match_each_run_alone(strategy: str) -> None:
     """Padded keyframes run no update; under ``vmap`` their flags differ between the runs
