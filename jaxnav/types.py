@@ -267,7 +267,7 @@ class FilterConfig:
             axis_name=name)`` over runs, that ``name``.  The update's data-dependent steps
             (the consensus restarts, the joint test's inflation) then run while any run of
             the batch needs them, finished runs keeping their state, instead of becoming
-            ``select`` s that run them for every run every time (2.5× the work of the
+            selects that run them for every run every time (2.5× the work of the
             default update).  :func:`jaxnav.batch.run_many` sets it for ``strategy="vmap"``.
     """
 
