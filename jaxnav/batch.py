@@ -321,6 +321,8 @@ def run_many(
     if multi:
         raise ValueError("under jax.distributed pass each process's own runs with process_local=True")
     shared = shared_leaves(inputs)
+    if all(shared):  # identical runs: map and vmap need one batched leaf to count the runs by
+        shared = (False, *shared[1:])
     prog = _program(mesh, config, strategy, chunk, shared, treedef)
     batched, common = _split(inputs, shared)
     padded = -(-B // ndev) * ndev

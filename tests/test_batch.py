@@ -195,6 +195,8 @@ def test_vmap_over_runs_takes_each_runs_own_branches(reference) -> None:  # noqa
     for out in (batch.run_many(inputs, FCFG, noise, strategy="vmap"),
                 batch.run_many(inputs, FCFG, noise, chunk=3)):  # chunks of 3, 3 and 2 runs  # fmt: skip
         _equal_runs(out, alone)
+    twice = jax.tree.map(lambda x: np.repeat(np.asarray(x)[:1], 2, axis=0), inputs)  # every leaf shared
+    _equal_runs(batch.run_many(twice, FCFG, noise), alone[:1] * 2)
 
 
 def _equal_runs(out, alone) -> None:  # noqa: ANN001
