@@ -48,11 +48,12 @@ from jaxnav.types import (
     FilterSchedule,
     NavState,
 )
-from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, any_run, triplet_update_carry
+from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, any_run, no_anchors, triplet_update_carry
 
 __all__ = [
     "METHODS", "Camera", "FilterConfig", "FilterInputs", "FilterNoise", "FilterOutput", "FilterReference",
-    "FilterSchedule", "TripletUpdate", "make_schedule", "on_host", "ring_slots", "run_filter", "triplet_update",
+    "FilterSchedule", "TripletUpdate", "anchor_slots", "keyframe_anchor_slots", "make_schedule", "on_host",
+    "ring_slots", "run_filter", "triplet_update",
     "validate", "with_independent_noise",
 ]  # fmt: skip
 
@@ -242,6 +243,7 @@ def triplet_update(
     c = Carry(
         nav=nav, P_ll=P[:15, :15], P_lc=P[:15, 15:], P_cc=P[15:, 15:], Phi=jnp.eye(15, dtype=dtype),
         buf_p=pad(past_p), buf_C=pad(past_C), buf_P21=jnp.zeros((3, 6, 6), dtype), buf_Pf=jnp.zeros((3, 15, 6), dtype),
+        **no_anchors(dtype),
     )  # fmt: skip
     cfg = dataclasses.replace(config, mode="clone")
     new, info = triplet_update_carry(cfg, camera, pixel_sigma, c, jnp.array([0, 1]), uv, mask, False)
@@ -326,6 +328,7 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
         )
     _check_noise(noise)
     return config.replace(ring_slots=ring_slots(sched, config, batched=batched),
+                          anchor_slots=anchor_slots(sched, config, batched=batched),
                           discretization=resolve_method(noise.imu, config.discretization))  # fmt: skip
 
 
@@ -344,6 +347,8 @@ def ring_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = F
     """
     if config.updates == "sequential" or not _concrete(sched.do_loop, sched.loop_idx):
         return config.ring_slots
+    if config.anchored:  # the loop pairs come from the anchor records: the ring holds the clones only
+        return config.ring_slots or 3
     b = 1 if batched else 0
     K = sched.do_loop.shape[b]
     do = np.asarray(sched.do_loop, dtype=bool).reshape(-1, K)
@@ -361,6 +366,68 @@ def ring_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = F
             )
         return config.ring_slots
     return int(min(K, max(3, -(-need // 8) * 8)))
+
+
+def keyframe_anchor_slots(do_loop: Array, loop_idx: Array, A: int) -> Array:
+    """``(K,)`` int: the anchor slot of each keyframe (MATH.md §9.9), ``−1`` for a keyframe no
+    loop triplet uses.  The keyframes that ``do_loop (K,)``'s triplets ``loop_idx (K, 2)`` use
+    are numbered in time order and keyframe number ``r`` gets slot ``r % A`` (a ring of ``A``
+    anchors; :func:`anchor_slots` makes ``A`` large enough that no anchor is overwritten while
+    a later triplet needs it).  Pure JAX (traced and batched schedules alike)."""
+    K = do_loop.shape[0]
+    use = do_loop.astype(jnp.int32)
+    needed = jnp.zeros(K, jnp.int32).at[loop_idx[:, 0]].max(use).at[loop_idx[:, 1]].max(use)
+    rank = jnp.cumsum(needed) - 1
+    return jnp.where(needed > 0, rank % A, -1).astype(jnp.int32)
+
+
+def anchor_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = False) -> int | None:
+    """The number of anchor records (``FilterConfig.anchor_slots``) from the schedule.
+
+    An anchor is made when its keyframe ``i`` leaves the clone window (at keyframe ``i + 2``,
+    after that keyframe's updates).  A loop triplet ``(i1, i2, j)`` needs its two anchors
+    still in the ring at ``j``: with the anchors numbered in time order (ranks), ``A`` must
+    exceed the rank of the newest anchor made before ``j`` minus the rank of ``min(i1, i2)``.
+    Rounded up to a multiple of 8 (fewer programs).  ``0`` when the run keeps no anchors
+    (``not config.anchored``); ``K`` for a traced schedule.  A given ``config.anchor_slots``
+    is checked against the schedule and kept.
+
+    Raises:
+        ValueError: a loop triplet uses a keyframe still in the clone window (``j − i < 3``),
+            or ``config.anchor_slots`` is too small for the schedule.
+    """
+    if not config.anchored:
+        return 0
+    b = 1 if batched else 0
+    K = sched.do_loop.shape[b]
+    if not _concrete(sched.do_loop, sched.loop_idx):
+        return config.anchor_slots or K
+    do = np.asarray(sched.do_loop, dtype=bool).reshape(-1, K)
+    idx = np.asarray(sched.loop_idx).reshape(-1, K, 2)
+    need = 1
+    for s in range(do.shape[0]):
+        js = np.flatnonzero(do[s])
+        if not len(js):
+            continue
+        close = js[js - np.max(idx[s, js], axis=1) < 3]
+        if len(close):
+            j = int(close[0])
+            where = f"schedule.loop_idx[{j}]" if not batched else f"sequence {s}: schedule.loop_idx[{j}]"
+            raise ValueError(
+                f"{where} = {idx[s, j].tolist()}: a loop triplet ending at keyframe {j} must use keyframes at least 3 "
+                "back (the two before it are the live clones); make it a sequential triplet, or drop it"
+            )
+        used = np.unique(idx[s, js])
+        for jj in js:
+            made = int(np.searchsorted(used, jj - 3, side="right"))  # anchors with index <= j - 3
+            oldest = int(np.searchsorted(used, np.min(idx[s, jj])))
+            need = max(need, int(made - oldest))
+    if config.anchor_slots is not None:
+        if config.anchor_slots < need:
+            raise ValueError(f"FilterConfig.anchor_slots = {config.anchor_slots} is too small: the schedule keeps "
+                             f"{need} anchors alive at once (or None, derived from the schedule)")  # fmt: skip
+        return config.anchor_slots
+    return int(-(-need // 8) * 8)
 
 
 def _concrete(*xs: object) -> bool:
@@ -431,6 +498,9 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
     # keyframe records: the last 3 for sequential triplets, else the ring that validate derived
     # from the schedule's loop lags (FilterConfig.ring_slots; all K when it is not known)
     R = min(K, 3) if cfg.updates == "sequential" else min(K, cfg.ring_slots or K)
+    # anchors (MATH.md §9.9): the first-pass poses that loop triplets use, A records
+    n_anc = (K if cfg.anchor_slots is None else cfg.anchor_slots) if cfg.anchored else 0
+    slot_of = keyframe_anchor_slots(sched.do_loop, sched.loop_idx, n_anc) if n_anc else None
     method: DiscretizationMethod = cfg.discretization  # type: ignore[assignment]
     dtype = P0.dtype
     z6 = jnp.zeros((6, 6), dtype=dtype)
@@ -439,6 +509,7 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
         Phi=jnp.eye(15, dtype=dtype), buf_p=jnp.zeros((R, 3), dtype), buf_C=jnp.zeros((R, 3, 3), dtype),
         buf_P21=jnp.zeros((R, 6, 6), dtype),
         buf_Pf=jnp.zeros((R, 15, 6), dtype),
+        **no_anchors(dtype, n_anc),
     )  # fmt: skip
     imu = (gyro.reshape(K - 1, L, 3), accel.reshape(K - 1, L, 3), dts.reshape(K - 1, L))
 
@@ -451,7 +522,10 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
 
         (ins, Phi), _ = jax.lax.scan(step, (InsCarry(c.nav, c.P_ll), jnp.eye(15, dtype=dtype)), xs)
         P_ll = 0.5 * (ins.P + ins.P.T)  # ins_step_accumulate leaves the symmetrizing to the interval's end
-        return c._replace(nav=ins.nav, P_ll=P_ll, P_lc=Phi @ c.P_lc, Phi=Phi)
+        c = c._replace(nav=ins.nav, P_ll=P_ll, P_lc=Phi @ c.P_lc, Phi=Phi)
+        if n_anc:  # P_xa ← blkdiag(Φ, I) P_xa
+            c = c._replace(P_xa=c.P_xa.at[:15].set(Phi @ c.P_xa[:15]))
+        return c
 
     def at_keyframe(c: Carry, k: Array, first: bool = False) -> tuple[Carry, tuple]:
         nav_prior = c.nav
@@ -476,7 +550,8 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
                         views = jnp.stack([idx[k, 0], idx[k, 1], k])
                         truth = TruthPoints(ref.p[views], ref.C[views], ref_uv[k])
                     sig = noise.pixel_sigma
-                    return triplet_update_carry(cfg, cam, sig, cc, idx[k], uvs[k], mask[k], loop, k, truth)
+                    anchors = None if slot_of is None or not loop else slot_of[idx[k, ::-1]]  # (t2, t1)
+                    return triplet_update_carry(cfg, cam, sig, cc, idx[k], uvs[k], mask[k], loop, k, truth, anchors)
 
                 def skip(cc: Carry) -> tuple:
                     return cc, none
@@ -491,6 +566,10 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
                     c, infos[name] = jax.lax.cond(any_run(cfg, flag[k]), do_where, skip, c)
         # output column 0: sequential, 1: loop
         info = jax.tree.map(lambda a, b: jnp.stack([a, b]), infos["seq"], infos["loop"])
+        # keyframe k − 2 leaves the clone window below: an anchor if a loop triplet will use it
+        if slot_of is not None and not first:
+            c = jax.lax.cond((k >= 2) & (slot_of[jnp.maximum(k - 2, 0)] >= 0),
+                             lambda cc: make_anchor(cc, slot_of[k - 2], (k - 2) % R), lambda cc: cc, c)  # fmt: skip
         # store the keyframe record (after its updates) and shift the clones
         Ppose = c.P_ll[POSE][:, POSE]
         if cfg.mode == "clone":
@@ -507,6 +586,8 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
             P_lc = jnp.concatenate([A, c.P_lc[:, :6]], axis=1)
             P_cc = jnp.block([[Ppose, c.P_lc[POSE, :6]], [c.P_lc[POSE, :6].T, c.P_cc[:6, :6]]])
             c = c._replace(P_lc=P_lc, P_cc=P_cc)
+            if n_anc:  # the clone rows of P_xa shift with the clones
+                c = c._replace(P_xa=jnp.concatenate([c.P_xa[:15], c.P_xa[POSE], c.P_xa[15:21]]))
         fin = jnp.all(jnp.isfinite(c.P_ll)) & jnp.all(jnp.isfinite(c.nav.p))
         return c, (nav_prior, c.nav, c.P_ll, info, fin)
 
@@ -525,7 +606,24 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
     used = jnp.sum(info.used, axis=-1).astype(dtype)
     P_diag = jnp.diagonal(P, axis1=1, axis2=2)
     return FilterOutput(nav_prior, nav, P, P_diag, info.nis, info.dof, used, info.logdet, info.used, fin,
-                        info.response, info.inflation)  # fmt: skip
+                        info.response, info.inflation, info.state_stat, info.state_dof, info.P_inflation,
+                        info.neg_pivots)  # fmt: skip
+
+
+def make_anchor(c: Carry, s: Array, ring: Array) -> Carry:
+    """Clone B (the keyframe leaving the clone window, ring slot ``ring``) becomes anchor ``s``
+    (MATH.md §9.9): its estimate, ``P_{x,a_s} = P_{x,B}``, ``P_{a_s,a} = P_{B,a}`` and
+    ``P_{a_s a_s} = P_BB``.  Called before the clone shift, so ``x = [live, clone A, clone B]``
+    here; the shift that follows moves the rows of ``P_xa`` (and so the new column) with the
+    clones.  Whatever slot ``s`` held before is overwritten (no later triplet needs it:
+    :func:`anchor_slots`)."""
+    row = jax.lax.dynamic_update_slice_in_dim(c.P_xa[21:27], c.P_cc[6:12, 6:12], 6 * s, axis=1)  # (6, 6 A)
+    P_aa = jax.lax.dynamic_update_slice_in_dim(c.P_aa, row, 6 * s, axis=0)
+    P_aa = jax.lax.dynamic_update_slice_in_dim(P_aa, row.T, 6 * s, axis=1)
+    P_xB = jnp.concatenate([c.P_lc[:, 6:12], c.P_cc[0:6, 6:12], c.P_cc[6:12, 6:12]])  # (27, 6)
+    P_xa = jax.lax.dynamic_update_slice_in_dim(c.P_xa, P_xB, 6 * s, axis=1)
+    return c._replace(anc_p=c.anc_p.at[s].set(c.buf_p[ring]), anc_C=c.anc_C.at[s].set(c.buf_C[ring]), P_xa=P_xa,
+                      P_aa=P_aa)  # fmt: skip
 
 
 #: the filter's program: ``jax.jit`` of :func:`_filter_program`, traced once per config and
@@ -536,4 +634,5 @@ _run_filter = persistent_jit(_filter_program, static_argnames=("cfg",), name="ja
 def _no_update(M: int, dtype: jnp.dtype) -> UpdateInfo:
     """The :class:`~jaxnav.update.UpdateInfo` of an update that did not run."""
     zero = jnp.zeros((), dtype)
-    return UpdateInfo(zero, zero, zero, jnp.zeros(M, dtype=bool), jnp.zeros((), jnp.int32), jnp.ones((), dtype))
+    one, none = jnp.ones((), dtype), jnp.zeros((), jnp.int32)
+    return UpdateInfo(zero, zero, zero, jnp.zeros(M, dtype=bool), none, one, zero, zero, one, none)

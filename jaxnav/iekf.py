@@ -36,9 +36,9 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from jaxnav.linalg import cholesky, lower_solve_dense, psd_sqrt
+from jaxnav.linalg import cholesky, lower_solve_dense, psd_sqrt, psd_sqrt_checked
 from jaxnav.smallmat import gemm_nt, gemm_tn, mm, mmt, tmm
-from jaxnav.stats import chi2_quantile
+from jaxnav.stats import GRID_STEP, chi2_quantile
 
 #: column spans ``((start, stop), ...)`` of the state that a Jacobian holds (``None``: all)
 Spans = tuple[tuple[int, int], ...] | None
@@ -260,6 +260,65 @@ def prior_sqrt(P: Array) -> Array:
     prior (:func:`jaxnav.linalg.psd_sqrt`; valid for the singular ``P`` of a fresh clone), as
     :func:`information_update` uses it."""
     return psd_sqrt(0.5 * (P + P.T))
+
+
+def prior_sqrt_checked(P: Array) -> tuple[Array, Array]:
+    """:func:`prior_sqrt` and the count of the prior's pivots that were negative beyond
+    rounding (:func:`jaxnav.linalg.psd_sqrt_checked`, MATH.md §9.10): ``(L, count)``."""
+    return psd_sqrt_checked(0.5 * (P + P.T))
+
+
+#: the soft threshold ``ε`` of :func:`state_statistic` on the eigenvalues of ``M̃`` (MATH.md §9.10)
+STATE_TEST_EPS = 0.1
+
+
+def state_statistic(
+    L: Array, info: Information, spans: Spans = None, eps: float = STATE_TEST_EPS
+) -> tuple[Array, Array, Array]:
+    """The state-space statistic of one update (MATH.md §9.10): the correction against what the
+    prior and the update say it should be.  ``(stat, s1, s2)``.
+
+    In the square-root frame of the prior ``P = L Lᵀ`` the correction is
+    ``δ̃ = M⁻¹ Lᵀ b`` with ``M = I + Lᵀ A L`` (``P⁺ = L M⁻¹ Lᵀ``, :func:`information_posterior`),
+    and under the model ``δ̃ ~ N(0, M̃)``, ``M̃ = I − M⁻¹ = L⁺(P⁻ − P⁺)L⁺ᵀ``, whose eigenvalues
+    ``m ∈ [0, 1)`` say how much of each direction the update informed.  The statistic is
+    ``δ̃ᵀ (M̃ + εI)⁻¹ δ̃ = Σ wᵢ χ²₁`` with weights ``wᵢ = mᵢ / (mᵢ + ε)``: the pseudo-inverse
+    ``δᵀ (P⁻ − P⁺)⁺ δ`` over the informed directions with a soft threshold ``ε`` in place of
+    a hard one on the eigenvalues (no eigendecomposition: two Cholesky factorizations, which
+    stay XLA loops, :mod:`jaxnav.linalg`).  ``s1 = Σ wᵢ`` (the informed degrees of freedom,
+    the statistic's mean) and ``s2 = Σ wᵢ²`` give its Satterthwaite approximation
+    ``(s2/s1) χ²(s1²/s2)`` (:func:`state_test_fails`).  ``info`` and ``spans`` as in
+    :func:`information_posterior`."""
+    n = L.shape[0]
+    eye = jnp.eye(n, dtype=L.dtype)
+    Lk = select(L, spans, axis=0)
+    M = eye + gemm_tn(Lk, gemm_tn(info.A, Lk))
+    Lm = cholesky(0.5 * (M + M.T))
+    X = lower_solve_dense(Lm, eye)  # Lm⁻¹
+    Minv = gemm_tn(X, X)  # M⁻¹ = Lm⁻ᵀ Lm⁻¹
+    dt = Minv @ (Lk.T @ info.b)  # δ̃ = M⁻¹ Lᵀ b
+    Mt = eye - 0.5 * (Minv + Minv.T)
+    Lr = cholesky(Mt + eps * eye)
+    Z = lower_solve_dense(Lr, eye)  # Lr⁻¹: (M̃ + εI)⁻¹ = Zᵀ Z
+    w = Z @ dt
+    stat = w @ w
+    trY = jnp.sum(Z * Z)
+    trY2 = jnp.sum(jnp.square(gemm_nt(Z, Z)))
+    s1 = n - eps * trY
+    s2 = n - 2.0 * eps * trY + eps * eps * trY2
+    return stat, s1, s2
+
+
+def state_test_threshold(s1: Array, s2: Array, table: Array) -> Array:
+    """The quantile that :func:`state_statistic`'s ``stat`` is tested against: its Satterthwaite
+    approximation ``c χ²(ν)``, ``c = s2/s1``, ``ν = s1²/s2``, at the test's probability;
+    ``table``: that probability's quantiles on :func:`jaxnav.stats.chi2_quantile_grid`'s grid
+    (``ν`` is traced: read by linear interpolation).  ``inf`` when nothing was informed."""
+    ok = s1 > 1e-6
+    s1s, s2s = jnp.where(ok, s1, 1.0), jnp.where(ok, s2, 1.0)
+    c, nu = s2s / s1s, s1s * s1s / s2s
+    grid = GRID_STEP * jnp.arange(table.shape[0], dtype=s1.dtype)
+    return jnp.where(ok, c * jnp.interp(nu, grid, table), jnp.inf)
 
 
 class Information(NamedTuple):

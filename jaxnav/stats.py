@@ -32,6 +32,19 @@ def chi2_quantile_table(p: float, rows: int, count: int) -> np.ndarray:
     return out
 
 
+#: the spacing in degrees of freedom of :func:`chi2_quantile_grid`
+GRID_STEP = 0.125
+
+
+def chi2_quantile_grid(p: float, dof_max: float) -> np.ndarray:
+    """Quantiles at ``dof = 0, GRID_STEP, 2 GRID_STEP, … ≥ dof_max`` (entry 0 is 0): the table
+    of a test whose (non-integer) degrees of freedom are only known inside a traced program,
+    read by linear interpolation (the state-space test, :func:`jaxnav.iekf.state_test_fails`;
+    the interpolation error is below 1e-3 of the quantile above 1 dof)."""
+    n = int(np.ceil(dof_max / GRID_STEP)) + 1
+    return np.array([0.0] + [chi2_quantile(p, GRID_STEP * j) for j in range(1, n + 1)])
+
+
 def nees_band(dof: int, runs: int, confidence: float = 0.95) -> tuple[float, float]:
     """Two-sided band for the run-averaged NEES: ``χ²_{dof·runs}`` quantiles / runs (MATH.md §13.15).
 

@@ -263,6 +263,26 @@ class FilterConfig:
             ``k − i1`` plus one rounded up to a multiple of 8 (fewer programs), at most ``K``;
             ``K`` when the schedule is traced.  A smaller ring is a smaller scan carry, which
             ``jax.grad`` saves once per checkpointed camera interval.
+        loop_prior: the joint prior of a loop update in clone mode (MATH.md §9.9):
+            ``"schmidt"`` (default: the first-pass poses a loop triplet uses are kept as
+            Schmidt "consider" anchors with their exact cross-covariances to the live state
+            and clones, updated by every update; the anchors themselves are never corrected),
+            ``"full"`` (the same anchors, also corrected by every update: the exact reference,
+            ``O(n_a²)`` per update) or ``"independent"`` (the stored first-pass records with
+            ``P31 = P32 = 0``, MATH.md §9.3: over-confident, kept for comparison).
+        anchor_slots: anchor records kept (``loop_prior`` ``"schmidt"``/``"full"``); ``None``
+            (default): :func:`jaxnav.filter.validate` derives it from the schedule (the most
+            anchors alive at once, rounded up to a multiple of 8; ``K`` for a traced schedule).
+        state_gate_probability: the state-space test of each update (MATH.md §9.10): the
+            correction ``δ`` against ``P⁻ − P⁺`` in ``P⁻``'s square-root frame, at this
+            probability (``None``: off).  What fails has its prior covariance inflated by
+            ``λ = statistic / threshold`` and is solved again (reported in
+            ``FilterOutput.P_inflation``): a prior that the correction contradicts is too
+            small, which inflating the image noise would not mend.
+        gn_chart: the chart of the Gauss-Newton pseudo-measurement ``z_j = −h(x̂ ⊕ δ_j) + H δ_j``:
+            ``"global"`` (default: ``H`` is the Jacobian in the prior's chart at ``δ_j``,
+            ``(H_φ − H_p [Exp(φ_j) p̂]×) J_l(φ_j)`` per pose) or ``"local"`` (the local chart at
+            the iterate, ``H_φ − H_p [p_j]×``: first-order wrong in ``δ_j``, for comparison).
         batch_axis: ``None`` (default) for a run on its own; under ``jax.vmap(...,
             axis_name=name)`` over runs, that ``name``.  The update's data-dependent steps
             (the consensus restarts, the joint test's inflation) then run while any run of
@@ -291,7 +311,18 @@ class FilterConfig:
     state_second_order: bool = False
     jacobians: str = "analytic"
     ring_slots: int | None = None
+    loop_prior: str = "schmidt"
+    anchor_slots: int | None = None
+    state_gate_probability: float | None = 0.9999
+    gn_chart: str = "local"
     batch_axis: str | None = None
+
+    @property
+    def anchored(self) -> bool:
+        """Whether the run keeps first-pass anchors (MATH.md §9.9): clone mode, loop updates,
+        ``loop_prior`` ``"schmidt"`` or ``"full"``, a method with updates."""
+        return (self.mode == "clone" and self.updates != "sequential" and self.loop_prior != "independent"
+                and self.method != "ins")  # fmt: skip
 
     @property
     def uses_second_order_noise(self) -> bool:
@@ -312,6 +343,10 @@ class FilterConfig:
         _choice("on_inconsistent", self.on_inconsistent, ("inflate", "skip"))
         _choice("mean_jacobian", self.mean_jacobian, ("leave_one_out", "iterate"))
         _choice("jacobians", self.jacobians, ("analytic", "autodiff"))
+        _choice("loop_prior", self.loop_prior, ("schmidt", "full", "independent"))
+        _choice("gn_chart", self.gn_chart, ("global", "local"))
+        if self.anchor_slots is not None and (not isinstance(self.anchor_slots, int) or self.anchor_slots < 0):
+            raise ValueError(f"anchor_slots must be None or an int >= 0, got {self.anchor_slots!r}")
         if not isinstance(self.consensus, int) or isinstance(self.consensus, bool) or self.consensus < 0:
             raise ValueError(f"consensus must be an int >= 0 (rounds of the re-gate), got {self.consensus!r}")
         if self.iterations < 1:
@@ -320,7 +355,7 @@ class FilterConfig:
             raise ValueError(f"ring_slots must be None or an int >= 3, got {self.ring_slots!r}")
         if self.batch_axis is not None and (not isinstance(self.batch_axis, str) or not self.batch_axis):
             raise ValueError(f"batch_axis must be None or the name of a vmap axis (a str), got {self.batch_axis!r}")
-        for name in ("gate_probability", "joint_gate_probability"):
+        for name in ("gate_probability", "joint_gate_probability", "state_gate_probability"):
             p = getattr(self, name)
             if p is not None and not 0.0 < p < 1.0:
                 raise ValueError(f"{name} must be in (0, 1) or None, got {p!r}")
@@ -428,7 +463,12 @@ class FilterOutput(NamedTuple):
     ``feature_used`` ``(K, 2, M)`` which features passed the gate; ``finite`` ``(K,)`` every
     state and covariance entry finite; ``response`` ``(K, 2)`` int the joint NIS test's
     response (:data:`jaxnav.update.RESPONSES`: 0 accepted, 1 inflated, 2 skipped) and
-    ``inflation`` ``(K, 2)`` the image-noise factor applied (1 when none).
+    ``inflation`` ``(K, 2)`` the image-noise factor applied (1 when none).  The state-space
+    test (MATH.md §9.10): ``state_stat`` ``(K, 2)`` the statistic ``δ̃ᵀ(M̃ + εI)⁻¹δ̃``,
+    ``state_dof`` ``(K, 2)`` its informed degrees of freedom (its mean under the model),
+    ``P_inflation`` ``(K, 2)`` the prior-covariance factor applied when it failed (1 when none);
+    ``neg_pivots`` ``(K, 2)`` int the joint prior's pivots negative beyond rounding (an
+    indefinite prior: 0 for a sound one).
     """
 
     nav_prior: NavState
@@ -443,3 +483,7 @@ class FilterOutput(NamedTuple):
     finite: Array
     response: Array
     inflation: Array
+    state_stat: Array
+    state_dof: Array
+    P_inflation: Array
+    neg_pivots: Array

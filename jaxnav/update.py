@@ -49,7 +49,10 @@ from jaxnav.iekf import (
     information_sums,
     leave_one_out,
     prior_sqrt,
+    prior_sqrt_checked,
     select,
+    state_statistic,
+    state_test_threshold,
     whiten,
 )
 from jaxnav.linearize import (  # noqa: F401  (re-exported: step 3 of the update)
@@ -62,9 +65,9 @@ from jaxnav.linearize import (  # noqa: F401  (re-exported: step 3 of the update
     second_order_noise,
     state_second_order_noise,
 )
-from jaxnav.rotations import skew, so3_exp
+from jaxnav.rotations import skew, so3_exp, so3_right_jacobian
 from jaxnav.smallmat import gemm_nt, mv
-from jaxnav.stats import chi2_quantile, chi2_quantile_table
+from jaxnav.stats import chi2_quantile, chi2_quantile_grid, chi2_quantile_table
 from jaxnav.types import Camera, FilterConfig, NavState
 
 POSE = np.array([0, 1, 2, 6, 7, 8])  # δp and φ columns of the 15-state
@@ -93,6 +96,16 @@ class Carry(NamedTuple):
     buf_C: Array  # (R, 3, 3)
     buf_P21: Array  # (R, 6, 6) pose cross-covariance of keyframe k with k-1
     buf_Pf: Array  # (R, 15, 6) pose columns P[:, pose] of each keyframe's covariance
+    anc_p: Array  # (A, 3) anchor positions (MATH.md §9.9; A = 0 without anchors)
+    anc_C: Array  # (A, 3, 3) anchor C_b^n
+    P_xa: Array  # (27, 6 A): [live 15, clone A, clone B] × anchors (δp, φ)
+    P_aa: Array  # (6 A, 6 A) anchor × anchor
+
+
+def no_anchors(dtype: jnp.dtype, A: int = 0) -> dict[str, Array]:
+    """The anchor fields of a :class:`Carry` with ``A`` empty anchor slots (keyword arguments)."""
+    return {"anc_p": jnp.zeros((A, 3), dtype), "anc_C": jnp.broadcast_to(jnp.eye(3, dtype=dtype), (A, 3, 3)),
+            "P_xa": jnp.zeros((27, 6 * A), dtype), "P_aa": jnp.zeros((6 * A, 6 * A), dtype)}  # fmt: skip
 
 
 class TruthPoints(NamedTuple):
@@ -108,7 +121,10 @@ class TruthPoints(NamedTuple):
 class UpdateInfo(NamedTuple):
     """What one triplet update reports: the NIS of the update at the prior over the accepted
     features, its scalar rows, ``log det S``, the accepted features ``(M,)``, the joint-test
-    response code (:data:`RESPONSES`) and the image-noise inflation factor applied (1 when none)."""
+    response code (:data:`RESPONSES`) and the image-noise inflation factor applied (1 when
+    none); the state-space statistic and its informed dof (:func:`~jaxnav.iekf.state_statistic`),
+    the prior-covariance inflation its test applied (1 when none), and the joint prior's
+    negative pivots (:func:`~jaxnav.iekf.prior_sqrt_checked`)."""
 
     nis: Array
     dof: Array
@@ -116,6 +132,10 @@ class UpdateInfo(NamedTuple):
     used: Array
     response: Array
     inflation: Array
+    state_stat: Array
+    state_dof: Array
+    P_inflation: Array
+    neg_pivots: Array
 
 
 class _Loop(NamedTuple):
@@ -143,23 +163,41 @@ class _Loop(NamedTuple):
 # ---- joint state, coordinates and injection --------------------------------------------------------
 
 
-def joint_prior(cfg: FilterConfig, c: Carry, i1: Array, i2: Array, loop: bool) -> Array:
-    """Covariance of the joint error state (MATH.md §9.2-9.3), in the coordinates of §2.2.
+def anchor_block(X: Array, a: Array, axis: int) -> Array:
+    """The 6 rows (``axis=0``) or columns (``axis=1``) of anchor slot ``a`` in ``X``."""
+    return jax.lax.dynamic_slice_in_dim(X, 6 * a, 6, axis=axis)
+
+
+def anchor_rows(c: Carry, anchors: Array) -> Array:
+    """``(12, 6 A)``: the rows of ``P_aa`` of the anchor pair ``anchors = (a2, a1)``."""
+    return jnp.concatenate([anchor_block(c.P_aa, anchors[0], 0), anchor_block(c.P_aa, anchors[1], 0)])
+
+
+def joint_prior(cfg: FilterConfig, c: Carry, i1: Array, i2: Array, loop: bool, anchors: Array | None = None) -> Array:
+    """Covariance of the joint error state (MATH.md §9.2-9.3, §9.9), in the coordinates of §2.2.
 
     Sequential updates in clone mode: ``[δx(t3), clone k−1 = pose(t2), clone k−2 = pose(t1)]``
-    (27) from the clone cross terms.  Otherwise the stored records of ``(t1, t2)`` with
-    ``P31 = P32 = 0``; a loop update in clone mode also carries the live clones,
-    ``[δx(t3), clone k−1, clone k−2, pose(t2), pose(t1)]`` (39), the old poses uncorrelated
-    with the rest.  ``i1``, ``i2`` are ring slots.
+    (27) from the clone cross terms.  A loop update with anchors (``anchors = (a2, a1)``,
+    the anchor slots of ``(t2, t1)``, MATH.md §9.9): ``[δx(t3), clone k−1, clone k−2,
+    pose(t2), pose(t1)]`` (39) with the exact cross-covariances ``P_xu`` and ``P_uu``.
+    Otherwise the stored records of ``(t1, t2)`` with ``P31 = P32 = 0``; a loop update in
+    clone mode also carries the live clones, the old poses uncorrelated with the rest
+    (``loop_prior="independent"``: blocks of different times, which can make the joint prior
+    indefinite).  ``i1``, ``i2`` are ring slots.
     """
+    live = jnp.block([[c.P_ll, c.P_lc], [c.P_lc.T, c.P_cc]])
     if cfg.mode == "clone" and not loop:
-        return jnp.block([[c.P_ll, c.P_lc], [c.P_lc.T, c.P_cc]])
+        return live
+    if anchors is not None:
+        P_xu = jnp.concatenate([anchor_block(c.P_xa, anchors[0], 1), anchor_block(c.P_xa, anchors[1], 1)], axis=1)
+        rows = anchor_rows(c, anchors)
+        P_uu = jnp.concatenate([anchor_block(rows, anchors[0], 1), anchor_block(rows, anchors[1], 1)], axis=1)
+        return jnp.block([[live, P_xu], [P_xu.T, P_uu]])
     P22 = c.buf_Pf[i2][POSE]
     P11 = c.buf_Pf[i1][POSE]
     P21 = c.buf_P21[i2]
     Pold = jnp.block([[P22, P21], [P21.T, P11]])
     if cfg.mode == "clone" and loop:
-        live = jnp.block([[c.P_ll, c.P_lc], [c.P_lc.T, c.P_cc]])
         return jax.scipy.linalg.block_diag(live, Pold)
     return jax.scipy.linalg.block_diag(c.P_ll, Pold)
 
@@ -203,20 +241,39 @@ def joint_spans(o: int) -> tuple[tuple[int, int], ...]:
     return ((0, 3), (6, 9), (o, o + 12))
 
 
-def joint_jacobian(feats: Features, o: int, invariant: bool) -> Array:
+def joint_jacobian(feats: Features, o: int, invariant: bool, chart: tuple[Array, Array] | None = None) -> Array:
     """``H (M, rows, 18)``: the Jacobian of one triplet's :class:`Features` in the columns
     :func:`joint_spans` of the joint error state ``[δx(t3) (15), (live clones, o − 15),
     pose(t2) (6), pose(t1) (6)]`` (the live velocity, biases and clones do not enter a
     residual).  In invariant coordinates ``H′ = H T⁻¹``, i.e. ``H′_φ = H_φ − H_p [p]×`` per
     pose at the positions ``H`` was evaluated at (MATH.md §9.6, step 2): it annihilates the
-    constant directions of a global translation and a global rotation."""
+    constant directions of a global translation and a global rotation.
+
+    ``chart = (p_chart (M, 3, 3), J_l (M, 3, 3, 3))``: the Jacobian in the prior's (global)
+    chart at a Gauss-Newton iterate ``δ_j``, ``(H_φ − H_p [Exp(φ_j) p̂]×) J_l(φ_j)`` per view
+    (``H_φ J_l(φ_j)`` in standard coordinates), with ``p_chart = Exp(φ_j) p̂`` and ``J_l`` the
+    left Jacobian of SO(3) at ``φ_j`` (:func:`gn_chart`); ``None``: the local chart at the
+    linearization point."""
     Hp = feats.Hp  # (M, rows, 3 views, 6)
-    if invariant:  # p_lin (3, 3) shared, or (M, 3, 3) one linearization point per feature
+    if chart is not None:
+        pc, Jl = chart
+        Hphi = Hp[..., 3:] - jnp.cross(Hp[..., :3], pc[:, None, :, :]) if invariant else Hp[..., 3:]
+        Hphi = jnp.einsum("mrvi,mvij->mrvj", Hphi, Jl)
+        Hp = jnp.concatenate([Hp[..., :3], Hphi], axis=-1)
+    elif invariant:  # p_lin (3, 3) shared, or (M, 3, 3) one linearization point per feature
         pl = feats.p_lin if feats.p_lin.ndim == 3 else jnp.broadcast_to(feats.p_lin, (Hp.shape[0], 3, 3))
         # a row vector times [p]× is a cross product: h [p]× = h × p
         Hphi = Hp[..., 3:] - jnp.cross(Hp[..., :3], pl[:, None, :, :])
         Hp = jnp.concatenate([Hp[..., :3], Hphi], axis=-1)
     return jnp.concatenate([Hp[:, :, 2], Hp[:, :, 1], Hp[:, :, 0]], axis=-1)
+
+
+def gn_chart(p0: Array, dphi: Array) -> tuple[Array, Array]:
+    """``(p_chart (M, 3, 3), J_l (M, 3, 3, 3))`` of :func:`joint_jacobian`'s global chart for
+    the prior positions ``p0 (3, 3)`` (views t1, t2, t3) and each feature's attitude
+    corrections ``dphi (M, 3, 3)``: ``Exp(φ_j) p̂`` and ``J_l(φ_j) = J_r(−φ_j)``."""
+    R = jax.vmap(jax.vmap(so3_exp))(dphi)
+    return jnp.einsum("mvij,vj->mvi", R, p0), jax.vmap(jax.vmap(so3_right_jacobian))(-dphi)
 
 
 def joint_gate_table(cfg: FilterConfig, rows: int, M: int) -> Array | None:
@@ -230,7 +287,8 @@ class Layout(NamedTuple):
     """Where things are in one update's joint error state (static offsets, traced ring slots):
     ``o`` the offset of pose(t2) (15, or 27 when the live clones ride along: a loop update in
     clone mode), ``n = o + 12`` its size, the ring slots ``i1``, ``i2`` of the triplet's past
-    keyframes and ``sa``, ``sb`` of the live clones (keyframes ``k − 1``, ``k − 2``)."""
+    keyframes and ``sa``, ``sb`` of the live clones (keyframes ``k − 1``, ``k − 2``);
+    ``anchors = (a2, a1)`` the anchor slots of ``(t2, t1)`` for a loop update with anchors."""
 
     o: int
     n: int
@@ -239,6 +297,7 @@ class Layout(NamedTuple):
     i2: Array
     sa: Array | int
     sb: Array | int
+    anchors: Array | None = None
 
     @property
     def offsets(self) -> list[int]:
@@ -249,13 +308,20 @@ class Layout(NamedTuple):
 class JointTest(NamedTuple):
     """Step 5b's outcome: the correction and posterior to inject (inflated when the test
     failed and ``on_inconsistent="inflate"``), the response code, the inflation factor, and
-    whether to apply the update at all (``False`` for a skipped one)."""
+    whether to apply the update at all (``False`` for a skipped one); the information sums of
+    the linear problem solved (scaled by the inflation), and from step 5c
+    (:func:`state_test`) the state-space statistic, its informed dof and the prior's
+    inflation factor (1 when none)."""
 
     dx: Array
     P: Array
     response: Array
     inflation: Array
     apply: Array
+    info: Information
+    state_stat: Array
+    state_dof: Array
+    P_inflation: Array
 
 
 def triplet_update_carry(
@@ -269,46 +335,79 @@ def triplet_update_carry(
     loop: bool,
     k: Array | int = 2,
     truth: TruthPoints | None = None,
+    anchors: Array | None = None,
 ) -> tuple[Carry, UpdateInfo]:
     """One triplet update of the current state (keyframe ``k``) with past keyframes
-    ``idx = (i1, i2)``; ``uv (M, 3, 2)`` the triplet's pixels, ``mask (M,)`` the valid features.
+    ``idx = (i1, i2)``; ``uv (M, 3, 2)`` the triplet's pixels, ``mask (M,)`` the valid features;
+    ``anchors = (a2, a1)``: the anchor slots of ``(t2, t1)`` for a loop update with anchors
+    (``cfg.anchored``, MATH.md §9.9; their estimates and covariances come from the anchor
+    records, not the ring).
 
     The steps of the module docstring in order: :func:`joint_prior` (and :func:`invariant_map`),
     the linearization (:func:`jaxnav.linearize.linearize_features`), :func:`solve`,
-    :func:`joint_test` and :func:`inject_joint`.  With ``cfg.iterations > 1`` this is the
+    :func:`joint_test`, :func:`state_test` and :func:`inject_joint`.  With ``cfg.iterations > 1`` this is the
     iterated (Gauss-Newton) form of the implicit update: iterate ``j`` re-linearizes ``h``
     at ``x̂ ⊕ δ_j`` and solves with the pseudo-measurement ``z_j = −h(x̂ ⊕ δ_j) + H_j δ_j``
-    against the same prior; the gate and the reported NIS are those of the first
+    (``H_j`` in the prior's chart, ``cfg.gn_chart``) against the same prior; the gate and
+    the reported NIS are those of the first
     linearization (at the prior), the covariance that of the last.  The NIS, the gate and
     ``log det S`` do not depend on the error coordinates (``T`` has unit determinant and
     ``H T⁻¹ · T P Tᵀ · T⁻ᵀ Hᵀ = H P Hᵀ``).
+
+    With anchors (``c.P_xa`` non-empty) every update also carries the cross-covariance of the
+    joint state with every anchor, ``P_ja`` (``[P_xa; P_ua]``), through it: the posterior
+    cross-covariance of the active state ``x`` is ``(I − K H) P_ja = (I − P⁺ A) P_ja`` for
+    Schmidt's update and the optimal one alike; ``loop_prior="full"`` also corrects the
+    anchors (:func:`inject_joint`).
     """
     slots = c.buf_p.shape[0]  # keyframe k is stored in slot k % slots
     with_clones = cfg.mode == "clone" and loop
     o = 27 if with_clones else 15
+    use_anchors = loop and anchors is not None
     # live clones' slots: used by a loop update in clone mode
-    lay = Layout(o, o + 12, with_clones, idx[0] % slots, idx[1] % slots, (k - 1) % slots, (k - 2) % slots)
+    lay = Layout(o, o + 12, with_clones, idx[0] % slots, idx[1] % slots, (k - 1) % slots, (k - 2) % slots,
+                 anchors if use_anchors else None)  # fmt: skip
     i1, i2, n = lay.i1, lay.i2, lay.n
     y = jnp.stack([(uv[..., 0] - cam.cx) / cam.fx, (uv[..., 1] - cam.cy) / cam.fy], axis=-1)
     y = jnp.where(mask[:, None, None], y, 0.0)
-    p0 = jnp.stack([c.buf_p[i1], c.buf_p[i2], c.nav.p])
-    C0 = jnp.stack([c.buf_C[i1], c.buf_C[i2], c.nav.C])
+    if use_anchors:
+        assert anchors is not None
+        (p1, C1), (p2, C2) = (c.anc_p[anchors[1]], c.anc_C[anchors[1]]), (c.anc_p[anchors[0]], c.anc_C[anchors[0]])
+    else:
+        (p1, C1), (p2, C2) = (c.buf_p[i1], c.buf_C[i1]), (c.buf_p[i2], c.buf_C[i2])
+    p0 = jnp.stack([p1, p2, c.nav.p])
+    C0 = jnp.stack([C1, C2, c.nav.C])
     sig = jnp.stack([pixel_sigma / cam.fx, pixel_sigma / cam.fy] * 3)
     invariant = cfg.coordinates == "invariant"
-    prior_positions = [c.nav.p, *([c.buf_p[lay.sa], c.buf_p[lay.sb]] if with_clones else []), c.buf_p[i2], c.buf_p[i1]]
+    prior_positions = [c.nav.p, *([c.buf_p[lay.sa], c.buf_p[lay.sb]] if with_clones else []), p2, p1]
     loo_points = cfg.mean_jacobian == "leave_one_out" and truth is None
+    global_chart = cfg.gn_chart == "global" and truth is None
 
-    # 1-2. joint prior, in invariant coordinates on request
-    P = joint_prior(cfg, c, i1, i2, loop)
+    # 1-2. joint prior, in invariant coordinates on request; the cross-covariance of the joint
+    # state with every anchor (n, 6 A), when there are anchors
+    P = joint_prior(cfg, c, i1, i2, loop, lay.anchors)
+    has_cross = c.P_xa.shape[1] > 0 and cfg.mode == "clone"
+    cross = None
+    if has_cross and not loop:
+        cross = c.P_xa
+    elif has_cross and anchors is not None:
+        cross = jnp.concatenate([c.P_xa, anchor_rows(c, anchors)])
     if invariant:
         T = jnp.eye(n, dtype=P.dtype) + invariant_map(n, list(zip(lay.offsets, prior_positions, strict=True)), c.nav.v)
         P = gemm_nt(gemm_nt(T, P), T)  # T P Tᵀ (P symmetric)
+        if cross is not None:
+            cross = T @ cross
 
     # 3. linearization of every feature at its own joint correction dd (M, n) (views t1, t2,
     # t3 <- blocks t1, t2, live); dd = 0 is the prior
+    def view_blocks(d: Array) -> tuple[Array, Array]:
+        """The ``(δp, φ)`` of views t1, t2, t3 in the joint correction ``d (..., n)``."""
+        dp = jnp.stack([d[..., o + 6 : o + 9], d[..., o : o + 3], d[..., 0:3]], axis=-2)
+        dphi = jnp.stack([d[..., o + 9 : o + 12], d[..., o + 3 : o + 6], d[..., 6:9]], axis=-2)
+        return dp, dphi
+
     def poses(d: Array) -> tuple[Array, Array]:
-        dp = jnp.stack([d[o + 6 : o + 9], d[o : o + 3], d[0:3]])
-        dphi = jnp.stack([d[o + 9 : o + 12], d[o + 3 : o + 6], d[6:9]])
+        dp, dphi = view_blocks(d)
         return jax.vmap(partial(retract_pose, invariant=invariant))(p0, C0, dp, dphi)
 
     def linearize(dd: Array) -> tuple[Array, Array, Array]:
@@ -336,17 +435,22 @@ def triplet_update_carry(
         else:  # every feature at the same point: one set of poses (and tensor) for all
             feats, R = at(dd[0], y, mask, truth)
         R = jnp.where(mask[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
-        return feats.r, joint_jacobian(feats, o, invariant), R
+        chart = gn_chart(p0, view_blocks(dd)[1]) if global_chart else None
+        return feats.r, joint_jacobian(feats, o, invariant, chart), R
 
-    # 4-5a. the iterated solve and the consensus rounds; 5b. the joint test
-    sqrtP = prior_sqrt(P)  # every solve and re-solve updates from this prior: one square root
+    # 4-5a. the iterated solve and the consensus rounds; 5b. the joint test; 5c. the state test
+    sqrtP, neg = prior_sqrt_checked(P)  # every solve and re-solve updates from this prior: one square root
     L = solve(cfg, P, linearize, mask, loo_points, joint_spans(o), sqrtP)
     test = joint_test(cfg, P, L, mask, joint_spans(o), sqrtP)
+    x_dim = 27 if cfg.mode == "clone" else 15
+    test = state_test(cfg, P, test, joint_spans(o), sqrtP, x_dim)
+    if cross is not None:  # the x rows of the prior inflated by the state test: √λ
+        cross = cross.at[:x_dim].multiply(jnp.sqrt(test.P_inflation))
     # 6. inject into the live state and the poses, and return to the coordinates of §2.2
-    new = inject_joint(cfg, c, lay, test, loop, invariant)
+    new = inject_joint(cfg, c, lay, test, loop, invariant, cross, joint_spans(o))
     rows = residual_rows(cfg)
     info = UpdateInfo(L.nis, (rows * jnp.sum(L.used)).astype(L.nis.dtype), L.logdet, L.used, test.response,
-                      test.inflation)  # fmt: skip
+                      test.inflation, test.state_stat, test.state_dof, test.P_inflation, neg)  # fmt: skip
     return new, info
 
 
@@ -473,11 +577,13 @@ def joint_test(
     rows = residual_rows(cfg)
     dx, P_post = L.dx, L.P
     response = jnp.asarray(RESPONSE_NONE, dtype=jnp.int32)
-    inflation = jnp.ones((), dtype=P.dtype)
+    one = jnp.ones((), dtype=P.dtype)
+    inflation = one
     apply = jnp.asarray(True)
     table = joint_gate_table(cfg, rows, mask.shape[0])
+    zero = jnp.zeros((), dtype=P.dtype)
     if table is None:
-        return JointTest(dx, P_post, response, inflation, apply)
+        return JointTest(dx, P_post, response, inflation, apply, L.info, zero, zero, one)
     n_used = jnp.sum(L.used)
     fails = (n_used > 0) & (L.nis > table[n_used])
     if cfg.on_inconsistent == "inflate":
@@ -499,26 +605,113 @@ def joint_test(
             dx, P_post = jax.lax.cond(any_run(cfg, fails), inflate_where, lambda: (dx, P_post))
         response = jnp.where(fails, RESPONSE_INFLATED, RESPONSE_NONE).astype(jnp.int32)
         inflation = lam
+        info = L.info.scaled(lam)
     else:  # skip
         response = jnp.where(fails, RESPONSE_SKIPPED, RESPONSE_NONE).astype(jnp.int32)
         apply = ~fails
-    return JointTest(dx, P_post, response, inflation, apply)
+        info = L.info
+    return JointTest(dx, P_post, response, inflation, apply, info, zero, zero, one)
 
 
-def inject_joint(cfg: FilterConfig, c: Carry, lay: Layout, test: JointTest, loop: bool, invariant: bool) -> Carry:
+def state_test(cfg: FilterConfig, P: Array, t: JointTest, spans: Spans, sqrtP: Array, x_dim: int) -> JointTest:
+    """Step 5c: the state-space test of the update (MATH.md §9.10,
+    :func:`~jaxnav.iekf.state_statistic`) at ``cfg.state_gate_probability``, on the linear
+    problem that step 5b left (``t.info``).  When it fails, the prior of the active state
+    (the first ``x_dim`` joint coordinates: live and clones; old stored poses and anchors are
+    not inflated) is taken as too small by ``λ = statistic / threshold``, the least inflation
+    that would make the correction plausible at the test's level (the statistic of the strongly
+    informed directions scales as ``1/λ``; ``statistic / dof`` over-inflates a single
+    excursion on the 2-5 informed dof of an update by 5-10×, measured): the joint prior
+    becomes ``D P D`` with ``D = diag(√λ I_x, I)`` (semi-definite whenever ``P`` is) and the
+    update is solved again from it (its square root ``D L``).  The statistic is always
+    computed and reported (``P_inflation = λ``, 1 when the test passed or is off)."""
+    stat, s1, s2 = state_statistic(sqrtP, t.info, spans)
+    t = t._replace(state_stat=stat, state_dof=s1)
+    if cfg.state_gate_probability is None:
+        return t
+    table = jnp.asarray(chi2_quantile_grid(cfg.state_gate_probability, P.shape[0]))
+    threshold = state_test_threshold(s1, s2, table)
+    fails = (stat > threshold) & t.apply
+    lam = jnp.where(fails, stat / jnp.where(fails, threshold, 1.0), 1.0)
+    d = jnp.concatenate([jnp.full((x_dim,), 1.0, P.dtype), jnp.zeros(P.shape[0] - x_dim, P.dtype)])
+
+    def inflate() -> tuple[Array, Array]:
+        D = 1.0 + (jnp.sqrt(lam) - 1.0) * d  # (n,) the diagonal of D
+        return information_posterior(D[:, None] * P * D[None, :], t.info, D[:, None] * sqrtP, spans)[:2]
+
+    if cfg.batch_axis is None:
+        dx, P_post = jax.lax.cond(fails, inflate, lambda: (t.dx, t.P))
+    else:
+
+        def inflate_where() -> tuple[Array, Array]:
+            dx_i, P_i = inflate()
+            return jnp.where(fails, dx_i, t.dx), jnp.where(fails, P_i, t.P)
+
+        dx, P_post = jax.lax.cond(any_run(cfg, fails), inflate_where, lambda: (t.dx, t.P))
+    return t._replace(dx=dx, P=P_post, P_inflation=lam)
+
+
+def cross_update(P_post: Array, info: Information, cross: Array, dx: Array, spans: Spans) -> tuple[Array, Array, Array]:
+    """What a linear update does to states outside its joint state (MATH.md §9.9).
+
+    ``cross (n, m)``: the prior cross-covariance of the joint state with ``m`` other states;
+    ``P_post``, ``dx``: the joint posterior and correction of the information sums ``info``
+    (``A``, ``b`` in the columns ``spans``).  Returns ``(G cross, δ_other, ΔP_other)``:
+
+    * ``G cross = (I − P⁺ A) cross = (I − K H) cross``, the posterior cross-covariance of the
+      joint state with the others, the same for Schmidt's update (others not corrected) and
+      for the optimal one;
+    * ``δ_other = crossᵀ Hᵀ S⁻¹ z = crossᵀ (b − A δ)`` (``m,``), the others' optimal correction;
+    * ``ΔP_other = crossᵀ Hᵀ S⁻¹ H cross = crossᵀ A (G cross)`` (``m × m``), the decrease of
+      their covariance under the optimal update.
+
+    No ``P⁻¹`` and no innovation covariance: ``Hᵀ S⁻¹ H = A − A P⁺ A`` by Woodbury."""
+    A, b = info.A, info.b
+    cross_k = select(cross, spans, axis=0)  # (k, m)
+    G_cross = cross - select(P_post, spans, axis=1) @ (A @ cross_k)
+    d_other = cross_k.T @ (b - A @ select(dx, spans))
+    dP = cross_k.T @ (A @ select(G_cross, spans, axis=0))
+    return G_cross, d_other, 0.5 * (dP + dP.T)
+
+
+def inject_joint(
+    cfg: FilterConfig,
+    c: Carry,
+    lay: Layout,
+    test: JointTest,
+    loop: bool,
+    invariant: bool,
+    cross: Array | None = None,
+    spans: Spans = None,
+) -> Carry:
     """Step 6: apply the correction ``test.dx (n,)`` to the live state and the triplet's poses
     (the invariant retraction ``p ← Exp(φ) p + δp′`` in invariant coordinates, MATH.md §9.6),
     bring the posterior back to the coordinates of §2.2 with ``T`` at the posterior estimates,
     and keep the clone bookkeeping: a sequential update in clone mode corrects the stored
     poses of ``t1``, ``t2`` and keeps their joint covariance; a loop update in clone mode
-    corrects the live clones and drops the old poses' part (their stored records stay as they
-    are, MATH.md §9.3).  A skipped update returns ``c`` unchanged."""
+    corrects the live clones and drops the old poses' part (anchors, or the stored records,
+    stay as they are: Schmidt's update, MATH.md §9.9).  A skipped update returns ``c``
+    unchanged.
+
+    ``cross (n, 6 A)``: the prior cross-covariance of the joint state (coordinates of the
+    update) with every anchor.  The active state's posterior cross-covariance is
+    ``T⁺⁻¹ (I − P⁺ A) cross`` (``A`` the information of ``test.info`` in the columns
+    ``spans``); with ``loop_prior="full"`` every anchor is corrected too, by the regression
+    ``δa = crossᵀ (b − A δ)`` on the same linear problem, and
+    ``P_aa ← P_aa − crossᵀ A (I − P⁺ A) cross`` (the optimal update of the whole state)."""
     o, n, dx, P_post = lay.o, lay.n, test.dx, test.P
     i1, i2, sa, sb = lay.i1, lay.i2, lay.sa, lay.sb
     nav = inject_live(c.nav, dx[:15], invariant)
+    if lay.anchors is not None:  # the anchors' estimates (only T⁺'s anchor rows, discarded, use them)
+        old = ((c.anc_p[lay.anchors[0]], c.anc_C[lay.anchors[0]]), (c.anc_p[lay.anchors[1]], c.anc_C[lay.anchors[1]]))
+    else:
+        old = ((c.buf_p[i2], c.buf_C[i2]), (c.buf_p[i1], c.buf_C[i1]))
     pose_p = []
-    for off, slot in ((o, i2), (o + 6, i1), *(((15, sa), (21, sb)) if lay.with_clones else ())):
+    for off, (p, C) in ((o, old[0]), (o + 6, old[1])):
+        pose_p.append(retract_pose(p, C, dx[off : off + 3], dx[off + 3 : off + 6], invariant))
+    for off, slot in ((15, sa), (21, sb)) if lay.with_clones else ():
         pose_p.append(retract_pose(c.buf_p[slot], c.buf_C[slot], dx[off : off + 3], dx[off + 3 : off + 6], invariant))
+    Ti = None
     if invariant:
         post_positions = [nav.p, *([pose_p[2][0], pose_p[3][0]] if lay.with_clones else []), pose_p[0][0], pose_p[1][0]]
         post = list(zip(lay.offsets, post_positions, strict=True))
@@ -538,6 +731,16 @@ def inject_joint(cfg: FilterConfig, c: Carry, lay: Layout, test: JointTest, loop
             P_lc=P_post[:15, 15:27], P_cc=P_post[15:27, 15:27],
             buf_p=c.buf_p.at[sa].set(pa).at[sb].set(pb), buf_C=c.buf_C.at[sa].set(Ca).at[sb].set(Cb),
         )  # fmt: skip
+    if cross is not None:
+        G_cross, da, dP_aa = cross_update(test.P, test.info, cross, dx, spans)
+        P_xa = G_cross[:27] if Ti is None else Ti[:27, :27] @ G_cross[:27]
+        new = new._replace(P_xa=P_xa)
+        if cfg.loop_prior == "full":
+            da = da.reshape(-1, 6)  # (A, 6) in the coordinates of §2.2
+            P_aa = c.P_aa - dP_aa
+            R = jax.vmap(so3_exp)(da[:, 3:])
+            new = new._replace(P_aa=P_aa, anc_p=c.anc_p + da[:, :3],
+                               anc_C=jnp.einsum("aij,ajk->aik", R, c.anc_C))  # fmt: skip
     if cfg.joint_gate_probability is not None and cfg.on_inconsistent == "skip":
         new = jax.tree.map(lambda a, b: jnp.where(test.apply, a, b), new, c)
     return new

@@ -19,6 +19,7 @@ from jaxnav.filter import FilterConfig, run_filter
 from jaxnav.ins import nav_error
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
 from jaxnav.stats import chi2_quantile, nees_band
+from jaxnav.update import no_anchors
 
 SIM = jax.jit(simulate_run, static_argnames="cfg")
 CONSISTENT = get_preset("paper-loop").replace(duration=25.0, accel_bias_mg=3.0, init_vel_sigma=0.015)
@@ -257,12 +258,13 @@ def test_clone_mode_loop_update_keeps_the_joint_covariance_consistent():
     nav = truth.__class__(*(np.asarray(x[k]) for x in truth))._replace(p=np.asarray(truth.p[k]) + [0.3, -0.2, 0.1])
     c = Carry(nav=nav, P_ll=jnp.asarray(joint[:15, :15]), P_lc=jnp.asarray(joint[:15, 15:]),
                P_cc=jnp.asarray(joint[15:, 15:]), Phi=jnp.eye(15), buf_p=jnp.asarray(buf_p),
-               buf_C=jnp.asarray(buf_C), buf_P21=jnp.zeros((R, 6, 6)), buf_Pf=jnp.asarray(buf_Pf))  # fmt: skip
+               buf_C=jnp.asarray(buf_C), buf_P21=jnp.zeros((R, 6, 6)), buf_Pf=jnp.asarray(buf_Pf),
+               **no_anchors(jnp.float64))  # fmt: skip
     cam = filter_camera(w)
     fs = filter_inputs(w, arrays, run, "loop").schedule
     uv, mask = np.asarray(fs.loop_uv)[k], np.asarray(fs.loop_mask)[k]
     assert bool(np.asarray(fs.do_loop)[k]) and mask.sum() >= 8
-    fc = FilterConfig(updates="both", gate_probability=None, consensus=0)
+    fc = FilterConfig(updates="both", gate_probability=None, consensus=0, loop_prior="independent")
     idx = jnp.array([0, 1])
     args = (cam, jnp.asarray(cfg.pixel_sigma), c, idx, jnp.asarray(uv), jnp.asarray(mask), True, k)
     new, _ = triplet_update_carry(fc, *args)
