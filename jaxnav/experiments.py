@@ -22,6 +22,7 @@ from jaxnav.filter import (
     make_schedule,
     on_host,
     run_filter,
+    update_checks,
     with_independent_noise,
 )
 from jaxnav.ins import nav_error
@@ -141,7 +142,9 @@ class FilterStats:
     ``(K, 15)`` filter variances; ``nees``/``nees_pos``/``nees_att``/``nees_yaw`` ``(K,)`` (15,
     3, 3 and 1 dof; yaw is φ_z, the vertical axis of n); ``final_pos``, ``final_att`` (deg),
     ``final_bg`` (deg/h) and ``pos_rms`` one entry per run; ``responses`` counts the joint-test
-    responses (``"inflated"``, ``"skipped"``); ``nis``/``dof`` summed over every update of every run,
+    responses (``"inflated"``, ``"skipped"``); ``prior_inflated``, ``state_stat``/``state_dof``
+    and ``negative_pivots`` the state-space test and the indefinite priors
+    (:func:`jaxnav.filter.update_checks`); ``nis``/``dof`` summed over every update of every run,
     ``updates`` the number of updates; ``loop`` one ``(t, |δp| before, |δp| after)`` row per
     loop update (error vectors per axis in ``loop_axes``).
     """
@@ -163,6 +166,10 @@ class FilterStats:
     dof: float = 0.0
     updates: int = 0
     loop: list = dataclasses.field(default_factory=list)
+    prior_inflated: int = 0
+    state_stat: float = 0.0
+    state_dof: float = 0.0
+    negative_pivots: int = 0
     finite: bool = True
     first_seed: int | None = None
     first: dict | None = None
@@ -189,9 +196,14 @@ class FilterStats:
         self.final_pos.append(float(pos[-1]))
         self.final_att.append(float(np.degrees(np.linalg.norm(err[-1, 6:9]))))
         self.final_bg.append(float(np.degrees(np.linalg.norm(err[-1, 12:15])) * 3600.0))
-        resp = np.asarray(out.response)[ran] if hasattr(out, "response") else np.zeros(0)
-        for code, name in ((1, "inflated"), (2, "skipped")):
-            self.responses[name] = self.responses.get(name, 0) + int(np.sum(resp == code))
+        checks = update_checks(out)
+        for name, v in checks["joint_test_responses"].items():
+            self.responses[name] = self.responses.get(name, 0) + v
+        st = checks["state_test"]
+        self.prior_inflated += st["prior_inflated"]
+        self.state_stat += st["statistic"]
+        self.state_dof += st["informed_dof"]
+        self.negative_pivots += checks["negative_pivot_updates"]
         self.pos_rms.append(float(np.sqrt(np.mean(pos**2))))
         self.nis += float(np.asarray(out.nis)[ran].sum())
         self.dof += float(dof[ran].sum())
@@ -215,6 +227,10 @@ class FilterStats:
         self.loop += other.loop
         self.nis += other.nis
         self.dof += other.dof
+        self.prior_inflated += other.prior_inflated
+        self.state_stat += other.state_stat
+        self.state_dof += other.state_dof
+        self.negative_pivots += other.negative_pivots
         self.updates += other.updates
         self.finite &= other.finite
         self.runs += other.runs
@@ -253,6 +269,11 @@ class FilterStats:
             "attitude_error_final_deg": float(np.mean(self.final_att)) if self.final_att else float("nan"),
             "gyro_bias_error_final_deg_h": float(np.mean(self.final_bg)) if self.final_bg else float("nan"),
             "joint_test_responses": dict(self.responses),
+            "state_test": {
+                "prior_inflated": self.prior_inflated,
+                "statistic_per_dof": self.state_stat / self.state_dof if self.state_dof else None,
+            },
+            "negative_pivot_updates": self.negative_pivots,
             "nis_mean": self.nis / self.updates if self.updates else None,
             "nis_per_dof_mean": self.nis / self.dof if self.dof else None,
             "updates": self.updates / r,

@@ -12,14 +12,19 @@ Cross-covariances between the current state and the two stored poses (MATH.md §
 * ``mode="paper"``: 15-state filter; ``P21 = Φ(t2, t1) P11`` and ``P31 = P32 = 0``.
 * ``mode="clone"``: stochastic cloning of the poses (δp, φ) of the last two keyframes.  Only
   the live 15×15 block and the live-clone cross terms are propagated (``P_lc ← Φ P_lc``);
-  the sequential update is exact.  For loop triplets the stored exact ``P21`` of the
-  first-pass pair is used with ``P31 = P32 = 0`` (MATH.md §9.3 default).
+  the sequential update is exact.  For loop triplets (``FilterConfig.loop_prior``, MATH.md
+  §9.9) the first-pass poses that the schedule's loop triplets use are kept as Schmidt
+  anchors with their cross-covariances to the live state and clones (``Carry.P_xa``,
+  propagated and updated by every update) and to each other (``P_aa``), made when they leave
+  the clone window (:func:`end_keyframe`, :func:`make_anchor`); ``"independent"`` uses the
+  stored ``P21`` of the pair with ``P31 = P32 = 0`` instead (MATH.md §9.3, over-confident).
 
 The defaults linearize each update at the Sampson-corrected image points (MATH.md §9.7) in
 right-invariant error coordinates (§9.6), re-linearize each feature in the Gauss-Newton
 iterations at the iterate without its own influence (docs/consistency.md §9.8), test every
 update's joint NIS and inflate the image noise of an update the model cannot explain
-(reported in ``FilterOutput.response``).
+(reported in ``FilterOutput.response``), and test its correction against its prior (the
+state-space test of MATH.md §9.10, ``FilterOutput.P_inflation``).
 """
 
 from __future__ import annotations
@@ -52,8 +57,8 @@ from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, any_run, no_anch
 
 __all__ = [
     "METHODS", "Camera", "FilterConfig", "FilterInputs", "FilterNoise", "FilterOutput", "FilterReference",
-    "FilterSchedule", "TripletUpdate", "anchor_slots", "keyframe_anchor_slots", "make_schedule", "on_host",
-    "ring_slots", "run_filter", "triplet_update",
+    "FilterSchedule", "TripletUpdate", "anchor_slots", "end_keyframe", "keyframe_anchor_slots", "make_anchor",
+    "make_schedule", "on_host", "propagate_anchors", "ring_slots", "run_filter", "triplet_update", "update_checks",
     "validate", "with_independent_noise",
 ]  # fmt: skip
 
@@ -503,7 +508,6 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
     slot_of = keyframe_anchor_slots(sched.do_loop, sched.loop_idx, n_anc) if n_anc else None
     method: DiscretizationMethod = cfg.discretization  # type: ignore[assignment]
     dtype = P0.dtype
-    z6 = jnp.zeros((6, 6), dtype=dtype)
     c0 = Carry(
         nav=nav0, P_ll=P0, P_lc=jnp.zeros((15, 12), dtype), P_cc=jnp.zeros((12, 12), dtype),
         Phi=jnp.eye(15, dtype=dtype), buf_p=jnp.zeros((R, 3), dtype), buf_C=jnp.zeros((R, 3, 3), dtype),
@@ -522,10 +526,7 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
 
         (ins, Phi), _ = jax.lax.scan(step, (InsCarry(c.nav, c.P_ll), jnp.eye(15, dtype=dtype)), xs)
         P_ll = 0.5 * (ins.P + ins.P.T)  # ins_step_accumulate leaves the symmetrizing to the interval's end
-        c = c._replace(nav=ins.nav, P_ll=P_ll, P_lc=Phi @ c.P_lc, Phi=Phi)
-        if n_anc:  # P_xa ← blkdiag(Φ, I) P_xa
-            c = c._replace(P_xa=c.P_xa.at[:15].set(Phi @ c.P_xa[:15]))
-        return c
+        return propagate_anchors(c._replace(nav=ins.nav, P_ll=P_ll, P_lc=Phi @ c.P_lc, Phi=Phi), Phi)
 
     def at_keyframe(c: Carry, k: Array, first: bool = False) -> tuple[Carry, tuple]:
         nav_prior = c.nav
@@ -566,28 +567,7 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
                     c, infos[name] = jax.lax.cond(any_run(cfg, flag[k]), do_where, skip, c)
         # output column 0: sequential, 1: loop
         info = jax.tree.map(lambda a, b: jnp.stack([a, b]), infos["seq"], infos["loop"])
-        # keyframe k − 2 leaves the clone window below: an anchor if a loop triplet will use it
-        if slot_of is not None and not first:
-            c = jax.lax.cond((k >= 2) & (slot_of[jnp.maximum(k - 2, 0)] >= 0),
-                             lambda cc: make_anchor(cc, slot_of[k - 2], (k - 2) % R), lambda cc: cc, c)  # fmt: skip
-        # store the keyframe record (after its updates) and shift the clones
-        Ppose = c.P_ll[POSE][:, POSE]
-        if cfg.mode == "clone":
-            P21 = c.P_lc[POSE, :6]  # live pose × clone A (= keyframe k-1)
-        else:  # paper mode: P21 = Φ(t_k, t_k-1) P_k-1 (pure inertial propagation in between)
-            P21 = c.Phi[POSE] @ c.buf_Pf[jnp.maximum(k - 1, 0) % R]
-        c = c._replace(
-            buf_p=c.buf_p.at[k % R].set(c.nav.p), buf_C=c.buf_C.at[k % R].set(c.nav.C),
-            buf_P21=c.buf_P21.at[k % R].set(jnp.where(k > 0, P21, z6)),
-            buf_Pf=c.buf_Pf.at[k % R].set(c.P_ll[:, POSE]),
-        )  # fmt: skip
-        if cfg.mode == "clone":
-            A = c.P_ll[:, POSE]  # new clone A = current pose
-            P_lc = jnp.concatenate([A, c.P_lc[:, :6]], axis=1)
-            P_cc = jnp.block([[Ppose, c.P_lc[POSE, :6]], [c.P_lc[POSE, :6].T, c.P_cc[:6, :6]]])
-            c = c._replace(P_lc=P_lc, P_cc=P_cc)
-            if n_anc:  # the clone rows of P_xa shift with the clones
-                c = c._replace(P_xa=jnp.concatenate([c.P_xa[:15], c.P_xa[POSE], c.P_xa[15:21]]))
+        c = end_keyframe(cfg, c, k, slot_of, first)
         fin = jnp.all(jnp.isfinite(c.P_ll)) & jnp.all(jnp.isfinite(c.nav.p))
         return c, (nav_prior, c.nav, c.P_ll, info, fin)
 
@@ -608,6 +588,61 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
     return FilterOutput(nav_prior, nav, P, P_diag, info.nis, info.dof, used, info.logdet, info.used, fin,
                         info.response, info.inflation, info.state_stat, info.state_dof, info.P_inflation,
                         info.neg_pivots)  # fmt: skip
+
+
+def end_keyframe(cfg: FilterConfig, c: Carry, k: Array, slot_of: Array | None, first: bool = False) -> Carry:
+    """The bookkeeping at the end of keyframe ``k`` (after its updates, MATH.md §9.3, §9.9): the
+    clone leaving the window (keyframe ``k − 2``) becomes an anchor when ``slot_of (K,)``
+    (:func:`keyframe_anchor_slots`) gives it a slot (:func:`make_anchor`); the keyframe
+    record of ``k`` is stored in ring slot ``k % R``; in clone mode the clones shift
+    (clone A ← the live pose, clone B ← clone A) and the rows of ``P_xa`` with them."""
+    R = c.buf_p.shape[0]
+    if slot_of is not None and not first:
+        c = jax.lax.cond((k >= 2) & (slot_of[jnp.maximum(k - 2, 0)] >= 0),
+                         lambda cc: make_anchor(cc, slot_of[k - 2], (k - 2) % R), lambda cc: cc, c)  # fmt: skip
+    Ppose = c.P_ll[POSE][:, POSE]
+    if cfg.mode == "clone":
+        P21 = c.P_lc[POSE, :6]  # live pose × clone A (= keyframe k-1)
+    else:  # paper mode: P21 = Φ(t_k, t_k-1) P_k-1 (pure inertial propagation in between)
+        P21 = c.Phi[POSE] @ c.buf_Pf[jnp.maximum(k - 1, 0) % R]
+    c = c._replace(
+        buf_p=c.buf_p.at[k % R].set(c.nav.p), buf_C=c.buf_C.at[k % R].set(c.nav.C),
+        buf_P21=c.buf_P21.at[k % R].set(jnp.where(k > 0, P21, jnp.zeros_like(P21))),
+        buf_Pf=c.buf_Pf.at[k % R].set(c.P_ll[:, POSE]),
+    )  # fmt: skip
+    if cfg.mode == "clone":
+        live_pose = c.P_ll[:, POSE]  # new clone A = current pose
+        P_lc = jnp.concatenate([live_pose, c.P_lc[:, :6]], axis=1)
+        P_cc = jnp.block([[Ppose, c.P_lc[POSE, :6]], [c.P_lc[POSE, :6].T, c.P_cc[:6, :6]]])
+        c = c._replace(P_lc=P_lc, P_cc=P_cc)
+        if c.P_xa.shape[1]:  # the clone rows of P_xa shift with the clones
+            c = c._replace(P_xa=jnp.concatenate([c.P_xa[:15], c.P_xa[POSE], c.P_xa[15:21]]))
+    return c
+
+
+def propagate_anchors(c: Carry, Phi: Array) -> Carry:
+    """``P_xa ← blkdiag(Φ, I) P_xa`` over a keyframe interval of transition ``Φ (15, 15)``
+    (MATH.md §9.9); the clones and anchors are constant in between."""
+    if not c.P_xa.shape[1]:
+        return c
+    return c._replace(P_xa=c.P_xa.at[:15].set(Phi @ c.P_xa[:15]))
+
+
+def update_checks(out: FilterOutput) -> dict[str, Any]:
+    """The per-update consistency checks of one run, summed for ``report.json``: the joint NIS
+    test's responses (image noise inflated / update skipped), the state-space test (MATH.md
+    §9.10: updates whose prior it inflated, and the statistic per informed dof over every
+    update, about 1 for a consistent filter and below 1 for a prior that ignores a positive
+    correlation), and the updates whose joint prior had negative pivots (indefinite)."""
+    ran = np.asarray(out.dof) > 0
+    resp = np.asarray(out.response)[ran]
+    stat, dof = np.asarray(out.state_stat)[ran], np.asarray(out.state_dof)[ran]
+    return {
+        "joint_test_responses": {"inflated": int(np.sum(resp == 1)), "skipped": int(np.sum(resp == 2))},
+        "state_test": {"prior_inflated": int(np.sum(np.asarray(out.P_inflation)[ran] > 1.0)),
+                       "statistic": float(np.sum(stat)), "informed_dof": float(np.sum(dof))},
+        "negative_pivot_updates": int(np.sum(np.asarray(out.neg_pivots)[ran] > 0)),
+    }  # fmt: skip
 
 
 def make_anchor(c: Carry, s: Array, ring: Array) -> Carry:

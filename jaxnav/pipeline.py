@@ -66,6 +66,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from jaxnav.episode import Episode
+from jaxnav.filter import update_checks
 from jaxnav.run_data import (  # noqa: F401  (re-exported: the pipeline's public names)
     DATASETS,
     ImuIntervals,
@@ -486,8 +487,7 @@ def summarize(ep: Episode, r: MethodResult) -> dict:
     else:
         entry["update_time_ms_median"] = entry["update_time_ms_max"] = None
     entry["filter_run_s"] = r.run_s
-    resp = np.asarray(r.out.response)[np.asarray(r.out.dof) > 0]
-    entry["joint_test_responses"] = {"inflated": int(np.sum(resp == 1)), "skipped": int(np.sum(resp == 2))}
+    entry.update(update_checks(r.out))
     return entry
 
 

@@ -273,12 +273,17 @@ class FilterConfig:
         anchor_slots: anchor records kept (``loop_prior`` ``"schmidt"``/``"full"``); ``None``
             (default): :func:`jaxnav.filter.validate` derives it from the schedule (the most
             anchors alive at once, rounded up to a multiple of 8; ``K`` for a traced schedule).
-        state_gate_probability: the state-space test of each update (MATH.md §9.10): the
-            correction ``δ`` against ``P⁻ − P⁺`` in ``P⁻``'s square-root frame, at this
-            probability (``None``: off).  What fails has its prior covariance inflated by
-            ``λ = statistic / threshold`` and is solved again (reported in
-            ``FilterOutput.P_inflation``): a prior that the correction contradicts is too
-            small, which inflating the image noise would not mend.
+        state_gate_probability: the response of the state-space test of each update
+            (MATH.md §9.10): the correction ``δ`` against ``P⁻ − P⁺`` in ``P⁻``'s square-root
+            frame.  The statistic is always computed and reported (``FilterOutput.state_stat``,
+            ``state_dof``); at this probability an update that fails it has its prior inflated
+            by ``λ = statistic / threshold`` and is solved again (``FilterOutput.P_inflation``).
+            ``None`` (default): report only.  Measured: in simulation the response fired at
+            2 of 1880 updates (8 runs of loop mode) and changed little (NEES 16.6 both); on the real MH_05 images, whose
+            datasheet IMU noise makes the prior over-confident (statistic 8.8 per informed
+            dof), it fired at 38 of 68 updates and the inflations compounded (trifocal ATE
+            0.127 → 2.08 m, three-view non-finite): what the statistic asks for there is a
+            better noise model (``jaxnav tune``), not a bigger prior at each update.
         gn_chart: the chart of the Gauss-Newton pseudo-measurement ``z_j = −h(x̂ ⊕ δ_j) + H δ_j``:
             ``"global"`` (default: ``H`` is the Jacobian in the prior's chart at ``δ_j``,
             ``(H_φ − H_p [Exp(φ_j) p̂]×) J_l(φ_j)`` per pose) or ``"local"`` (the local chart at
@@ -313,7 +318,7 @@ class FilterConfig:
     ring_slots: int | None = None
     loop_prior: str = "schmidt"
     anchor_slots: int | None = None
-    state_gate_probability: float | None = 0.9999
+    state_gate_probability: float | None = None
     gn_chart: str = "local"
     batch_axis: str | None = None
 

@@ -4,7 +4,8 @@ A triplet ``(t1, t2, t3)`` with ``t3`` the current keyframe is fused in six step
 
 1. **joint prior** (:func:`joint_prior`): the covariance of the joint error state
    ``[δx(t3) (15), (live clones 12), pose(t2) (6), pose(t1) (6)]`` from the carry (clone
-   cross terms, or stored records with ``P31 = P32 = 0``, MATH.md §9.3);
+   cross terms; for a loop update the anchors' exact cross-covariances, MATH.md §9.9, or
+   stored records with ``P31 = P32 = 0``, §9.3); its square root counts negative pivots;
 2. **coordinates** (:func:`invariant_map`): with ``FilterConfig.coordinates="invariant"`` the
    joint prior is moved to right-invariant error coordinates ``δx′ = T δx``, ``T = I + N``
    (MATH.md §9.6), in which the unobservable global translation and yaw are constant
@@ -17,13 +18,16 @@ A triplet ``(t1, t2, t3)`` with ``t3`` the current keyframe is fused in six step
 4. **solve** (:func:`solve`): the structured information-form update
    (:func:`jaxnav.iekf.information_sums`, :func:`~jaxnav.iekf.information_posterior`) with
    the per-feature χ² gate, iterated Gauss-Newton from the prior;
-5. **consensus and joint test** (:func:`solve`, :func:`joint_test`): data snooping (one worst
-   feature per round, leave-one-out NIS), then a joint NIS test of the whole update against
-   ``χ²(dof)`` with a defined, reported response (:data:`RESPONSES`): inflate the image noise
-   or skip the update;
+5. **consensus, joint test and state test** (:func:`solve`, :func:`joint_test`,
+   :func:`state_test`): data snooping (one worst feature per round, leave-one-out NIS), then
+   a joint NIS test of the whole update against ``χ²(dof)`` with a defined, reported
+   response (:data:`RESPONSES`): inflate the image noise or skip the update; then the
+   state-space test of the correction against ``P⁻ − P⁺`` (MATH.md §9.10), whose response
+   inflates the prior;
 6. **inject** (:func:`inject_joint`): apply the correction to the live state and the poses
-   (the invariant retraction ``p ← Exp(φ) p + δp′`` in invariant coordinates), and bring the
-   posterior back to the coordinates of MATH.md §2.2 with ``T`` at the posterior estimates.
+   (the invariant retraction ``p ← Exp(φ) p + δp′`` in invariant coordinates), bring the
+   posterior back to the coordinates of MATH.md §2.2 with ``T`` at the posterior estimates,
+   and carry the anchors' cross-covariances through the update (:func:`cross_update`).
 
 Everything is a pure function of arrays; :func:`triplet_update_carry` is what
 :func:`jaxnav.filter.run_filter` calls under ``lax.cond``.
@@ -397,6 +401,8 @@ def triplet_update_carry(
         P = gemm_nt(gemm_nt(T, P), T)  # T P Tᵀ (P symmetric)
         if cross is not None:
             cross = T @ cross
+            if cfg.loop_prior == "full":  # the anchors are corrected: their blocks in invariant coordinates too
+                cross = anchor_columns_invariant(cross, c.anc_p)
 
     # 3. linearization of every feature at its own joint correction dd (M, n) (views t1, t2,
     # t3 <- blocks t1, t2, live); dd = 0 is the prior
@@ -624,14 +630,20 @@ def state_test(cfg: FilterConfig, P: Array, t: JointTest, spans: Spans, sqrtP: A
     excursion on the 2-5 informed dof of an update by 5-10×, measured): the joint prior
     becomes ``D P D`` with ``D = diag(√λ I_x, I)`` (semi-definite whenever ``P`` is) and the
     update is solved again from it (its square root ``D L``).  The statistic is always
-    computed and reported (``P_inflation = λ``, 1 when the test passed or is off)."""
+    computed and reported (``P_inflation = λ``, 1 when the test passed or is off).  The test
+    acts only on an update that the joint NIS test accepted (step 5b): when that test failed,
+    the measurement model is in doubt and a large correction is no evidence about the prior."""
     stat, s1, s2 = state_statistic(sqrtP, t.info, spans)
     t = t._replace(state_stat=stat, state_dof=s1)
     if cfg.state_gate_probability is None:
         return t
     table = jnp.asarray(chi2_quantile_grid(cfg.state_gate_probability, P.shape[0]))
     threshold = state_test_threshold(s1, s2, table)
-    fails = (stat > threshold) & t.apply
+    # only an update whose measurement model the joint test accepted says something about the
+    # prior: after a failed joint test a large correction is the measurement's doing, and an
+    # inflated prior on top of an inflated R would only undo that response (measured: epipolar
+    # loop updates with R ×21-27 and then P ×9-626 diverged)
+    fails = (stat > threshold) & t.apply & (t.response == RESPONSE_NONE)
     lam = jnp.where(fails, stat / jnp.where(fails, threshold, 1.0), 1.0)
     d = jnp.concatenate([jnp.full((x_dim,), 1.0, P.dtype), jnp.zeros(P.shape[0] - x_dim, P.dtype)])
 
@@ -649,6 +661,16 @@ def state_test(cfg: FilterConfig, P: Array, t: JointTest, spans: Spans, sqrtP: A
 
         dx, P_post = jax.lax.cond(any_run(cfg, fails), inflate_where, lambda: (t.dx, t.P))
     return t._replace(dx=dx, P=P_post, P_inflation=lam)
+
+
+def anchor_columns_invariant(X: Array, anc_p: Array, inverse: bool = False) -> Array:
+    """``X T_aᵀ`` (or ``X T_a⁻ᵀ``): the columns of ``X (r, 6 A)`` over the anchors' ``(δp, φ)``
+    moved to their right-invariant coordinates ``δp′ = δp + [p̂_a]× φ`` (MATH.md §9.6) at the
+    anchor positions ``anc_p (A, 3)``.  A row vector times ``[p]×`` is ``x × p``."""
+    Y = X.reshape(X.shape[0], -1, 6)
+    turn = jnp.cross(Y[..., 3:], anc_p[None])
+    Y = jnp.concatenate([Y[..., :3] + (turn if inverse else -turn), Y[..., 3:]], axis=-1)
+    return Y.reshape(X.shape)
 
 
 def cross_update(P_post: Array, info: Information, cross: Array, dx: Array, spans: Spans) -> tuple[Array, Array, Array]:
@@ -736,11 +758,15 @@ def inject_joint(
         P_xa = G_cross[:27] if Ti is None else Ti[:27, :27] @ G_cross[:27]
         new = new._replace(P_xa=P_xa)
         if cfg.loop_prior == "full":
-            da = da.reshape(-1, 6)  # (A, 6) in the coordinates of §2.2
-            P_aa = c.P_aa - dP_aa
-            R = jax.vmap(so3_exp)(da[:, 3:])
-            new = new._replace(P_aa=P_aa, anc_p=c.anc_p + da[:, :3],
-                               anc_C=jnp.einsum("aij,ajk->aik", R, c.anc_C))  # fmt: skip
+            da = da.reshape(-1, 6)  # (A, 6), in the coordinates of the update
+            anc_p, anc_C = jax.vmap(partial(retract_pose, invariant=invariant))(c.anc_p, c.anc_C, da[:, :3], da[:, 3:])
+            if invariant:  # T_a P_aa T_aᵀ at the prior anchors, back with T_a⁻¹ at the corrected ones
+                to = anchor_columns_invariant(anchor_columns_invariant(c.P_aa, c.anc_p).T, c.anc_p)
+                P_aa = anchor_columns_invariant(anchor_columns_invariant(to - dP_aa, anc_p, True).T, anc_p, True)
+                P_xa = anchor_columns_invariant(P_xa, anc_p, True)
+            else:
+                P_aa = c.P_aa - dP_aa
+            new = new._replace(P_aa=0.5 * (P_aa + P_aa.T), anc_p=anc_p, anc_C=anc_C, P_xa=P_xa)
     if cfg.joint_gate_probability is not None and cfg.on_inconsistent == "skip":
         new = jax.tree.map(lambda a, b: jnp.where(test.apply, a, b), new, c)
     return new

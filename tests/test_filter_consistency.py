@@ -185,6 +185,41 @@ def test_gating_removes_20_percent_wrong_matches(consistent_world):
     assert np.mean(nees) < chi2_quantile(0.999, 15), nees
 
 
+LOOP_RUNS = 24
+
+
+def test_loop_mode_is_consistent_at_the_whole_horizon():
+    """The whole 215 s ``paper-loop`` in loop mode (sequential updates in the first pass, loop
+    triplets with first-pass Schmidt anchors in the second, MATH.md §9.9), R = 24 runs:
+
+    * the run- and time-averaged 15-state NEES within ±10 % of 15 (before the anchors: 35 on 8
+      runs, 27 on 200);
+    * the yaw NEES (φ_z, 1 dof) in the 99 % band of ``χ²_R/R`` (before: 10);
+    * the run-averaged NEES at each keyframe from the first loop update on inside its
+      per-time 99 % band ``χ²_{15R}/R`` at 95 % of those keyframes or more, the yaw NEES too
+      (before: a staircase up to 80-100 at 215 s);
+    * every loop update's joint prior positive semi-definite (no negative pivots; the
+      independent pair's prior had them at 20 of 22 loop updates).
+    """
+    cfg = get_preset("paper-loop")
+    st = run_filter_seeds(cfg, range(LOOP_RUNS), ("trifocal",), ("loop",))[("loop", "trifocal")]
+    assert st.runs == LOOP_RUNS and st.finite
+    w = build_world(cfg)
+    sch = w.schedule
+    first = int(np.flatnonzero(np.asarray(sch.loop_valid) & (np.asarray(sch.kf_pass) > 0))[0])
+    nees, yaw = st.nees / LOOP_RUNS, st.nees_yaw / LOOP_RUNS
+    lo, hi = nees_band(15, LOOP_RUNS, confidence=0.99)
+    lo1, hi1 = nees_band(1, LOOP_RUNS, confidence=0.99)
+    inside = float(np.mean((nees[first:] >= lo) & (nees[first:] <= hi)))
+    inside_yaw = float(np.mean((yaw[first:] >= lo1) & (yaw[first:] <= hi1)))
+    print(f"loop-mode NEES {nees.mean():.2f}, yaw {yaw.mean():.2f}, inside the band after the first loop update "
+          f"{inside:.3f} (yaw {inside_yaw:.3f}), negative pivots {st.negative_pivots}")  # fmt: skip
+    assert abs(nees.mean() - 15.0) <= 1.5, nees.mean()
+    assert lo1 <= yaw.mean() <= hi1, (yaw.mean(), lo1, hi1)
+    assert inside >= 0.95 and inside_yaw >= 0.95, (inside, inside_yaw)
+    assert st.negative_pivots == 0
+
+
 def test_loop_update_resets_error_and_epipolar_leaves_along_track():
     """MATH §13 item 16 (paper-loop, 115 s: the second pass starts at 107.5 s).  In ``loop``
     mode the first loop update brings the trifocal position error in every axis to within

@@ -126,7 +126,9 @@ def _as_loop(inputs, lag: int):  # noqa: ANN001, ANN202
 def test_ring_size_is_derived_from_the_schedule():
     """``FilterConfig.ring_slots`` (issue 16): the longest loop lag plus one, rounded up to 8 and
     at most K; with a smaller ring the filter is bit for bit the one that keeps all K records,
-    and a given ring too small for the schedule is refused, naming the triplet (12 s: K = 25)."""
+    and a given ring too small for the schedule is refused, naming the triplet (12 s: K = 25).
+    The ring serves the independent loop prior; with Schmidt anchors (the default) the loop
+    pairs come from the anchor records and the ring keeps the 3 of the clones."""
     cfg = CFG.replace(duration=12.0)
     w, arrays = cached_world(cfg)
     run = jax.jit(simulate_run, static_argnames="cfg")(arrays, jax.random.key(0), cfg=cfg)
@@ -134,7 +136,9 @@ def test_ring_size_is_derived_from_the_schedule():
     K = int(inputs.schedule.do_seq.shape[0])
     assert K > 16
     assert validate(inputs, FilterConfig(), noise).ring_slots is None  # sequential: 3 slots
-    both = FilterConfig(method="epipolar", iterations=1, consensus=0, updates="both")
+    both = FilterConfig(method="epipolar", iterations=1, consensus=0, updates="both", loop_prior="independent")
+    anchored = validate(_as_loop(inputs, 9), both.replace(loop_prior="schmidt"), noise)
+    assert anchored.ring_slots == 3 and anchored.anchor_slots == 8
     loop = _as_loop(inputs, 2)
     assert validate(loop, both, noise).ring_slots == 8 < K
     assert validate(_as_loop(inputs, 9), both, noise).ring_slots == 16
