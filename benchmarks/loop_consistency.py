@@ -55,9 +55,11 @@ def main() -> None:
         fp = np.asarray(st.final_pos)
         rows[m] = {
             "nees": float(nees.mean()), "yaw": float(yaw.mean()), "nees_second_pass": float(a.mean()),
-            "inside_band": float(np.mean((a >= lo) & (a <= hi))), "yaw_inside_band": float(np.mean((ya >= ylo) & (ya <= yhi))),
-            "final_mean_m": float(fp.mean()), "final_median_m": float(np.median(fp)), "lost_runs": int(np.sum(fp > 1.0)),
-            "pos_rmse_m": float(np.sqrt(np.mean(np.square(st.pos_rms)))), "joint_inflated": st.responses.get("inflated", 0),
+            "inside_band": float(np.mean((a >= lo) & (a <= hi))),
+            "yaw_inside_band": float(np.mean((ya >= ylo) & (ya <= yhi))),
+            "final_mean_m": float(fp.mean()), "final_median_m": float(np.median(fp)),
+            "lost_runs": int(np.sum(fp > 1.0)), "pos_rmse_m": float(np.sqrt(np.mean(np.square(st.pos_rms)))),
+            "joint_inflated": st.responses.get("inflated", 0),
             "state_per_dof": st.state_stat / st.state_dof if st.state_dof else float("nan"),
             "prior_inflated": st.prior_inflated, "negative_pivot_updates": st.negative_pivots,
             "final_m": [round(float(x), 4) for x in fp],

@@ -19,7 +19,6 @@ from jaxnav.filter import FilterConfig, run_filter
 from jaxnav.ins import nav_error
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
 from jaxnav.stats import chi2_quantile, nees_band
-from jaxnav.update import no_anchors
 
 SIM = jax.jit(simulate_run, static_argnames="cfg")
 CONSISTENT = get_preset("paper-loop").replace(duration=25.0, accel_bias_mg=3.0, init_vel_sigma=0.015)
@@ -254,68 +253,6 @@ def test_loop_update_resets_error_and_epipolar_leaves_along_track():
         e_before, e_after = err["epipolar"][0][k, :3] @ along, err["epipolar"][1][k, :3] @ along
         assert abs(e_after) >= 0.5 * abs(e_before), (e_before, e_after)
         assert np.linalg.norm(err["ins"][1][k, :3]) > 3 * np.linalg.norm(after)
-
-
-def test_clone_mode_loop_update_keeps_the_joint_covariance_consistent():
-    """A loop update in clone mode carries the live clones (MATH.md §9.3, ``_triplet_update``):
-    their ``H`` columns are zero, so the live state's correction and ``P_ll`` must equal the
-    update without them (paper mode's loop update, same prior) to rounding, while ``P_lc`` and
-    ``P_cc`` are updated so that the joint ``[[P_ll, P_lc], [P_lcᵀ, P_cc]]`` stays positive
-    semi-definite (before the fix ``P_lc`` was left at its prior value)."""
-    import dataclasses
-
-    from jaxnav.experiments import filter_camera
-    from jaxnav.update import Carry, triplet_update_carry
-
-    cfg = get_preset("paper-loop").replace(duration=115.0, max_features=24)
-    w = build_world(cfg)
-    arrays = world_arrays(w)
-    run = SIM(arrays, jax.random.key(7), cfg=cfg)
-    truth = keyframe_truth(w, arrays, run)
-    sch = w.schedule
-    k = int(np.flatnonzero(np.asarray(sch.loop_valid) & (np.asarray(sch.kf_pass) > 0))[0])
-    i1, i2 = (int(i) for i in np.asarray(sch.loop_idx)[k])
-    rng = np.random.default_rng(0)
-    R = 8  # ring slots: old pair in 0, 1; clones k-2, k-1 in (k-2) % R, (k-1) % R; live k
-
-    def spd(n: int, scale: float) -> np.ndarray:
-        A = rng.normal(size=(n, n))
-        return scale * (A @ A.T / n + 0.05 * np.eye(n))
-
-    joint = spd(27, 1e-3)  # live 15 + clones 12, strongly correlated
-    buf_p = np.zeros((R, 3))
-    buf_C = np.tile(np.eye(3), (R, 1, 1))
-    for slot, kf in ((0, i1), (1, i2), ((k - 2) % R, k - 2), ((k - 1) % R, k - 1)):
-        buf_p[slot] = np.asarray(truth.p[kf]) + rng.normal(0, 0.02, 3)
-        buf_C[slot] = np.asarray(truth.C[kf])
-    buf_Pf = np.zeros((R, 15, 6))
-    buf_Pf[0], buf_Pf[1] = spd(15, 1e-4)[:, [0, 1, 2, 6, 7, 8]], spd(15, 1e-4)[:, [0, 1, 2, 6, 7, 8]]
-    nav = truth.__class__(*(np.asarray(x[k]) for x in truth))._replace(p=np.asarray(truth.p[k]) + [0.3, -0.2, 0.1])
-    c = Carry(nav=nav, P_ll=jnp.asarray(joint[:15, :15]), P_lc=jnp.asarray(joint[:15, 15:]),
-               P_cc=jnp.asarray(joint[15:, 15:]), Phi=jnp.eye(15), buf_p=jnp.asarray(buf_p),
-               buf_C=jnp.asarray(buf_C), buf_P21=jnp.zeros((R, 6, 6)), buf_Pf=jnp.asarray(buf_Pf),
-               **no_anchors(jnp.float64))  # fmt: skip
-    cam = filter_camera(w)
-    fs = filter_inputs(w, arrays, run, "loop").schedule
-    uv, mask = np.asarray(fs.loop_uv)[k], np.asarray(fs.loop_mask)[k]
-    assert bool(np.asarray(fs.do_loop)[k]) and mask.sum() >= 8
-    fc = FilterConfig(updates="both", gate_probability=None, consensus=0, loop_prior="independent")
-    idx = jnp.array([0, 1])
-    args = (cam, jnp.asarray(cfg.pixel_sigma), c, idx, jnp.asarray(uv), jnp.asarray(mask), True, k)
-    new, _ = triplet_update_carry(fc, *args)
-    ref, _ = triplet_update_carry(dataclasses.replace(fc, mode="paper"), *args)
-    np.testing.assert_allclose(np.asarray(new.nav.p), np.asarray(ref.nav.p), rtol=0, atol=1e-10)
-    # rounding of the invariant-coordinate transforms T = I + N with |p| ≈ 20 m over a 39-state
-    # joint: about n · eps · |T|² ≈ 39 · 2.2e-16 · 400 ≈ 3e-12 of the largest entry
-    P_ref = np.asarray(ref.P_ll)
-    np.testing.assert_allclose(np.asarray(new.P_ll), P_ref, rtol=1e-9, atol=1e-11 * np.abs(P_ref).max())
-    assert not np.allclose(np.asarray(new.nav.p), np.asarray(nav.p))  # the update did something
-    post = np.block([[np.asarray(new.P_ll), np.asarray(new.P_lc)], [np.asarray(new.P_lc).T, np.asarray(new.P_cc)]])
-    assert np.linalg.eigvalsh(post).min() >= -1e-12 * np.trace(post)
-    assert np.abs(np.asarray(new.P_lc) - joint[:15, 15:]).max() > 1e-6  # the cross terms moved
-    # the clones were corrected through their correlation with the live state
-    moved = np.abs(np.asarray(new.buf_p) - buf_p).max(axis=1)
-    assert moved[(k - 1) % R] > 0 and moved[(k - 2) % R] > 0 and moved[0] == moved[1] == 0
 
 
 def test_joint_nis_test_detects_unmodelled_image_noise_and_stays_bounded():

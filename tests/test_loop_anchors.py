@@ -307,6 +307,53 @@ def test_schmidt_and_full_loop_updates_share_the_active_posterior_and_a_twin_get
     np.testing.assert_allclose(np.asarray(f.anc_p)[2], np.asarray(f.buf_p)[sA], atol=1e-9)
 
 
+def test_clone_mode_loop_update_keeps_the_joint_covariance_consistent(loop_triplet):
+    """With the independent loop prior (``loop_prior="independent"``, MATH.md §9.3) a loop
+    update in clone mode carries the live clones:
+    their ``H`` columns are zero, so the live state's correction and ``P_ll`` must equal the
+    update without them (paper mode's loop update, same prior) to rounding, while ``P_lc`` and
+    ``P_cc`` are updated so that the joint ``[[P_ll, P_lc], [P_lcᵀ, P_cc]]`` stays positive
+    semi-definite (before the fix ``P_lc`` was left at its prior value)."""
+    cfg, cam, truth, k, i1, i2, uv, mask = loop_triplet
+    rng = np.random.default_rng(0)
+    R = 8  # ring slots: old pair in 0, 1; clones k-2, k-1 in (k-2) % R, (k-1) % R; live k
+
+    def spd(n: int, scale: float) -> np.ndarray:
+        A = rng.normal(size=(n, n))
+        return scale * (A @ A.T / n + 0.05 * np.eye(n))
+
+    joint = spd(27, 1e-3)  # live 15 + clones 12, strongly correlated
+    buf_p = np.zeros((R, 3))
+    buf_C = np.tile(np.eye(3), (R, 1, 1))
+    for slot, kf in ((0, i1), (1, i2), ((k - 2) % R, k - 2), ((k - 1) % R, k - 1)):
+        buf_p[slot] = np.asarray(truth.p[kf]) + rng.normal(0, 0.02, 3)
+        buf_C[slot] = np.asarray(truth.C[kf])
+    buf_Pf = np.zeros((R, 15, 6))
+    buf_Pf[0], buf_Pf[1] = spd(15, 1e-4)[:, [0, 1, 2, 6, 7, 8]], spd(15, 1e-4)[:, [0, 1, 2, 6, 7, 8]]
+    nav = truth.__class__(*(np.asarray(x[k]) for x in truth))._replace(p=np.asarray(truth.p[k]) + [0.3, -0.2, 0.1])
+    c = Carry(nav=nav, P_ll=jnp.asarray(joint[:15, :15]), P_lc=jnp.asarray(joint[:15, 15:]),
+               P_cc=jnp.asarray(joint[15:, 15:]), Phi=jnp.eye(15), buf_p=jnp.asarray(buf_p),
+               buf_C=jnp.asarray(buf_C), buf_P21=jnp.zeros((R, 6, 6)), buf_Pf=jnp.asarray(buf_Pf),
+               **no_anchors(jnp.float64))  # fmt: skip
+    fc = FilterConfig(updates="both", gate_probability=None, consensus=0, loop_prior="independent")
+    idx = jnp.array([0, 1])
+    args = (cam, jnp.asarray(cfg.pixel_sigma), c, idx, uv, mask, True, k)
+    new, _ = triplet_update_carry(fc, *args)
+    ref, _ = triplet_update_carry(fc.replace(mode="paper"), *args)
+    np.testing.assert_allclose(np.asarray(new.nav.p), np.asarray(ref.nav.p), rtol=0, atol=1e-10)
+    # rounding of the invariant-coordinate transforms T = I + N with |p| ≈ 20 m over a 39-state
+    # joint: about n · eps · |T|² ≈ 39 · 2.2e-16 · 400 ≈ 3e-12 of the largest entry
+    P_ref = np.asarray(ref.P_ll)
+    np.testing.assert_allclose(np.asarray(new.P_ll), P_ref, rtol=1e-9, atol=1e-11 * np.abs(P_ref).max())
+    assert not np.allclose(np.asarray(new.nav.p), np.asarray(nav.p))  # the update did something
+    post = np.block([[np.asarray(new.P_ll), np.asarray(new.P_lc)], [np.asarray(new.P_lc).T, np.asarray(new.P_cc)]])
+    assert np.linalg.eigvalsh(post).min() >= -1e-12 * np.trace(post)
+    assert np.abs(np.asarray(new.P_lc) - joint[:15, 15:]).max() > 1e-6  # the cross terms moved
+    # the clones were corrected through their correlation with the live state
+    moved = np.abs(np.asarray(new.buf_p) - buf_p).max(axis=1)
+    assert moved[(k - 1) % R] > 0 and moved[(k - 2) % R] > 0 and moved[0] == moved[1] == 0
+
+
 def _monte_carlo_state_test(trip, scale: float, draws: int) -> tuple[np.ndarray, ...]:  # noqa: ANN001
     """``draws`` loop updates whose errors are drawn from the prior ``P`` while the filter is
     told ``scale · P``: the state statistic, its informed dof, the prior inflation and the

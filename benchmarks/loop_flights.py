@@ -1,0 +1,90 @@
+"""Loop updates on the shared real-IMU flights (issue 35): ATE (no alignment, m) of INS only,
+trifocal with sequential updates only, and trifocal with loop updates too (``--updates both``)
+by its loop prior: the old independent pair (``loop_prior="independent"``) and the Schmidt
+anchors (MATH.md §9.9, the default).
+
+Sequences: 1LoopDown (sfly: real IMU and Vicon, synthetic downward camera), the shared EuRoC
+sequences and TUM-VI rooms (real IMU and truth, synthetic cam0 along the truth), whole, each
+from 0.25 s before its motion onset.  A flight whose schedule finds no loop triplet (it does
+not revisit a place seen at least ``loop_min_age`` s before) is listed with ``no loops``.
+The issue's check: with loops, ATE ≤ sequential-only and never above INS only.
+
+Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/loop_flights.py [--only NAME,...] [--out DIR]``
+(every flight and configuration compiles once: minutes per flight); prints a Markdown table
+and writes ``DIR/loop_flights.json``.  Nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+
+set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
+
+from jaxnav.jax_setup import configure_jax  # noqa: E402
+
+configure_jax()  # float64 and the compilation cache (a study, not a timing)
+
+from jaxnav import datasets as ds  # noqa: E402
+from jaxnav import pipeline as pl  # noqa: E402
+
+
+def cases() -> list[tuple[str, str]]:
+    return (
+        [("sfly", "shared")]
+        + [("euroc", n) for n in sorted(ds.SHARED_EUROC)]
+        + [("tumvi", n) for n in sorted(ds.SHARED_TUMVI)]
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--only", default="", help="comma list of sequence names to run (default all)")
+    a = ap.parse_args()
+    only = {x.strip() for x in a.only.split(",") if x.strip()}
+    rows: dict[str, dict] = {}
+    for dataset, path in cases():
+        t0 = time.perf_counter()
+        seq, tracks = pl.load_dataset(dataset, path)
+        if only and seq.name not in only:
+            continue
+        name = f"{dataset} {seq.name}"
+        try:
+            seq_prep = pl.prepare(dataset, seq, features="synthetic", tracks=tracks, start=None)
+            both = pl.prepare(dataset, seq, features="synthetic", tracks=tracks, start=None, updates="both")
+        except (ValueError, OSError) as e:
+            print(f"{name}: skipped ({e})", flush=True)
+            continue
+        loops = int(both.inputs.schedule.do_loop.sum())
+        row: dict = {"seconds": float(seq_prep.kf_t[-1] - seq_prep.kf_t[0]), "loop_triplets": loops}
+        row["ins"] = pl.summarize(seq_prep, pl.run_method(seq_prep, "ins", timing=False))["ate_rmse_m"]
+        row["sequential"] = pl.summarize(seq_prep, pl.run_method(seq_prep, "trifocal", timing=False))["ate_rmse_m"]
+        for prior in ("independent", "schmidt"):
+            if loops:
+                r = pl.run_method(both, "trifocal", timing=False, config={"loop_prior": prior})
+                row[prior] = pl.summarize(both, r)["ate_rmse_m"]
+            else:
+                row[prior] = None
+        rows[name] = row
+        print(f"{name}: {time.perf_counter() - t0:.0f} s wall: {row}", flush=True)
+        if a.out is not None:
+            a.out.mkdir(parents=True, exist_ok=True)
+            (a.out / "loop_flights.json").write_text(json.dumps(rows, indent=2))
+    fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
+    print("\n| flight | s | loop triplets | INS only | trifocal sequential | with loops, independent pair | "
+          "with loops, Schmidt anchors |\n|---|---|---|---|---|---|---|")  # fmt: skip
+    for name, r in rows.items():
+        cells = [fmt(r[k]) if r["loop_triplets"] or k in ("ins", "sequential") else "no loops"
+                 for k in ("ins", "sequential", "independent", "schmidt")]  # fmt: skip
+        print(f"| {name} | {r['seconds']:.0f} | {r['loop_triplets']} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
