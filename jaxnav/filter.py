@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxnav.anchors import anchor_slots, keyframe_anchor_slots, no_anchors
 from jaxnav.discretize import DiscretizationMethod, resolve_method
 from jaxnav.ins import InsCarry, ins_step_accumulate
 from jaxnav.program_cache import persistent_jit
@@ -53,11 +54,11 @@ from jaxnav.types import (
     FilterSchedule,
     NavState,
 )
-from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, any_run, no_anchors, triplet_update_carry
+from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, any_run, triplet_update_carry
 
 __all__ = [
     "METHODS", "Camera", "FilterConfig", "FilterInputs", "FilterNoise", "FilterOutput", "FilterReference",
-    "FilterSchedule", "TripletUpdate", "anchor_slots", "end_keyframe", "keyframe_anchor_slots", "make_anchor",
+    "FilterSchedule", "TripletUpdate", "end_keyframe", "make_anchor",
     "make_schedule", "on_host", "propagate_anchors", "ring_slots", "run_filter", "triplet_update", "update_checks",
     "validate", "with_independent_noise",
 ]  # fmt: skip
@@ -373,68 +374,6 @@ def ring_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = F
     return int(min(K, max(3, -(-need // 8) * 8)))
 
 
-def keyframe_anchor_slots(do_loop: Array, loop_idx: Array, A: int) -> Array:
-    """``(K,)`` int: the anchor slot of each keyframe (MATH.md §9.9), ``−1`` for a keyframe no
-    loop triplet uses.  The keyframes that ``do_loop (K,)``'s triplets ``loop_idx (K, 2)`` use
-    are numbered in time order and keyframe number ``r`` gets slot ``r % A`` (a ring of ``A``
-    anchors; :func:`anchor_slots` makes ``A`` large enough that no anchor is overwritten while
-    a later triplet needs it).  Pure JAX (traced and batched schedules alike)."""
-    K = do_loop.shape[0]
-    use = do_loop.astype(jnp.int32)
-    needed = jnp.zeros(K, jnp.int32).at[loop_idx[:, 0]].max(use).at[loop_idx[:, 1]].max(use)
-    rank = jnp.cumsum(needed) - 1
-    return jnp.where(needed > 0, rank % A, -1).astype(jnp.int32)
-
-
-def anchor_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = False) -> int | None:
-    """The number of anchor records (``FilterConfig.anchor_slots``) from the schedule.
-
-    An anchor is made when its keyframe ``i`` leaves the clone window (at keyframe ``i + 2``,
-    after that keyframe's updates).  A loop triplet ``(i1, i2, j)`` needs its two anchors
-    still in the ring at ``j``: with the anchors numbered in time order (ranks), ``A`` must
-    exceed the rank of the newest anchor made before ``j`` minus the rank of ``min(i1, i2)``.
-    Rounded up to a multiple of 8 (fewer programs).  ``0`` when the run keeps no anchors
-    (``not config.anchored``); ``K`` for a traced schedule.  A given ``config.anchor_slots``
-    is checked against the schedule and kept.
-
-    Raises:
-        ValueError: a loop triplet uses a keyframe still in the clone window (``j − i < 3``),
-            or ``config.anchor_slots`` is too small for the schedule.
-    """
-    if not config.anchored:
-        return 0
-    b = 1 if batched else 0
-    K = sched.do_loop.shape[b]
-    if not _concrete(sched.do_loop, sched.loop_idx):
-        return config.anchor_slots or K
-    do = np.asarray(sched.do_loop, dtype=bool).reshape(-1, K)
-    idx = np.asarray(sched.loop_idx).reshape(-1, K, 2)
-    need = 1
-    for s in range(do.shape[0]):
-        js = np.flatnonzero(do[s])
-        if not len(js):
-            continue
-        close = js[js - np.max(idx[s, js], axis=1) < 3]
-        if len(close):
-            j = int(close[0])
-            where = f"schedule.loop_idx[{j}]" if not batched else f"sequence {s}: schedule.loop_idx[{j}]"
-            raise ValueError(
-                f"{where} = {idx[s, j].tolist()}: a loop triplet ending at keyframe {j} must use keyframes at least 3 "
-                "back (the two before it are the live clones); make it a sequential triplet, or drop it"
-            )
-        used = np.unique(idx[s, js])
-        for jj in js:
-            made = int(np.searchsorted(used, jj - 3, side="right"))  # anchors with index <= j - 3
-            oldest = int(np.searchsorted(used, np.min(idx[s, jj])))
-            need = max(need, int(made - oldest))
-    if config.anchor_slots is not None:
-        if config.anchor_slots < need:
-            raise ValueError(f"FilterConfig.anchor_slots = {config.anchor_slots} is too small: the schedule keeps "
-                             f"{need} anchors alive at once (or None, derived from the schedule)")  # fmt: skip
-        return config.anchor_slots
-    return int(-(-need // 8) * 8)
-
-
 def _concrete(*xs: object) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in xs)
 
@@ -593,7 +532,7 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
 def end_keyframe(cfg: FilterConfig, c: Carry, k: Array, slot_of: Array | None, first: bool = False) -> Carry:
     """The bookkeeping at the end of keyframe ``k`` (after its updates, MATH.md §9.3, §9.9): the
     clone leaving the window (keyframe ``k − 2``) becomes an anchor when ``slot_of (K,)``
-    (:func:`keyframe_anchor_slots`) gives it a slot (:func:`make_anchor`); the keyframe
+    (:func:`jaxnav.anchors.keyframe_anchor_slots`) gives it a slot (:func:`make_anchor`); the keyframe
     record of ``k`` is stored in ring slot ``k % R``; in clone mode the clones shift
     (clone A ← the live pose, clone B ← clone A) and the rows of ``P_xa`` with them."""
     R = c.buf_p.shape[0]
@@ -651,7 +590,7 @@ def make_anchor(c: Carry, s: Array, ring: Array) -> Carry:
     ``P_{a_s a_s} = P_BB``.  Called before the clone shift, so ``x = [live, clone A, clone B]``
     here; the shift that follows moves the rows of ``P_xa`` (and so the new column) with the
     clones.  Whatever slot ``s`` held before is overwritten (no later triplet needs it:
-    :func:`anchor_slots`)."""
+    :func:`jaxnav.anchors.anchor_slots`)."""
     row = jax.lax.dynamic_update_slice_in_dim(c.P_xa[21:27], c.P_cc[6:12, 6:12], 6 * s, axis=1)  # (6, 6 A)
     P_aa = jax.lax.dynamic_update_slice_in_dim(c.P_aa, row, 6 * s, axis=0)
     P_aa = jax.lax.dynamic_update_slice_in_dim(P_aa, row.T, 6 * s, axis=1)

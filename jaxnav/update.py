@@ -27,7 +27,7 @@ A triplet ``(t1, t2, t3)`` with ``t3`` the current keyframe is fused in six step
 6. **inject** (:func:`inject_joint`): apply the correction to the live state and the poses
    (the invariant retraction ``p ← Exp(φ) p + δp′`` in invariant coordinates), bring the
    posterior back to the coordinates of MATH.md §2.2 with ``T`` at the posterior estimates,
-   and carry the anchors' cross-covariances through the update (:func:`cross_update`).
+   and carry the anchors' cross-covariances through the update (:func:`jaxnav.anchors.cross_update`).
 
 Everything is a pure function of arrays; :func:`triplet_update_carry` is what
 :func:`jaxnav.filter.run_filter` calls under ``lax.cond``.
@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jaxnav.anchors import anchor_block, anchor_columns_invariant, cross_update
 from jaxnav.iekf import (
     Information,
     Spans,
@@ -106,12 +107,6 @@ class Carry(NamedTuple):
     P_aa: Array  # (6 A, 6 A) anchor × anchor
 
 
-def no_anchors(dtype: jnp.dtype, A: int = 0) -> dict[str, Array]:
-    """The anchor fields of a :class:`Carry` with ``A`` empty anchor slots (keyword arguments)."""
-    return {"anc_p": jnp.zeros((A, 3), dtype), "anc_C": jnp.broadcast_to(jnp.eye(3, dtype=dtype), (A, 3, 3)),
-            "P_xa": jnp.zeros((27, 6 * A), dtype), "P_aa": jnp.zeros((6 * A, 6 * A), dtype)}  # fmt: skip
-
-
 class TruthPoints(NamedTuple):
     """The reference linearization point of one triplet (``jacobians_at="truth"``): true IMU
     positions ``(3, 3)`` and ``C_b^n`` ``(3, 3, 3)`` at ``(t1, t2, t3)`` and the noise-free
@@ -165,11 +160,6 @@ class _Loop(NamedTuple):
 
 
 # ---- joint state, coordinates and injection --------------------------------------------------------
-
-
-def anchor_block(X: Array, a: Array, axis: int) -> Array:
-    """The 6 rows (``axis=0``) or columns (``axis=1``) of anchor slot ``a`` in ``X``."""
-    return jax.lax.dynamic_slice_in_dim(X, 6 * a, 6, axis=axis)
 
 
 def anchor_rows(c: Carry, anchors: Array) -> Array:
@@ -661,39 +651,6 @@ def state_test(cfg: FilterConfig, P: Array, t: JointTest, spans: Spans, sqrtP: A
 
         dx, P_post = jax.lax.cond(any_run(cfg, fails), inflate_where, lambda: (t.dx, t.P))
     return t._replace(dx=dx, P=P_post, P_inflation=lam)
-
-
-def anchor_columns_invariant(X: Array, anc_p: Array, inverse: bool = False) -> Array:
-    """``X T_aᵀ`` (or ``X T_a⁻ᵀ``): the columns of ``X (r, 6 A)`` over the anchors' ``(δp, φ)``
-    moved to their right-invariant coordinates ``δp′ = δp + [p̂_a]× φ`` (MATH.md §9.6) at the
-    anchor positions ``anc_p (A, 3)``.  A row vector times ``[p]×`` is ``x × p``."""
-    Y = X.reshape(X.shape[0], -1, 6)
-    turn = jnp.cross(Y[..., 3:], anc_p[None])
-    Y = jnp.concatenate([Y[..., :3] + (turn if inverse else -turn), Y[..., 3:]], axis=-1)
-    return Y.reshape(X.shape)
-
-
-def cross_update(P_post: Array, info: Information, cross: Array, dx: Array, spans: Spans) -> tuple[Array, Array, Array]:
-    """What a linear update does to states outside its joint state (MATH.md §9.9).
-
-    ``cross (n, m)``: the prior cross-covariance of the joint state with ``m`` other states;
-    ``P_post``, ``dx``: the joint posterior and correction of the information sums ``info``
-    (``A``, ``b`` in the columns ``spans``).  Returns ``(G cross, δ_other, ΔP_other)``:
-
-    * ``G cross = (I − P⁺ A) cross = (I − K H) cross``, the posterior cross-covariance of the
-      joint state with the others, the same for Schmidt's update (others not corrected) and
-      for the optimal one;
-    * ``δ_other = crossᵀ Hᵀ S⁻¹ z = crossᵀ (b − A δ)`` (``m,``), the others' optimal correction;
-    * ``ΔP_other = crossᵀ Hᵀ S⁻¹ H cross = crossᵀ A (G cross)`` (``m × m``), the decrease of
-      their covariance under the optimal update.
-
-    No ``P⁻¹`` and no innovation covariance: ``Hᵀ S⁻¹ H = A − A P⁺ A`` by Woodbury."""
-    A, b = info.A, info.b
-    cross_k = select(cross, spans, axis=0)  # (k, m)
-    G_cross = cross - select(P_post, spans, axis=1) @ (A @ cross_k)
-    d_other = cross_k.T @ (b - A @ select(dx, spans))
-    dP = cross_k.T @ (A @ select(G_cross, spans, axis=0))
-    return G_cross, d_other, 0.5 * (dP + dP.T)
 
 
 def inject_joint(

@@ -11,8 +11,8 @@ import ast
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "jaxnav"
-ESTIMATOR = {"types", "ins", "discretize", "error_state", "constraints", "linearize", "update", "iekf", "linalg",
-             "filter", "stats", "rotations", "camera", "smallmat", "program_cache"}  # fmt: skip
+ESTIMATOR = {"types", "ins", "discretize", "error_state", "constraints", "linearize", "update", "anchors", "iekf",
+             "linalg", "filter", "stats", "rotations", "camera", "smallmat", "program_cache"}  # fmt: skip
 
 
 def _modules() -> dict[str, tuple[ast.Module, str]]:

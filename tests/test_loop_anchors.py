@@ -12,8 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxnav.anchors import anchor_slots, cross_update, keyframe_anchor_slots, no_anchors
 from jaxnav.experiments import filter_camera, keyframe_truth
-from jaxnav.filter import FilterConfig, anchor_slots, end_keyframe, keyframe_anchor_slots, propagate_anchors
+from jaxnav.filter import FilterConfig, end_keyframe, propagate_anchors
 from jaxnav.iekf import Information, information_posterior, information_sums, prior_sqrt, whiten
 from jaxnav.linalg import psd_sqrt_checked
 from jaxnav.rotations import so3_exp
@@ -23,10 +24,8 @@ from jaxnav.update import (
     POSE,
     Carry,
     anchor_rows,
-    cross_update,
     joint_prior,
     joint_spans,
-    no_anchors,
     triplet_update_carry,
 )
 
