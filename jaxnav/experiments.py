@@ -173,6 +173,7 @@ class FilterStats:
     finite: bool = True
     first_seed: int | None = None
     first: dict | None = None
+    smoothed: FilterStats | None = None  # the same statistics of the smoothed states (MATH.md §16)
 
     def add(self, err: np.ndarray, P: np.ndarray, out: FilterOutput) -> None:
         """Add one run: ``err (K, 15)`` (truth ⊖ estimate after updates), ``P (K, 15, 15)``."""
@@ -236,6 +237,10 @@ class FilterStats:
         self.runs += other.runs
         if other.first_seed is not None and (self.first_seed is None or other.first_seed < self.first_seed):
             self.first_seed, self.first = other.first_seed, other.first
+        if other.smoothed is not None:
+            if self.smoothed is None:
+                self.smoothed = FilterStats()
+            self.smoothed.merge(other.smoothed)
 
     def summary(self) -> dict[str, object]:
         """The per-method entry of ``report.json`` (MATH.md §12; issue 4 item 4)."""
@@ -279,7 +284,26 @@ class FilterStats:
             "updates": self.updates / r,
             "loop_updates": loops,
             "all_finite": self.finite,
+            **({"smoothed": self.smoothed.smoothed_summary()} if self.smoothed is not None else {}),
         }
+
+    def smoothed_summary(self) -> dict[str, object]:
+        """``smoothed`` of a method's ``report.json`` entry: the error and NEES statistics of
+        :meth:`summary` for the smoothed keyframe states (the filter's update counts do not apply)."""
+        keys = (
+            "runs",
+            "final_position_error_m",
+            "position_rmse_m",
+            "nees_mean",
+            "nees_position_mean",
+            "nees_attitude_mean",
+            "nees_yaw_mean",
+            "nees_final",
+            "attitude_error_final_deg",
+            "all_finite",
+        )
+        full = self.summary()
+        return {k: full[k] for k in keys}
 
 
 def _loop_rows(err_prior: np.ndarray, err_post: np.ndarray, out: FilterOutput, kf_t: np.ndarray) -> list:
@@ -299,6 +323,7 @@ def run_filter_seeds(
     filter_kw: dict | None = None,
     batched: bool = False,
     start: int = 0,
+    smooth: bool = False,
 ) -> dict[tuple[str, str], FilterStats]:
     """Run every ``(mode, method)`` on every seed of one world in this process.
 
@@ -313,7 +338,8 @@ def run_filter_seeds(
     are the same.  ``start``: begin with configuration ``start`` of the ``(mode, method)`` list
     (methods outer, INS only left out: it runs first, once) and wrap around; workers that start
     at different configurations compile different programs first and later load each other's
-    from the shared cache.
+    from the shared cache.  ``smooth``: also smooth every sequential run that has updates
+    (:func:`jaxnav.smooth.smooth`) into ``FilterStats.smoothed``.
     """
     check_methods(tuple(methods))
     filter_kw = filter_kw or {}
@@ -337,6 +363,13 @@ def run_filter_seeds(
                         "sigma_p": np.sqrt(np.asarray(out.P_diag)[:, :3])}  # fmt: skip
         if mode != "sequential" and meth != "ins":
             st.loop += _loop_rows(np.asarray(_NAV_ERROR(truth, out.nav_prior)), err, out, kf_t)
+        if out.tape is not None and mode == "sequential":
+            from jaxnav.smooth import smooth as smooth_run
+
+            sm = smooth_run(filter_config(meth, mode, **filter_kw, smoother_tape=True), out)
+            if st.smoothed is None:
+                st.smoothed = FilterStats()
+            st.smoothed.add(np.asarray(_NAV_ERROR(truth, sm.nav)), np.asarray(sm.P), out)
 
     # INS only does not depend on the update mode: once per seed (first, in modes[0]) for all
     # modes; the other configurations methods outer, so that when workers split them, each
@@ -352,11 +385,12 @@ def run_filter_seeds(
                       for run, key in zip(runs, keys, strict=True)]  # fmt: skip
             mode_inputs[mode] = (inputs, stack_inputs(inputs) if batched else None)
         inputs, stacked = mode_inputs[mode]
+        kw = {**filter_kw, **({"smoother_tape": True} if smooth and mode == "sequential" and meth != "ins" else {})}
         if stacked is not None:
-            host = to_host(run_many(stacked, filter_config(meth, mode, **filter_kw), noise))
+            host = to_host(run_many(stacked, filter_config(meth, mode, **kw), noise))
             outs = [jax.tree.map(lambda x, b=b: x[b], host) for b in range(len(seeds))]
         else:
-            outs = [run_filter(inp, filter_config(meth, mode, **filter_kw), noise) for inp in inputs]
+            outs = [run_filter(inp, filter_config(meth, mode, **kw), noise) for inp in inputs]
         for m in modes if meth == "ins" else (mode,):
             for seed, truth, out in zip(seeds, truths, outs, strict=True):
                 add(m, meth, seed, truth, out)
@@ -418,8 +452,9 @@ def _worker(args: tuple) -> dict:
     from jaxnav.jax_setup import configure_jax
 
     configure_jax()  # float64 and the parent's compilation cache (JAXNAV_CACHE_DIR is inherited)
-    cfg, seeds, methods, modes, indep, batched, start = args
-    return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep, batched=batched, start=start)
+    cfg, seeds, methods, modes, indep, batched, start, smooth = args
+    return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep, batched=batched, start=start,
+                            smooth=smooth)  # fmt: skip
 
 
 def monte_carlo_filter(
@@ -433,9 +468,11 @@ def monte_carlo_filter(
     independent_noise: bool = False,
     progress: Callable[[int, int], None] | None = None,
     batched: bool = False,
+    smooth: bool = False,
 ) -> dict[tuple[str, str], FilterStats]:
     """The Monte Carlo of the filter: every ``(mode, method)`` over ``seeds``, in ``workers``
-    processes, folded into one :class:`FilterStats` per ``(mode, method)``.
+    processes, folded into one :class:`FilterStats` per ``(mode, method)`` (``smooth``: with
+    the smoothed statistics of the sequential runs, :func:`run_filter_seeds`).
 
     Each worker process filters its chunks of ``chunk`` seeds (:func:`run_filter_seeds`): one
     run at a time by default (a single run keeps the unbatched path, and on a CPU core
@@ -471,7 +508,8 @@ def monte_carlo_filter(
 
     if workers <= 1:
         for c in chunks:
-            fold(run_filter_seeds(cfg, c, methods, modes, independent_noise=independent_noise, batched=batched), len(c))
+            fold(run_filter_seeds(cfg, c, methods, modes, independent_noise=independent_noise, batched=batched,
+                                  smooth=smooth), len(c))  # fmt: skip
         return total
     import concurrent.futures as cf
     import multiprocessing as mp
@@ -484,7 +522,8 @@ def monte_carlo_filter(
         # chunk i starts at configuration i * n / workers: at first each worker compiles its own
         # share of the configurations, and it loads the others' from the shared cache later
         n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates
-        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers)): len(c)
+        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers, smooth)):
+                len(c)
                 for i, c in enumerate(chunks)}  # fmt: skip
         if getattr(jax.config, "jax_compilation_cache_dir", None):  # a persistent cache in this process
             # while the workers start (spawn, imports, the world), this process runs what every

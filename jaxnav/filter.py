@@ -53,6 +53,7 @@ from jaxnav.types import (
     FilterReference,
     FilterSchedule,
     NavState,
+    SmootherTape,
 )
 from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, any_run, triplet_update_carry
 
@@ -469,6 +470,7 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
 
     def at_keyframe(c: Carry, k: Array, first: bool = False) -> tuple[Carry, tuple]:
         nav_prior = c.nav
+        P_prior = augmented_covariance(c) if cfg.smoother_tape else None
         M = sched.seq_mask.shape[1]
         none = _no_update(M, dtype)
         infos = {"seq": none, "loop": none}
@@ -506,9 +508,17 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
                     c, infos[name] = jax.lax.cond(any_run(cfg, flag[k]), do_where, skip, c)
         # output column 0: sequential, 1: loop
         info = jax.tree.map(lambda a, b: jnp.stack([a, b]), infos["seq"], infos["loop"])
+        tape = None
+        if P_prior is not None:  # MATH.md §16: clones A (k−1), B (k−2) after the updates, before the shift
+            R = c.buf_p.shape[0]
+            slots = jnp.stack([(k - 1) % R, (k - 2) % R])
+            born = jnp.stack([k >= 1, k >= 2])
+            tape = SmootherTape(P_prior, augmented_covariance(c), c.Phi,
+                                jnp.where(born[:, None], c.buf_p[slots], 0.0),
+                                jnp.where(born[:, None, None], c.buf_C[slots], 0.0))  # fmt: skip
         c = end_keyframe(cfg, c, k, slot_of, first)
         fin = jnp.all(jnp.isfinite(c.P_ll)) & jnp.all(jnp.isfinite(c.nav.p))
-        return c, (nav_prior, c.nav, c.P_ll, info, fin)
+        return c, (nav_prior, c.nav, c.P_ll, info, fin, tape)
 
     c, out0 = at_keyframe(c0, jnp.asarray(0), first=True)
 
@@ -521,12 +531,17 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
         body = jax.checkpoint(body)
     _, outs = jax.lax.scan(body, c, (jnp.arange(1, K), imu))
     outs = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], axis=0), out0, outs)
-    nav_prior, nav, P, info, fin = outs
+    nav_prior, nav, P, info, fin, tape = outs
     used = jnp.sum(info.used, axis=-1).astype(dtype)
     P_diag = jnp.diagonal(P, axis1=1, axis2=2)
     return FilterOutput(nav_prior, nav, P, P_diag, info.nis, info.dof, used, info.logdet, info.used, fin,
                         info.response, info.inflation, info.state_stat, info.state_dof, info.P_inflation,
-                        info.neg_pivots)  # fmt: skip
+                        info.neg_pivots, tape)  # fmt: skip
+
+
+def augmented_covariance(c: Carry) -> Array:
+    """``(27, 27)`` covariance of ``[live 15, clone A, clone B]`` (clone mode, MATH.md §9.3)."""
+    return jnp.block([[c.P_ll, c.P_lc], [c.P_lc.T, c.P_cc]])
 
 
 def end_keyframe(cfg: FilterConfig, c: Carry, k: Array, slot_of: Array | None, first: bool = False) -> Carry:

@@ -92,6 +92,7 @@ from jaxnav.run_outputs import plot_figures, report_dict, write_outputs  # noqa:
 
 if TYPE_CHECKING:
     from jaxnav.filter import FilterOutput
+    from jaxnav.smooth import SmoothedOutput
 
 METHODS = ("ins", "epipolar", "threeview", "trifocal")
 FEATURES = ("synthetic", "tracks", "images", "rendered")
@@ -362,6 +363,8 @@ class MethodResult:
     update_k: np.ndarray  # keyframes of update_ms
     run_s: float
     finite: bool
+    smoothed: SmoothedOutput | None = None  # the keyframe smoother's output (``--smooth``, MATH.md §16)
+    pos_err_smoothed: np.ndarray | None = None  # (K,) m, its position error, NaN where no truth
 
 
 def _config(method: str, updates: str = "sequential", **kw: object):  # noqa: ANN202
@@ -433,18 +436,35 @@ def time_updates(ep: Episode, cfg, out, *, max_updates: int | None = None) -> tu
 
 
 def run_method(
-    ep: Episode, method: str, *, timing: bool = True, max_timed: int | None = None, config: dict | None = None
+    ep: Episode,
+    method: str,
+    *,
+    timing: bool = True,
+    max_timed: int | None = None,
+    config: dict | None = None,
+    smooth: bool = False,
 ) -> MethodResult:
     """Run one method on prepared inputs (and time its updates, see :func:`time_updates`);
-    ``config``: further :class:`~jaxnav.filter.FilterConfig` fields (e.g. the linearization)."""
+    ``config``: further :class:`~jaxnav.filter.FilterConfig` fields (e.g. the linearization);
+    ``smooth``: also smooth the keyframe states (:func:`jaxnav.smooth.smooth`, sequential
+    updates only)."""
     import jax
 
     from jaxnav.filter import run_filter
 
-    cfg = _config(method, ep.updates, **(config or {}))
+    cfg = _config(method, ep.updates, **{**(config or {}), **({"smoother_tape": True} if smooth else {})})
+    if smooth:
+        from jaxnav.smooth import check_smoothable
+
+        check_smoothable(cfg, None)
     t0 = time.perf_counter()
     out = jax.block_until_ready(run_filter(ep.inputs, cfg, ep.noise))
     run_s = time.perf_counter() - t0
+    smoothed = None
+    if smooth:
+        from jaxnav.smooth import smooth as smooth_run
+
+        smoothed = jax.block_until_ready(smooth_run(cfg, out))
     p = np.asarray(out.nav.p)
     C = np.asarray(out.nav.C)
     err = np.linalg.norm(p - ep.truth_p, axis=1)
@@ -459,7 +479,10 @@ def run_method(
     used = np.asarray(out.used).sum(axis=1)
     ms, ks = time_updates(ep, cfg, out, max_updates=max_timed) if timing else (np.zeros(0), np.zeros(0, np.int64))
     finite = bool(np.all(np.asarray(out.finite))) and bool(np.all(np.isfinite(p)))
-    return MethodResult(method, out, p, C, err, feats, used, ran, ms, ks, run_s, finite)
+    err_s = None
+    if smoothed is not None:
+        err_s = np.where(ep.truth_valid, np.linalg.norm(np.asarray(smoothed.nav.p) - ep.truth_p, axis=1), np.nan)
+    return MethodResult(method, out, p, C, err, feats, used, ran, ms, ks, run_s, finite, smoothed, err_s)
 
 
 def summarize(ep: Episode, r: MethodResult) -> dict:
@@ -488,22 +511,52 @@ def summarize(ep: Episode, r: MethodResult) -> dict:
         entry["update_time_ms_median"] = entry["update_time_ms_max"] = None
     entry["filter_run_s"] = r.run_s
     entry.update(update_checks(r.out))
+    if r.smoothed is not None:
+        entry["smoothed"] = smoothed_summary(ep, r)
     return entry
 
 
+def smoothed_summary(ep: Episode, r: MethodResult) -> dict:
+    """``methods.<m>.smoothed`` of ``report.json``: the smoothed keyframe states' ATE (as the
+    filter's: no alignment, and SE(3)-aligned), final error and ratio to the filter's ATE, and
+    the same ATE of the fixed-lag estimate the clones give (:class:`jaxnav.smooth.SmoothedOutput`)."""
+    from jaxnav.metrics import ate
+
+    assert r.smoothed is not None
+    p = np.asarray(r.smoothed.nav.p)
+    lag = np.asarray(r.smoothed.fixed_lag_p)
+    v = ep.truth_valid & np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(r.p), axis=1)
+    if v.sum() < 3:
+        keys = ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "fixed_lag_ate_rmse_m")
+        return dict.fromkeys(keys)
+    last = int(np.nonzero(v)[0][-1])
+    a = ate(p[v], ep.truth_p[v], align="none").rmse
+    return {
+        "ate_rmse_m": a,
+        "ate_rmse_se3_m": ate(p[v], ep.truth_p[v], align="se3").rmse,
+        "final_position_error_m": float(np.linalg.norm(p[last] - ep.truth_p[last])),
+        "ate_ratio_to_filter": a / max(ate(r.p[v], ep.truth_p[v], align="none").rmse, 1e-300),
+        "fixed_lag_ate_rmse_m": ate(lag[v], ep.truth_p[v], align="none").rmse,
+        "definition": "RTS pass over the filter's cloned state (jaxnav.smooth, MATH.md §16); fixed lag: each keyframe "
+        "as corrected by the updates up to two keyframes later",
+    }
+
+
 def run_pipeline(ep: Episode, methods: tuple[str, ...] = METHODS, *, timing: bool = True,
-                 progress=None) -> dict[str, MethodResult]:  # noqa: ANN001  # fmt: skip
-    """Every method on the same inputs."""
+                 progress=None, smooth: bool = False) -> dict[str, MethodResult]:  # noqa: ANN001  # fmt: skip
+    """Every method on the same inputs (``smooth``: and the keyframe smoother after each)."""
     say = progress or (lambda msg: None)
     res = {}
     for m in methods:
         if m not in METHODS:
             raise PipelineError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
         t0 = time.perf_counter()
-        res[m] = run_method(ep, m, timing=timing)
+        res[m] = run_method(ep, m, timing=timing, smooth=smooth)
         e = summarize(ep, res[m])
         ate_s = "n/a" if e["ate_rmse_m"] is None else f"{e['ate_rmse_m']:.3f} m"
-        say(f"{m}: ATE {ate_s}, {e['updates']} updates ({time.perf_counter() - t0:.1f} s)")
+        sm = e.get("smoothed", {}).get("ate_rmse_m")
+        sm_s = "" if sm is None else f", smoothed {sm:.3f} m"
+        say(f"{m}: ATE {ate_s}{sm_s}, {e['updates']} updates ({time.perf_counter() - t0:.1f} s)")
     return res
 
 

@@ -193,7 +193,8 @@ def plot_run_figures(out: Path, name: str, features: str, t: np.ndarray, results
 
     ``t (K,)`` keyframe times from the first, s; ``results`` by method name, each with the
     ``jaxnav.pipeline.MethodResult`` fields ``ran``, ``features``, ``used``, ``update_k``,
-    ``update_ms``, ``pos_err`` (m) and ``finite``; ``features`` names the feature source.
+    ``update_ms``, ``pos_err`` (m) and ``finite`` (and ``pos_err_smoothed``, dashed, where the
+    smoother ran); ``features`` names the feature source.
     """
     out = Path(out)
     col = {"ins": "C0", "epipolar": "C1", "threeview": "C2", "trifocal": "C3"}
@@ -232,6 +233,9 @@ def plot_run_figures(out: Path, name: str, features: str, t: np.ndarray, results
     for meth in ("ins", "epipolar", "threeview", "trifocal"):
         if meth in results and results[meth].finite:
             ax.semilogy(t, np.maximum(results[meth].pos_err, 1e-4), lw=1.2, color=col[meth], label=meth)
+            err_s = getattr(results[meth], "pos_err_smoothed", None)
+            if err_s is not None:
+                ax.semilogy(t, np.maximum(err_s, 1e-4), "--", lw=1.2, color=col[meth], label=f"{meth} smoothed")
     _plain_log_labels(ax)
     finish(fig, ax, "position error [m]", "position error (no alignment)", "position_error.png", 8, grid="both")
     return paths

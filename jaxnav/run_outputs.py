@@ -50,7 +50,8 @@ def report_dict(ep: Episode, results: dict[str, MethodResult], extra: dict | Non
 
 
 def write_outputs(out: Path, ep: Episode, results: dict[str, MethodResult], extra: dict | None = None) -> dict:
-    """``report.json`` (:func:`report_dict`), ``trajectory_<method>.tum``, ``truth.tum`` (the
+    """``report.json`` (:func:`report_dict`), ``trajectory_<method>.tum`` (and
+    ``trajectory_<method>_smoothed.tum`` with the smoother), ``truth.tum`` (the
     episode's truth at the keyframes where it holds) and the figures in ``out``."""
     from jaxnav.metrics import write_tum
     from jaxnav.rotations_np import dcm_to_quat_xyzw
@@ -61,6 +62,9 @@ def write_outputs(out: Path, ep: Episode, results: dict[str, MethodResult], extr
     for m, r in results.items():
         if r.finite:
             write_tum(out / f"trajectory_{m}.tum", ep.kf_t, r.p, dcm_to_quat_xyzw(r.C))
+        if r.finite and r.smoothed is not None:
+            ps, Cs = np.asarray(r.smoothed.nav.p), np.asarray(r.smoothed.nav.C)
+            write_tum(out / f"trajectory_{m}_smoothed.tum", ep.kf_t, ps, dcm_to_quat_xyzw(Cs))
     v = np.asarray(ep.truth_valid, dtype=bool)
     write_tum(out / "truth.tum", ep.kf_t[v], ep.truth_p[v], dcm_to_quat_xyzw(ep.truth_C[v]))
     plot_figures(out, ep, results)

@@ -285,9 +285,13 @@ class FilterConfig:
             0.127 → 2.08 m, three-view non-finite): what the statistic asks for there is a
             better noise model (``jaxnav tune``), not a bigger prior at each update.
         gn_chart: the chart of the Gauss-Newton pseudo-measurement ``z_j = −h(x̂ ⊕ δ_j) + H δ_j``:
-            ``"global"`` (default: ``H`` is the Jacobian in the prior's chart at ``δ_j``,
-            ``(H_φ − H_p [Exp(φ_j) p̂]×) J_l(φ_j)`` per pose) or ``"local"`` (the local chart at
-            the iterate, ``H_φ − H_p [p_j]×``: first-order wrong in ``δ_j``, for comparison).
+            ``"local"`` (default: the local chart at the iterate, ``H_φ − H_p [p_j]×``) or
+            ``"global"`` (``H`` the Jacobian in the prior's chart at ``δ_j``,
+            ``(H_φ − H_p [Exp(φ_j) p̂]×) J_l(φ_j)`` per pose; measured worse in 200 runs of
+            sequential ``paper-loop``: yaw NEES 1.76 → 2.76).
+        smoother_tape: also return what the smoother needs (:class:`SmootherTape` in
+            ``FilterOutput.tape``: the augmented prior and posterior covariances, ``Φ`` and the
+            clone estimates of every keyframe, about 12 kB per keyframe); clone mode only.
         batch_axis: ``None`` (default) for a run on its own; under ``jax.vmap(...,
             axis_name=name)`` over runs, that ``name``.  The update's data-dependent steps
             (the consensus restarts, the joint test's inflation) then run while any run of
@@ -320,6 +324,7 @@ class FilterConfig:
     anchor_slots: int | None = None
     state_gate_probability: float | None = None
     gn_chart: str = "local"
+    smoother_tape: bool = False
     batch_axis: str | None = None
 
     @property
@@ -350,6 +355,8 @@ class FilterConfig:
         _choice("jacobians", self.jacobians, ("analytic", "autodiff"))
         _choice("loop_prior", self.loop_prior, ("schmidt", "full", "independent"))
         _choice("gn_chart", self.gn_chart, ("global", "local"))
+        if self.smoother_tape and self.mode != "clone":
+            raise ValueError("smoother_tape needs mode='clone' (the smoother runs over the cloned state, MATH.md §16)")
         if self.anchor_slots is not None and (not isinstance(self.anchor_slots, int) or self.anchor_slots < 0):
             raise ValueError(f"anchor_slots must be None or an int >= 0, got {self.anchor_slots!r}")
         if not isinstance(self.consensus, int) or isinstance(self.consensus, bool) or self.consensus < 0:
@@ -456,6 +463,23 @@ class FilterInputs(NamedTuple):
     reference: FilterReference | None = None
 
 
+class SmootherTape(NamedTuple):
+    """What :func:`jaxnav.smooth.smooth` needs of a filter run (``FilterConfig.smoother_tape``),
+    per keyframe ``k`` (leading axis ``K``), over the augmented state
+    ``[x_k (15), pose_{k−1} (6), pose_{k−2} (6)]`` (clones ``(δp, φ)``, MATH.md §9.3, §16):
+    ``P_prior (K, 27, 27)`` after the propagation to ``k``, before its updates (keyframe 0: the
+    initial covariance); ``P_post (K, 27, 27)`` after its updates, before the clone shift;
+    ``Phi (K, 15, 15)`` the transition over the interval ending at ``k`` (``Phi[0] = I``);
+    ``clone_p (K, 2, 3)``, ``clone_C (K, 2, 3, 3)`` the clones' estimates after the updates
+    (zeros where a clone does not exist yet: keyframes 0 and 1)."""
+
+    P_prior: Array
+    P_post: Array
+    Phi: Array
+    clone_p: Array
+    clone_C: Array
+
+
 class FilterOutput(NamedTuple):
     """Per-keyframe outputs of :func:`jaxnav.filter.run_filter` (leading axis ``K``).
 
@@ -473,7 +497,8 @@ class FilterOutput(NamedTuple):
     ``state_dof`` ``(K, 2)`` its informed degrees of freedom (its mean under the model),
     ``P_inflation`` ``(K, 2)`` the prior-covariance factor applied when it failed (1 when none);
     ``neg_pivots`` ``(K, 2)`` int the joint prior's pivots negative beyond rounding (an
-    indefinite prior: 0 for a sound one).
+    indefinite prior: 0 for a sound one).  ``tape``: the smoother's inputs
+    (:class:`SmootherTape`) with ``FilterConfig.smoother_tape``, else ``None``.
     """
 
     nav_prior: NavState
@@ -492,3 +517,4 @@ class FilterOutput(NamedTuple):
     state_dof: Array
     P_inflation: Array
     neg_pivots: Array
+    tape: SmootherTape | None = None

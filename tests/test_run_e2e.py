@@ -86,6 +86,34 @@ def test_run_real_mh05_images_end_to_end(tmp_path):
         assert rep["methods"][m]["update_time_ms_median"] > 0
 
 
+def test_run_smooth_on_real_mh05_images(tmp_path):
+    """``jaxnav run ... --smooth`` (MATH.md §16) on the real MH_05 part-1 images, trifocal: the
+    smoothed entry, its trajectory and figure curves are written; with the IMU densities ×4
+    (the datasheet's make this filter over-confident: state statistic 8.8 per informed dof,
+    ``FilterConfig.state_gate_probability``), the smoothed ATE is below the filter's, with and
+    without SE(3) alignment, and its final keyframe is the filter's own (an RTS pass ends on
+    the filter's last posterior).  Measured 2026-12-22: filter 0.057 / 0.053 m, smoothed
+    0.041 / 0.032 m (GTSAM's full batch on these images: 0.033 / 0.026 m)."""
+    root = require_data(MH05)
+    args = ["euroc", str(root), "--features", "images", "--method", "trifocal", "--no-timing", "--smooth",
+            "--imu-noise-scale", "4"]  # fmt: skip
+    r, rep, out = _run(args, tmp_path)
+    _check_outputs(rep, out, ("trifocal",))
+    tri = rep["methods"]["trifocal"]
+    sm = tri["smoothed"]
+    print(
+        f"\nMH_05 part 1, --smooth: filter {tri['ate_rmse_m']:.3f} / {tri['ate_rmse_se3_m']:.3f} m, "
+        f"smoothed {sm['ate_rmse_m']:.3f} / {sm['ate_rmse_se3_m']:.3f} m, fixed lag {sm['fixed_lag_ate_rmse_m']:.3f}"
+    )
+    assert sm["ate_rmse_m"] < tri["ate_rmse_m"] and sm["ate_rmse_se3_m"] < tri["ate_rmse_se3_m"]
+    assert abs(sm["final_position_error_m"] - tri["final_position_error_m"]) < 1e-9
+    assert (out / "trajectory_trifocal_smoothed.tum").exists()
+    assert "trifocal smoothed" in r.stdout
+    cmd = [sys.executable, "-m", "jaxnav.cli", "run", "euroc", str(root), "--smooth", "--updates", "both"]
+    r2 = subprocess.run([*cmd, "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=300)
+    assert r2.returncode != 0 and "--smooth needs --updates sequential" in r2.stderr
+
+
 def test_run_euroc_and_tumvi_synthetic_features(tmp_path):
     """EuRoC V1_01 and TUM-VI room1, 3 s of synthetic features along the real flights (one
     method: INS only and the others run in the real-image test above)."""

@@ -70,6 +70,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     r.add_argument("--groundtruth", default=None, help="ground-truth file overriding the dataset's")
     r.add_argument("--drop-bad-rows", action="store_true", help="drop malformed data rows instead of stopping")
     r.add_argument("--no-timing", action="store_true", help="skip the per-update timing")
+    r.add_argument(
+        "--smooth", action="store_true",
+        help="also smooth the keyframe states over the whole flight (RTS pass over the cloned state, MATH.md §16; "
+        "--updates sequential): report.json methods.<m>.smoothed, trajectory_<m>_smoothed.tum",
+    )  # fmt: skip
     r.add_argument("--seed", type=int, default=0, help="seed of the synthetic landmarks and pixel noise")
     r.add_argument("--out", default=None, help="output folder (default runs/run-<dataset>-<time>)")
     r.add_argument("--force", action="store_true", help="write into a non-empty output folder")
@@ -93,6 +98,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise SystemExit("jaxnav: --keyframe-every must be at least 1")
     if args.max_features is not None and args.max_features < 1:
         raise SystemExit("jaxnav: --max-features must be at least 1")
+    if args.smooth and args.updates != "sequential":
+        raise SystemExit(
+            f"jaxnav: --smooth needs --updates sequential (got {args.updates!r}): loop updates' Schmidt "
+            "anchors are never corrected, so their filter posterior cannot be smoothed (jaxnav.smooth)"
+        )
     features = args.features or ("tracks" if args.dataset == "eqvio" else "synthetic")
     if str(args.start) == "auto":
         start = None
@@ -128,7 +138,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     sk = ep.provenance.get("skipped_triplets", {})
     if sk:
         print(f"[jaxnav] triplets not scheduled: {sk}", flush=True)
-    results = run_pipeline(ep, methods, timing=not args.no_timing, progress=say)
+    results = run_pipeline(ep, methods, timing=not args.no_timing, progress=say, smooth=args.smooth)
     bad = [m for m, r in results.items() if not r.finite]
     rep = write_outputs(out, ep, results, {"path": str(args.path), "compile_cache_dir": cache})
     for m, entry in rep["methods"].items():
@@ -142,6 +152,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         f = lambda x, d=3: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
         rows.append((m, f(entry["ate_rmse_m"]), f(entry["ate_rmse_se3_m"]), f(entry["final_position_error_m"]),
                      f(entry["features_per_update_mean"], 1), f(entry["update_time_ms_median"], 2)))  # fmt: skip
+        if "smoothed" in entry:
+            s = entry["smoothed"]
+            rows.append((f"{m} smoothed", f(s["ate_rmse_m"]), f(s["ate_rmse_se3_m"]), f(s["final_position_error_m"]),
+                         "", ""))  # fmt: skip
     print()
     print_table(rows)
     print(f"\n[jaxnav] wrote {out}/report.json, trajectory_*.tum and figures ({time.perf_counter() - t0:.1f} s)")

@@ -92,8 +92,9 @@ def _simulate_filter(  # noqa: ANN001
         print(f"[jaxnav] runs {done}/{total}  ({time.perf_counter() - t1:.1f} s)", flush=True)
 
     seeds = np.arange(args.seed, args.seed + args.runs)
+    smooth = bool(getattr(args, "smooth", False))
     stats = monte_carlo_filter(cfg, seeds, methods, modes, workers=args.workers, progress=progress,
-                               batched=getattr(args, "batched", False))  # fmt: skip
+                               batched=getattr(args, "batched", False), smooth=smooth)  # fmt: skip
     files = ["report.json"]
     results: dict[str, dict[str, dict]] = {}
     t_kf = np.asarray(sch.kf_t)
@@ -105,6 +106,9 @@ def _simulate_filter(  # noqa: ANN001
             results[mode][meth] = st.summary()
             if st.err_sq is not None and st.var is not None:
                 curves[meth] = (st.err_sq / st.runs, st.var / st.runs)
+            sm = st.smoothed
+            if sm is not None and sm.err_sq is not None and sm.var is not None:
+                curves[f"{meth} smoothed"] = (sm.err_sq / sm.runs, sm.var / sm.runs)
             if st.first is not None:
                 name = f"trajectory_{mode}_{meth}.csv"
                 f = st.first
@@ -152,6 +156,11 @@ def _simulate_filter(  # noqa: ANN001
             rows.append((mode, meth, str(r["runs"]), f"{r['final_position_error_m']:.3f}",
                          f"{r['position_rmse_m']:.3f}", f"{r['nees_mean']:.1f}", f"{r['nees_yaw_mean']:.2f}",
                          f"{r['attitude_error_final_deg']:.2f}", "-" if nis is None else f"{nis:.2f}"))  # fmt: skip
+            if "smoothed" in r:
+                q = r["smoothed"]
+                rows.append((mode, f"{meth} smoothed", str(q["runs"]), f"{q['final_position_error_m']:.3f}",
+                             f"{q['position_rmse_m']:.3f}", f"{q['nees_mean']:.1f}", f"{q['nees_yaw_mean']:.2f}",
+                             f"{q['attitude_error_final_deg']:.2f}", "-"))  # fmt: skip
     print()
     print_table(rows)
     print(f"\n[jaxnav] wrote {out}/report.json and {len(files) - 1} more files ({time.perf_counter() - t0:.1f} s)")
@@ -178,6 +187,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="update mode: sequential triplets, loop triplets (sequential in the first pass), or both",
     )
     s.add_argument("--workers", type=int, default=2, help="worker processes for the filter runs (default 2)")
+    s.add_argument("--smooth", action="store_true",
+                   help="also smooth the sequential-mode runs (RTS over the cloned state, MATH.md §16): "
+                   "modes.sequential.<m>.smoothed in report.json, '<m> smoothed' curves in the figures")  # fmt: skip
     s.add_argument("--batched", action="store_true",
                    help="filter each worker's chunk of runs as one batch (jaxnav.batch.run_many: all of a "
                         "process's devices, e.g. a GPU) instead of one run at a time")  # fmt: skip

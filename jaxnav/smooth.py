@@ -1,0 +1,206 @@
+"""Offline smoothing of the keyframe states (MATH.md §16): a Rauch-Tung-Striebel pass over the
+filter's augmented (cloned) state, run backwards over a finished filter run.
+
+The filter in clone mode (MATH.md §9.3) carries, at each keyframe ``k``, the augmented state
+``z_k = [x_k (15), pose_{k−1} (6), pose_{k−2} (6)]`` (the clones: ``(δp, φ)`` of keyframes
+``k−1`` and ``k−2``), and a sequential triplet update at ``k`` acts only on ``z_k``.  So ``z_k``
+is a Markov chain: between keyframes
+
+    z_{k+1} = F_k z_k + w_k,   F_k = [[Φ_{k+1}, 0, 0], [S, 0, 0], [0, I₆, 0]],   w_k ~ N(0, blkdiag(Q_d, 0, 0))
+
+(``S`` the pose rows ``(δp, φ)`` of the 15-state: the clone shift of :func:`jaxnav.filter.end_keyframe`;
+``pose_{k−2}`` leaves the window).  The filter hands over, per keyframe, its augmented prior
+``P⁻_k`` (after propagation, before the updates) and posterior ``P⁺_k`` (after the updates,
+before the clone shift), the transition ``Φ_k`` and the posterior clone estimates
+(:class:`jaxnav.types.SmootherTape`, ``FilterConfig.smoother_tape=True``).  The RTS recursion
+(error-state form, about the filter's estimates) is
+
+    C_k = P⁺_k F_kᵀ = Cov(z_k, z_{k+1} | data ≤ k),   G_k = C_k (P⁻_{k+1})⁻¹,
+    δz_k = G_k (ẑ^s_{k+1} ⊖ ẑ⁻_{k+1}),   ẑ^s_k = ẑ⁺_k ⊕ δz_k,
+    P^s_k = P⁺_k + G_k (P^s_{k+1} − P⁻_{k+1}) G_kᵀ.
+
+``P⁻_{k+1}`` is taken after the interval's propagation, so the singular covariance of the
+moment of cloning (the new clone equals the live pose) never has to be inverted; ``C_k`` is
+the cross-covariance form the issue asks for.  At keyframes 0 and 1 the clones that do not
+exist yet carry zero covariance: they get a unit diagonal in ``P⁻`` and zero correction (their
+rows and columns of ``C_k`` are zero, so their gain is zero).
+
+``⊖``/``⊕`` are those of MATH.md §2.2 (``C = Exp(φ) Ĉ``, additive elsewhere) on the live state
+and on each clone pose.  One pass is exact for a linear-Gaussian chain (tests:
+``test_smooth.py``); on the navigation problem it keeps the filter's linearization points
+(the extended RTS smoother of dynamax's ``extended_kalman_smoother``), and the whole pass is a
+``lax.scan`` of 27 × 27 algebra, differentiable with ``jax.grad``.
+
+What it does not do (MATH.md §16's other route): re-linearize the triplet factors about the
+smoothed trajectory (iterated Gauss-Newton on the block-tridiagonal normal matrix), and loop
+triplets, whose Schmidt anchors (§9.9) are never corrected by the filter, so its posterior is
+not the conditional Gaussian an RTS pass needs: :func:`smooth` refuses loop updates.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jaxnav.error_state import inject, nav_error
+from jaxnav.ins import mechanize_step
+from jaxnav.rotations import so3_exp, so3_log
+from jaxnav.types import FilterConfig, FilterOutput, NavState, SmootherTape
+from jaxnav.update import POSE
+
+
+class SmoothedOutput(NamedTuple):
+    """The smoothed keyframe states (leading axis ``K``): ``nav`` the estimates given every
+    image of the sequence, ``P (K, 15, 15)`` their marginal error covariances (MATH.md §2.2
+    coordinates about ``nav``), ``P_diag (K, 15)``; ``fixed_lag_p (K, 3)`` the fixed-lag
+    estimate of each keyframe's position (m, frame n) that the filter's clones already give,
+    keyframe ``k`` as corrected by the updates up to ``k + 2`` (the last two keyframes: the
+    filter's final clone and live estimates)."""
+
+    nav: NavState
+    P: Array
+    P_diag: Array
+    fixed_lag_p: Array
+
+
+class SmoothingError(ValueError):
+    """A filter run the smoother cannot use (the message says which field and why)."""
+
+
+def check_smoothable(cfg: FilterConfig, out: FilterOutput | None) -> None:
+    """Refuse a run the RTS pass is not exact for (module docstring), naming the field;
+    ``out=None``: check the configuration only (before a filter run)."""
+    if cfg.mode != "clone":
+        raise SmoothingError(f"smoothing needs FilterConfig.mode='clone' (the augmented state), got {cfg.mode!r}")
+    if cfg.updates != "sequential":
+        raise SmoothingError(
+            f"smoothing needs FilterConfig.updates='sequential', got {cfg.updates!r}: a loop update's Schmidt "
+            "anchors are never corrected, so the filter's posterior is not one an RTS pass can run back over "
+            "(jaxnav.smooth module docstring)"
+        )
+    if out is not None and out.tape is None:
+        raise SmoothingError("the filter run has no smoother tape: run it with FilterConfig(smoother_tape=True)")
+
+
+def _pose_error(p: Array, C: Array, p0: Array, C0: Array) -> Array:
+    """``(δp, φ)`` with ``p = p0 + δp``, ``C = Exp(φ) C0`` (MATH.md §2.2)."""
+    return jnp.concatenate([p - p0, so3_log(C @ C0.T)])
+
+
+def _retract(p: Array, C: Array, d: Array) -> tuple[Array, Array]:
+    return p + d[:3], so3_exp(d[3:]) @ C
+
+
+def transition_augmented(Phi: Array) -> Array:
+    """``F (27, 27)`` of the augmented state from after keyframe ``k``'s updates to the prior
+    at ``k + 1`` (module docstring), ``Phi (15, 15)`` the interval's transition."""
+    F = jnp.zeros((27, 27), Phi.dtype)
+    F = F.at[:15, :15].set(Phi)
+    F = F.at[15 + jnp.arange(6), jnp.asarray(POSE)].set(1.0)
+    return F.at[21:27, 15:21].set(jnp.eye(6, dtype=Phi.dtype))
+
+
+def rts_pass(nav: NavState, nav_prior: NavState, tape: SmootherTape) -> SmoothedOutput:
+    """The RTS recursion of the module docstring over one run's filter outputs (``K ≥ 2``
+    keyframes; ``nav``/``nav_prior`` as in :class:`~jaxnav.types.FilterOutput`).  Pure JAX:
+    ``jax.vmap`` it over runs, differentiate it with ``jax.grad``."""
+    nav, nav_prior, tape = jax.tree.map(jnp.asarray, (nav, nav_prior, tape))
+    K = tape.P_post.shape[0]
+    dtype = tape.P_post.dtype
+    eye3 = jnp.eye(3, dtype=dtype)
+    # which clones exist: at keyframe k (posterior) clone A is k−1, clone B is k−2
+    ks = jnp.arange(K)
+    valid = jnp.stack([ks >= 1, ks >= 2], axis=1)  # (K, 2) posterior clones at k
+    # invalid clones hold zeros: an identity attitude keeps Log finite (and its gradient)
+    clone_C = jnp.where(valid[:, :, None, None], tape.clone_C, eye3)
+
+    def block_mask(v: Array) -> Array:  # (27,) 1 on the rows of existing blocks
+        return jnp.concatenate([jnp.ones(15, dtype), jnp.repeat(v.astype(dtype), 6)])
+
+    last = jax.tree.map(lambda a: a[-1], nav)
+    z_last = (last, tape.clone_p[-1], clone_C[-1])
+
+    def back(carry: tuple, k: Array) -> tuple[tuple, tuple]:
+        (live_s, cp_s, cC_s), P_s = carry  # smoothed z_{k+1}
+        nav_k = jax.tree.map(lambda a: a[k], nav)
+        prior_next = jax.tree.map(lambda a: a[k + 1], nav_prior)
+        # the filter's nominal of z_{k+1} before its updates: live prior, clone A = pose of
+        # x_k after its updates, clone B = keyframe k's own clone A after its updates
+        cp_next = jnp.stack([nav_k.p, tape.clone_p[k, 0]])
+        cC_next = jnp.stack([nav_k.C, clone_C[k, 0]])
+        m_next = block_mask(valid[k + 1])
+        e = jnp.concatenate([
+            nav_error(live_s, prior_next),
+            _pose_error(cp_s[0], cC_s[0], cp_next[0], cC_next[0]),
+            _pose_error(cp_s[1], cC_s[1], cp_next[1], cC_next[1]),
+        ]) * m_next  # fmt: skip
+        Pm = tape.P_prior[k + 1] + jnp.diag(1.0 - m_next)  # unit variance on clones not yet born
+        Ck = tape.P_post[k] @ transition_augmented(tape.Phi[k + 1]).T
+        cf = jax.scipy.linalg.cho_factor(0.5 * (Pm + Pm.T), lower=True)
+        G = jax.scipy.linalg.cho_solve(cf, Ck.T).T  # C_k P⁻⁻¹ (27, 27)
+        dz = G @ e
+        live = inject(nav_k, dz[:15])
+        ca = _retract(tape.clone_p[k, 0], clone_C[k, 0], dz[15:21])
+        cb = _retract(tape.clone_p[k, 1], clone_C[k, 1], dz[21:27])
+        Pk = tape.P_post[k] + G @ (P_s - tape.P_prior[k + 1]) @ G.T
+        Pk = 0.5 * (Pk + Pk.T)
+        z = (live, jnp.stack([ca[0], cb[0]]), jnp.stack([ca[1], cb[1]]))
+        return (z, Pk), (live, Pk[:15, :15])
+
+    _, (navs, Ps) = jax.lax.scan(back, (z_last, tape.P_post[-1]), jnp.arange(K - 1), reverse=True)
+    nav_s = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), navs, last)
+    P_s = jnp.concatenate([Ps, tape.P_post[-1][None, :15, :15]], axis=0)
+    # fixed lag 2: keyframe k as clone B after the updates at k + 2
+    fixed = jnp.concatenate([tape.clone_p[2:, 1], tape.clone_p[-1:, 0], nav.p[-1:]], axis=0) if K >= 3 else nav.p
+    return SmoothedOutput(nav_s, P_s, jnp.diagonal(P_s, axis1=-2, axis2=-1), fixed)
+
+
+#: the jitted pass (one program per shapes)
+_rts = jax.jit(rts_pass)
+
+
+def smooth(cfg: FilterConfig, out: FilterOutput) -> SmoothedOutput:
+    """Smooth one finished filter run (``run_filter(inputs, cfg, noise)`` with
+    ``cfg.smoother_tape=True``): the keyframe states given every image (module docstring).
+    Raises :class:`SmoothingError` for a run it cannot use."""
+    check_smoothable(cfg, out)
+    assert out.tape is not None
+    if out.tape.P_post.shape[0] < 2:
+        raise SmoothingError("smoothing needs at least 2 keyframes")
+    return _rts(out.nav, out.nav_prior, out.tape)
+
+
+@jax.jit
+def imu_rate_trajectory(nav_s: NavState, dts: Array, gyro: Array, accel: Array, g_n: Array) -> tuple[Array, Array]:
+    """The smoothed trajectory at IMU rate, ``(p ((K−1) L + 1, 3), C ((K−1) L + 1, 3, 3))``:
+    each interval is integrated (MATH.md §3.3) from its smoothed keyframe state with the
+    smoothed biases, and the mismatch at the interval's end with the next smoothed keyframe
+    (position and attitude ``Log``) is spread linearly in time over the interval, so the
+    trajectory passes through every smoothed keyframe.  ``dts``, ``gyro``, ``accel`` as in
+    :class:`~jaxnav.types.FilterInputs` (``L`` IMU steps per interval, zero-length padding
+    allowed)."""
+    K = nav_s.p.shape[0]
+    L = dts.shape[0] // (K - 1)
+    imu = (gyro.reshape(K - 1, L, 3), accel.reshape(K - 1, L, 3), dts.reshape(K - 1, L))
+    starts = jax.tree.map(lambda a: a[:-1], nav_s)
+    ends = jax.tree.map(lambda a: a[1:], nav_s)
+
+    def interval(n0: NavState, n1: NavState, w: Array, f: Array, dt: Array) -> tuple[Array, Array]:
+        def step(n: NavState, x: tuple[Array, Array, Array]) -> tuple[NavState, tuple[Array, Array]]:
+            nxt = mechanize_step(n, x[0], x[1], x[2], g_n)
+            return nxt, (nxt.p, nxt.C)
+
+        fin, (p, C) = jax.lax.scan(step, n0, (w, f, dt))  # type: ignore[arg-type, var-annotated]
+        s = jnp.cumsum(dt) / jnp.maximum(jnp.sum(dt), 1e-300)  # (L,) share of the interval
+        dp, dphi = n1.p - fin.p, so3_log(n1.C @ fin.C.T)
+        p = p + s[:, None] * dp
+        C = jax.vmap(lambda si, Ci: so3_exp(si * dphi) @ Ci)(s, C)
+        return p, C
+
+    p, C = jax.vmap(interval)(starts, ends, *imu)
+    p = jnp.concatenate([nav_s.p[:1], p.reshape(-1, 3)])
+    C = jnp.concatenate([nav_s.C[:1], C.reshape(-1, 3, 3)])
+    return p, C

@@ -1,0 +1,240 @@
+"""The keyframe smoother (MATH.md §16, :mod:`jaxnav.smooth`): exact on a linear-Gaussian chain
+of the filter's augmented state, fed a tape that obeys the filter's transition model,
+differentiable, and consistent with a lower error than the filter over 100 s."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from jaxnav.experiments import filter_inputs, filter_noise, fresh_noise_key, keyframe_truth, simulate_once
+from jaxnav.filter import FilterConfig, run_filter
+from jaxnav.ins import nav_error
+from jaxnav.rotations import so3_exp
+from jaxnav.sim import cached_world, get_preset
+from jaxnav.smooth import SmoothingError, imu_rate_trajectory, rts_pass, smooth, transition_augmented
+from jaxnav.stats import nees_band
+from jaxnav.types import NavState, SmootherTape
+from jaxnav.update import POSE
+
+#: the means of the linear chain are scaled by this, so that Exp/Log (MATH.md §2.2) are linear:
+#: the Baker-Campbell-Hausdorff term ½ a × b of ``Log(Exp(a) Exp(b)ᵀ)`` is below ½ (SCALE·m)² for
+#: means of size m, so the unscaled smoothed means agree with the dense solve to SCALE·m²
+SCALE = 1e-8
+
+
+def _nav(m: np.ndarray) -> NavState:
+    """A 15-vector (MATH.md §2.2 order) as a state about the zero nominal (``C = Exp(φ)``)."""
+    m = jnp.asarray(m)
+    return NavState(m[..., 0:3], m[..., 3:6], so3_exp(m[..., 6:9]), m[..., 9:12], m[..., 12:15])
+
+
+def _linear_chain(K: int, seed: int = 0):  # noqa: ANN202
+    """A random linear-Gaussian chain with the filter's clone structure: ``x_{k+1} = Φ x_k + w``
+    and at every ``k ≥ 2`` a measurement of ``[x_k, S x_{k−1}, S x_{k−2}]``.  Returns the
+    forward Kalman filter's tape and the dense batch solution (means and marginals)."""
+    rng = np.random.default_rng(seed)
+    n = 15
+    Phis = [np.eye(n) + 0.05 * rng.standard_normal((n, n)) for _ in range(K)]
+    Qs = []
+    for _ in range(K):
+        A = 0.1 * rng.standard_normal((n, n))
+        Qs.append(A @ A.T + 1e-3 * np.eye(n))
+    P0 = np.diag(rng.uniform(0.5, 2.0, n))
+    m0 = np.zeros(n)
+    Hs = [0.5 * rng.standard_normal((8, 27)) for _ in range(K)]
+    Rs = [np.diag(rng.uniform(0.05, 0.2, 8)) for _ in range(K)]
+    # truth and measurements (scaled so the means stay tiny)
+    x = [rng.multivariate_normal(m0, P0)]
+    for k in range(1, K):
+        x.append(Phis[k] @ x[-1] + rng.multivariate_normal(np.zeros(n), Qs[k]))
+    S = np.eye(n)[POSE]
+    ys = {}
+    for k in range(2, K):
+        z = np.concatenate([x[k], S @ x[k - 1], S @ x[k - 2]])
+        ys[k] = Hs[k] @ z + rng.multivariate_normal(np.zeros(8), Rs[k])
+    # forward Kalman filter over the augmented state (the filter's bookkeeping)
+    z, P = np.concatenate([m0, np.zeros(12)]), np.zeros((27, 27))
+    P[:15, :15] = P0
+    tape = {"P_prior": [], "P_post": [], "Phi": [], "clone": []}
+    prior, post = [], []
+    for k in range(K):
+        if k > 0:
+            F = np.asarray(transition_augmented(jnp.asarray(Phis[k])))
+            z, P = F @ z, F @ P @ F.T
+            P[:15, :15] += Qs[k]
+        tape["P_prior"].append(P.copy())
+        prior.append(z[:15].copy())
+        if k in ys:
+            H, R = Hs[k], Rs[k]
+            G = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+            z = z + G @ (ys[k] - H @ z)
+            IKH = np.eye(27) - G @ H
+            P = IKH @ P @ IKH.T + G @ R @ G.T  # Joseph form
+        tape["P_post"].append(P.copy())
+        tape["Phi"].append(Phis[k] if k > 0 else np.eye(n))
+        tape["clone"].append(z[15:].reshape(2, 6).copy())
+        post.append(z[:15].copy())
+    # dense batch least squares over (x_0 .. x_{K-1})
+    N = n * K
+    Lam, eta = np.zeros((N, N)), np.zeros(N)
+
+    def add(J: np.ndarray, W: np.ndarray, r: np.ndarray) -> None:  # factor ‖J X − r‖²_W
+        nonlocal Lam, eta
+        Lam += J.T @ W @ J
+        eta += J.T @ W @ r
+
+    J = np.zeros((n, N))
+    J[:, :n] = np.eye(n)
+    add(J, np.linalg.inv(P0), m0)
+    for k in range(1, K):
+        J = np.zeros((n, N))
+        J[:, n * k : n * k + n] = np.eye(n)
+        J[:, n * (k - 1) : n * k] = -Phis[k]
+        add(J, np.linalg.inv(Qs[k]), np.zeros(n))
+    for k, y in ys.items():
+        J = np.zeros((8, N))
+        J[:, n * k : n * k + n] = Hs[k][:, :15]
+        J[:, n * (k - 1) : n * k] = Hs[k][:, 15:21] @ S
+        J[:, n * (k - 2) : n * (k - 1)] = Hs[k][:, 21:27] @ S
+        add(J, np.linalg.inv(Rs[k]), y)
+    cov = np.linalg.inv(Lam)
+    mean = cov @ eta
+    return tape, np.asarray(prior), np.asarray(post), mean.reshape(K, n), cov
+
+
+def _tape(tape: dict, scale: float) -> SmootherTape:
+    clone = np.asarray(tape["clone"]) * scale
+    return SmootherTape(
+        jnp.asarray(np.asarray(tape["P_prior"])), jnp.asarray(np.asarray(tape["P_post"])),
+        jnp.asarray(np.asarray(tape["Phi"])), jnp.asarray(clone[..., :3]),
+        jnp.where(jnp.arange(clone.shape[0])[:, None, None, None] >= jnp.array([1, 2])[None, :, None, None],
+                  so3_exp(jnp.asarray(clone[..., 3:])), 0.0),
+    )  # fmt: skip
+
+
+def test_rts_equals_the_dense_batch_solution_on_a_linear_chain():
+    """MATH.md §16: on a linear-Gaussian chain with the filter's clone structure (measurements
+    of three consecutive keyframes), one RTS pass over the augmented tape gives the dense batch
+    least-squares means and the diagonal blocks of the dense inverse, to rounding."""
+    K = 9
+    tape, prior, post, mean, cov = _linear_chain(K)
+    out = rts_pass(_nav(post * SCALE), _nav(prior * SCALE), _tape(tape, SCALE))
+    got = np.concatenate([np.asarray(out.nav.p), np.asarray(out.nav.v), np.zeros((K, 3)), np.asarray(out.nav.ba),
+                          np.asarray(out.nav.bg)], axis=1) / SCALE  # fmt: skip
+    from jaxnav.rotations import so3_log
+
+    got[:, 6:9] = np.asarray(so3_log(out.nav.C)) / SCALE
+    m = float(np.max(np.abs(mean)))
+    assert np.max(np.abs(got - mean)) < SCALE * m**2 + 1e-9 * m, np.max(np.abs(got - mean))
+    blocks = np.stack([cov[15 * k : 15 * k + 15, 15 * k : 15 * k + 15] for k in range(K)])
+    np.testing.assert_allclose(np.asarray(out.P), blocks, rtol=0, atol=1e-10 * np.max(np.abs(blocks)))
+    # and the smoother changed something: the filter's marginals are not the smoothed ones
+    assert np.max(np.abs(np.asarray(tape["P_post"])[:-1, :15, :15] - blocks[:-1])) > 1e-3
+
+
+def test_rts_gradient_matches_finite_differences():
+    """``jax.grad`` through the backward pass (reverse and forward mode) against finite
+    differences, with respect to the filter's estimates and posterior covariances."""
+    K = 6
+    tape, prior, post, _, _ = _linear_chain(K, seed=1)
+    tp = _tape(tape, 1e-2)
+
+    def loss(p_post: jax.Array, P_post: jax.Array) -> jax.Array:
+        nav = _nav(post * 1e-2)._replace(p=p_post)
+        out = rts_pass(nav, _nav(prior * 1e-2), tp._replace(P_post=P_post))
+        return jnp.sum(jnp.square(out.nav.p)) + 1e-3 * jnp.sum(out.P_diag)
+
+    check_grads(
+        loss, (jnp.asarray(post[:, :3] * 1e-2), tp.P_post), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5
+    )
+
+
+@pytest.fixture(scope="module")
+def smoothed_runs():
+    """24 runs of 100 s of ``paper-loop`` with the filter's own noise model and independent
+    image noise per update (the world of ``test_filter_consistency``'s ``own-models``),
+    trifocal (defaults) with the smoother tape: truth, filter output, smoothed output."""
+    cfg = get_preset("paper-loop").replace(duration=100.0, accel_bias_mg=3.0, init_vel_sigma=0.015)
+    world, arrays = cached_world(cfg)
+    fc = FilterConfig(method="trifocal", smoother_tape=True)
+    noise = filter_noise(cfg)
+    runs = []
+    for seed in range(24):
+        run = simulate_once(arrays, seed, cfg)
+        inputs = filter_inputs(world, arrays, run, "sequential", fresh_noise_key=fresh_noise_key(seed, True))
+        out = run_filter(inputs, fc, noise)
+        runs.append((keyframe_truth(world, arrays, run), out, smooth(fc, out), inputs))
+    return fc, runs
+
+
+def test_tape_follows_the_augmented_transition(smoothed_runs):
+    """The filter's tape obeys the model the RTS pass assumes (module docstring of
+    :mod:`jaxnav.smooth`): ``P⁻_{k+1} = F_k P⁺_k F_kᵀ + blkdiag(Q_d, 0, 0)`` with ``Q_d`` PSD,
+    so every block but the live-live one equals ``F P⁺ Fᵀ`` to rounding."""
+    _, runs = smoothed_runs
+    tape = runs[0][1].tape
+    for k in (0, 1, 2, 50, int(tape.P_post.shape[0]) - 2):
+        F = transition_augmented(tape.Phi[k + 1])
+        pred = np.asarray(F @ tape.P_post[k] @ F.T)
+        Pm = np.asarray(tape.P_prior[k + 1])
+        np.testing.assert_allclose(Pm[:, 15:], pred[:, 15:], rtol=1e-9, atol=1e-12 * np.abs(pred).max())
+        Q = Pm[:15, :15] - pred[:15, :15]
+        assert np.min(np.linalg.eigvalsh(0.5 * (Q + Q.T))) > -1e-9 * np.abs(Pm).max(), k
+
+
+def test_smoothed_nees_in_band_and_error_below_the_filter(smoothed_runs):
+    """MATH.md §16, issue 33: at 100 s (and averaged over the run) the 24-run smoothed 15-state
+    NEES lies in the 99 % band of ``χ²_{15·24}/24``; the smoothed position RMSE is below the
+    filter's in the 24-run mean; and the fixed-lag (clone) estimate is no worse than the filter's."""
+    _, runs = smoothed_runs
+    nees_f, nees_s, rm_f, rm_s, rm_l = [], [], [], [], []
+    for truth, out, sm, _ in runs:
+        ef = np.asarray(nav_error(truth, out.nav))
+        es = np.asarray(nav_error(truth, sm.nav))
+        nees_f.append(np.einsum("ki,kij,kj->k", ef, np.linalg.inv(np.asarray(out.P)), ef))
+        nees_s.append(np.einsum("ki,kij,kj->k", es, np.linalg.inv(np.asarray(sm.P)), es))
+        rm_f.append(np.sqrt(np.mean(np.sum(ef[:, :3] ** 2, axis=1))))
+        rm_s.append(np.sqrt(np.mean(np.sum(es[:, :3] ** 2, axis=1))))
+        rm_l.append(np.sqrt(np.mean(np.sum((np.asarray(sm.fixed_lag_p) - np.asarray(truth.p)) ** 2, axis=1))))
+    nees_s_t = np.mean(nees_s, axis=0)  # (K,) run-averaged
+    lo, hi = nees_band(15, len(runs), confidence=0.99)
+    print(f"smoothed NEES at 100 s {nees_s_t[-1]:.2f}, mean {np.mean(nees_s_t[1:]):.2f} in [{lo:.2f}, {hi:.2f}]; "
+          f"filter {np.mean(np.mean(nees_f, axis=0)[1:]):.2f}; RMSE filter {np.mean(rm_f):.3f}, "
+          f"fixed-lag {np.mean(rm_l):.3f}, smoothed {np.mean(rm_s):.3f} m")  # fmt: skip
+    assert lo <= nees_s_t[-1] <= hi
+    assert lo <= float(np.mean(nees_s_t[1:])) <= hi
+    assert np.mean(rm_s) < np.mean(rm_f)
+    assert np.mean(rm_l) <= np.mean(rm_f)
+
+
+def test_imu_rate_trajectory_passes_through_the_smoothed_keyframes(smoothed_runs):
+    """The IMU-rate re-integration (:func:`jaxnav.smooth.imu_rate_trajectory`) passes through
+    every smoothed keyframe, and between keyframes stays within the smoothed keyframes' own
+    spread of the truth (it integrates the real IMU samples from smoothed states)."""
+    _, runs = smoothed_runs
+    _, _, sm, inputs = runs[0]
+    p, C = imu_rate_trajectory(sm.nav, inputs.dts, inputs.gyro, inputs.accel, inputs.g_n)
+    K = sm.nav.p.shape[0]
+    L = inputs.dts.shape[0] // (K - 1)
+    np.testing.assert_allclose(np.asarray(p)[::L], np.asarray(sm.nav.p), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(C)[::L], np.asarray(sm.nav.C), atol=1e-9)
+    # between keyframes: a smooth curve (no step larger than the motion of one IMU step allows)
+    steps = np.linalg.norm(np.diff(np.asarray(p), axis=0), axis=1)
+    vmax = float(np.max(np.linalg.norm(np.asarray(sm.nav.v), axis=1)))
+    assert np.max(steps) <= 2.0 * vmax * float(np.max(np.asarray(inputs.dts))) + 1e-6
+
+
+def test_smooth_refuses_what_it_cannot_smooth(smoothed_runs):
+    """Loop updates, paper mode and a run without the tape get a clear error naming the field."""
+    fc, runs = smoothed_runs
+    out = runs[0][1]
+    with pytest.raises(SmoothingError, match="updates='sequential'"):
+        smooth(fc.replace(updates="loop"), out)
+    with pytest.raises(SmoothingError, match="smoother_tape=True"):
+        smooth(fc, out._replace(tape=None))
+    with pytest.raises(ValueError, match="smoother_tape needs mode='clone'"):
+        FilterConfig(mode="paper", smoother_tape=True)
