@@ -98,7 +98,8 @@ fields), ``"independent_noise"`` (bool, default false).  A real-data entry, e.g.
 
 goes through :func:`jaxnav.episode.real_episode` (``jaxnav run``'s readers and defaults; the
 keys ``features``, ``start``, ``updates``, ``seed``, ``imu_noise_scale``, ``max_features``,
-``pixel_sigma``, ``keyframe_every``, ``frontend`` and ``filter`` as there).  Other dataset
+``pixel_sigma``, ``keyframe_every``, ``frontend`` and ``filter`` as there; ``noise``: a noise
+file, :mod:`jaxnav.noise_file`, also on simulated entries, where it replaces the filter's noise).  Other dataset
 names need a loader registered with :func:`jaxnav.batch_manifest.register_dataset`, else
 they raise :class:`~jaxnav.batch_manifest.NotSupportedError`.
 """

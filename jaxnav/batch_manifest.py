@@ -88,7 +88,7 @@ def registered_datasets() -> tuple[str, ...]:
     return tuple(_DATASETS)
 
 
-_SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "filter", "independent_noise"}
+_SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "filter", "independent_noise", "noise"}
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -110,13 +110,29 @@ def _sim_sequence(entry: dict) -> LoadedSequence:
     fcfg = filter_config(method, updates, **entry.get("filter", {}))
     indep = bool(entry.get("independent_noise", False))
     ep = simulated_episode(cfg, int(entry.get("seed", 0)), fcfg.updates, independent_noise=indep, name=entry["name"])
+    if "noise" in entry:  # the filter's noise from a noise file (the simulation keeps its own)
+        from dataclasses import replace
+
+        model = _noise_model(entry)
+        ep = replace(ep, noise=model.filter_noise("synthetic"),
+                     provenance={**ep.provenance, "noise": model.report()})  # fmt: skip
     return LoadedSequence(entry, ep, fcfg)
+
+
+def _noise_model(entry: dict):  # noqa: ANN202
+    """The entry's ``noise`` file (:mod:`jaxnav.noise_file`), errors naming the entry."""
+    from jaxnav.noise_file import NoiseFileError, read_noise_file
+
+    try:
+        return read_noise_file(str(entry["noise"]))
+    except NoiseFileError as e:
+        raise ValueError(f"entry {entry['name']!r}: noise: {e}") from None
 
 
 #: what a real-data entry may hold besides ``name``, ``dataset`` and ``path``: ``method`` and
 #: ``filter`` (the :class:`FilterConfig`), the rest :func:`jaxnav.pipeline.prepare`'s arguments
 _REAL_KEYS = {"name", "dataset", "path", "method", "filter", "features", "duration", "start", "updates", "seed",
-              "imu_noise_scale", "max_features", "pixel_sigma", "keyframe_every", "frontend"}  # fmt: skip
+              "imu_noise_scale", "max_features", "pixel_sigma", "keyframe_every", "frontend", "noise"}  # fmt: skip
 
 
 def _real_sequence(entry: dict) -> LoadedSequence:
@@ -131,7 +147,9 @@ def _real_sequence(entry: dict) -> LoadedSequence:
                          f"{sorted(_REAL_KEYS)}")  # fmt: skip
     if "path" not in entry:
         raise ValueError(f"entry {entry['name']!r}: a real-data entry needs a 'path' (a folder, file or 'shared')")
-    kw = {k: entry[k] for k in _REAL_KEYS - {"name", "dataset", "path", "method", "filter"} if k in entry}
+    kw = {k: entry[k] for k in _REAL_KEYS - {"name", "dataset", "path", "method", "filter", "noise"} if k in entry}
+    if "noise" in entry:
+        kw["noise_model"] = _noise_model(entry)
     if kw.get("start") == "auto":
         kw["start"] = None
     fcfg = filter_config(entry.get("method", "trifocal"), entry.get("updates", "sequential"), **entry.get("filter", {}))

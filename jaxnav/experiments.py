@@ -452,9 +452,9 @@ def _worker(args: tuple) -> dict:
     from jaxnav.jax_setup import configure_jax
 
     configure_jax()  # float64 and the parent's compilation cache (JAXNAV_CACHE_DIR is inherited)
-    cfg, seeds, methods, modes, indep, batched, start, smooth = args
+    cfg, seeds, methods, modes, indep, batched, start, smooth, noise = args
     return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep, batched=batched, start=start,
-                            smooth=smooth)  # fmt: skip
+                            smooth=smooth, noise=noise)  # fmt: skip
 
 
 def monte_carlo_filter(
@@ -469,10 +469,12 @@ def monte_carlo_filter(
     progress: Callable[[int, int], None] | None = None,
     batched: bool = False,
     smooth: bool = False,
+    noise: FilterNoise | None = None,
 ) -> dict[tuple[str, str], FilterStats]:
     """The Monte Carlo of the filter: every ``(mode, method)`` over ``seeds``, in ``workers``
     processes, folded into one :class:`FilterStats` per ``(mode, method)`` (``smooth``: with
-    the smoothed statistics of the sequential runs, :func:`run_filter_seeds`).
+    the smoothed statistics of the sequential runs; ``noise``: the filter's noise model,
+    default the simulation's own: :func:`run_filter_seeds`).
 
     Each worker process filters its chunks of ``chunk`` seeds (:func:`run_filter_seeds`): one
     run at a time by default (a single run keeps the unbatched path, and on a CPU core
@@ -509,7 +511,7 @@ def monte_carlo_filter(
     if workers <= 1:
         for c in chunks:
             fold(run_filter_seeds(cfg, c, methods, modes, independent_noise=independent_noise, batched=batched,
-                                  smooth=smooth), len(c))  # fmt: skip
+                                  smooth=smooth, noise=noise), len(c))  # fmt: skip
         return total
     import concurrent.futures as cf
     import multiprocessing as mp
@@ -522,8 +524,8 @@ def monte_carlo_filter(
         # chunk i starts at configuration i * n / workers: at first each worker compiles its own
         # share of the configurations, and it loads the others' from the shared cache later
         n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates
-        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers, smooth)):
-                len(c)
+        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers, smooth,
+                                    noise)): len(c)
                 for i, c in enumerate(chunks)}  # fmt: skip
         if getattr(jax.config, "jax_compilation_cache_dir", None):  # a persistent cache in this process
             # while the workers start (spawn, imports, the world), this process runs what every
@@ -531,7 +533,8 @@ def monte_carlo_filter(
             # Cold, that puts those programs in the shared cache once instead of every worker
             # compiling them at the same time; warm, it loads them.  The results are not used.
             warm = ("ins",) if "ins" in methods and not batched else ()
-            run_filter_seeds(cfg, seeds[:1], warm, modes[:1], independent_noise=independent_noise, batched=batched)
+            run_filter_seeds(cfg, seeds[:1], warm, modes[:1], independent_noise=independent_noise, batched=batched,
+                             noise=noise)  # fmt: skip
         for fut in cf.as_completed(futs):
             fold(fut.result(), futs[fut])
     return total

@@ -92,6 +92,7 @@ from jaxnav.run_outputs import plot_figures, report_dict, write_outputs  # noqa:
 
 if TYPE_CHECKING:
     from jaxnav.filter import FilterOutput
+    from jaxnav.noise_file import NoiseModel
     from jaxnav.smooth import SmoothedOutput
 
 METHODS = ("ins", "epipolar", "threeview", "trifocal")
@@ -147,6 +148,11 @@ def filter_camera_from(camera, R_cb: np.ndarray, lever_arm: np.ndarray):  # noqa
     f = lambda x: jax.device_put(float(x))  # noqa: E731  (weak-typed scalars, as jnp.asarray(float) gives)
     return Camera(f(camera.fx), f(camera.fy), f(camera.cx), f(camera.cy),
                   *jax.device_put((np.asarray(R_cb, float), np.asarray(lever_arm, float))))  # fmt: skip
+
+
+def imu_rate_hz(seq) -> float:  # noqa: ANN001
+    """The sequence's IMU rate, Hz (from the median sample interval)."""
+    return float(1.0 / np.median(np.diff(np.asarray(seq.t))))
 
 
 def sequence_noise(seq, *, scale: float = 1.0):  # noqa: ANN001, ANN201
@@ -206,6 +212,7 @@ def prepare(
     blackout: list[tuple[float, float]] | None = None, pad_to: int | None = None, min_triplets: int = 8,
     num_keyframes: int | None = None, min_baseline: float = 0.02, frontend: str | None = None,
     loop_min_age: float = 10.0, cache_dir: str | Path | None = None, progress=None,  # noqa: ANN001
+    noise_model: NoiseModel | None = None,
 ) -> Episode:  # fmt: skip
     """The :class:`~jaxnav.episode.Episode` of one real sequence: keyframes, features,
     schedule, filter inputs and noise, the ground truth at the keyframes (interpolated once,
@@ -223,6 +230,11 @@ def prepare(
     ``updates``: ``"both"`` also schedules loop triplets: for synthetic features by
     landmark id, for images by revisit of the true camera centre (:func:`centre_loop_finder`),
     at least ``loop_min_age`` s apart.
+
+    ``noise_model``: a noise file's model (:mod:`jaxnav.noise_file`) instead of the dataset's
+    sensor figures: its IMU densities (times ``imu_noise_scale``), its pixel σ for this run's
+    feature source (unless ``pixel_sigma``) and its initial-σ scale; refused when it was tuned
+    for another IMU rate.  ``provenance["noise"]`` records the noise used and its source.
     """
     from jaxnav.filter import FilterNoise
     from jaxnav.sim.along import interpolate_truth
@@ -255,7 +267,13 @@ def prepare(
     if features in ("images", "rendered"):
         frontend = frontend or ("klt" if features == "images" else "sift")
     max_features = max_features or default_max_features(features)
-    sigma = pixel_sigma if pixel_sigma is not None else default_pixel_sigma(features, frontend)
+    if noise_model is not None:
+        from jaxnav.noise_file import feature_source
+
+        noise_model.check_rate(imu_rate_hz(seq), f"{seq.name}'s IMU")
+        sigma = pixel_sigma if pixel_sigma is not None else noise_model.pixel_sigma(feature_source(features, frontend))
+    else:
+        sigma = pixel_sigma if pixel_sigma is not None else default_pixel_sigma(features, frontend)
     extra: dict = {
         "keyframe_every": every,
         "keyframe_spacing_s": float(np.median(np.diff(kf_t))) if K > 1 else None,
@@ -328,9 +346,22 @@ def prepare(
     notes += imu_notes
     import jax.numpy as jnp
 
-    noise = FilterNoise(sequence_noise(seq, scale=imu_noise_scale), jnp.asarray(float(sigma)))
-    if seq.imu_noise is None:
+    if noise_model is not None:
+        n = noise_model.imu_noise()
+        imu = n._replace(sigma_a=n.sigma_a * imu_noise_scale, sigma_g=n.sigma_g * imu_noise_scale,
+                         sigma_ba=n.sigma_ba * imu_noise_scale, sigma_bg=n.sigma_bg * imu_noise_scale)  # fmt: skip
+        noise = FilterNoise(imu, jnp.asarray(float(sigma)), float(noise_model.initial_sigma_scale))
+        noise_source = f"file {noise_model.source}" if noise_model.source else "noise model"
+    else:
+        noise = FilterNoise(sequence_noise(seq, scale=imu_noise_scale), jnp.asarray(float(sigma)))
+        noise_source = "dataset sensor figures" if seq.imu_noise is not None else "jaxnav.pipeline defaults"
+    if seq.imu_noise is None and noise_model is None:
         notes.append("IMU noise: no sensor figures in the dataset; jaxnav.pipeline defaults used")
+    extra["noise"] = {
+        "source": noise_source, "imu_noise_scale": float(imu_noise_scale),
+        "pixel_sigma_source": "--pixel-sigma" if pixel_sigma is not None else noise_source,
+        **({"provenance": noise_model.provenance} if noise_model is not None and noise_model.provenance else {}),
+    }  # fmt: skip
     extra.update({
         "pixel_sigma_px": float(sigma), "max_features": int(max_features), "updates": updates,
         "frontend": frontend if features in ("images", "rendered") else None,

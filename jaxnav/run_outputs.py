@@ -4,6 +4,7 @@ method, and the figures of the paper's Figures 5-7 (:func:`plot_figures`)."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -38,6 +39,9 @@ def report_dict(ep: Episode, results: dict[str, MethodResult], extra: dict | Non
             "sigma_g": float(n.sigma_g),
             "sigma_ba": float(n.sigma_ba),
             "sigma_bg": float(n.sigma_bg),
+            "tau_a_s": None if math.isinf(float(n.tau_a)) else float(n.tau_a),  # a random walk
+            "tau_g_s": None if math.isinf(float(n.tau_g)) else float(n.tau_g),
+            "initial_sigma_scale": float(ep.noise.P0_scale),
         },  # fmt: skip
         "initial_sigma": np.sqrt(np.diag(np.asarray(ep.inputs.P0))).tolist(),
         **prov,

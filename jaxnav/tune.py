@@ -42,6 +42,7 @@ from jax import Array
 
 from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, on_host, run_filter, validate
 from jaxnav.ins import nav_error
+from jaxnav.noise_file import IMU_DENSITIES, IMU_TIMES
 from jaxnav.program_cache import persistent_jit
 from jaxnav.types import ImuNoise, NavState
 
@@ -133,15 +134,17 @@ def _log_tau(tau: object) -> Array | None:
 #: the five noise standard deviations (what ``scaled`` and the default tuning move)
 SIGMAS = ("log_accel_noise", "log_gyro_noise", "log_accel_bias_rw", "log_gyro_bias_rw", "log_pixel_sigma")
 
+#: the physical name (unit in the name) of each parameter: the fields of the noise file
+#: (:mod:`jaxnav.noise_file`)
 PHYSICAL_KEYS: dict[str, str] = {
-    "log_accel_noise": "accel_noise_density_m_s2_per_sqrt_hz",
-    "log_gyro_noise": "gyro_noise_density_rad_s_per_sqrt_hz",
-    "log_accel_bias_rw": "accel_bias_random_walk_m_s3_per_sqrt_hz",
-    "log_gyro_bias_rw": "gyro_bias_random_walk_rad_s2_per_sqrt_hz",
+    "log_accel_noise": IMU_DENSITIES[0],
+    "log_gyro_noise": IMU_DENSITIES[1],
+    "log_accel_bias_rw": IMU_DENSITIES[2],
+    "log_gyro_bias_rw": IMU_DENSITIES[3],
     "log_pixel_sigma": "pixel_sigma_px",
     "log_P0_scale": "initial_sigma_scale",
-    "log_tau_a": "accel_bias_correlation_time_s",
-    "log_tau_g": "gyro_bias_correlation_time_s",
+    "log_tau_a": IMU_TIMES[0],
+    "log_tau_g": IMU_TIMES[1],
 }
 
 

@@ -67,6 +67,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     r.add_argument("--descriptor", dest="frontend", choices=FRONTENDS, help=argparse.SUPPRESS)  # old name
     r.add_argument("--loop-min-age", type=float, default=10.0, help="a loop pair is at least this many s older")
     r.add_argument("--imu-noise-scale", type=float, default=1.0, help="multiply the IMU noise densities")
+    r.add_argument("--noise", default=None, metavar="NOISE.JSON",
+                   help="a noise file (jaxnav tune writes one; format: jaxnav.noise_file) instead of the dataset's "
+                   "sensor figures: IMU densities, pixel sigma per front end, initial-sigma scale")  # fmt: skip
     r.add_argument("--groundtruth", default=None, help="ground-truth file overriding the dataset's")
     r.add_argument("--drop-bad-rows", action="store_true", help="drop malformed data rows instead of stopping")
     r.add_argument("--no-timing", action="store_true", help="skip the per-update timing")
@@ -118,6 +121,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     def say(msg: str) -> None:
         print(f"[jaxnav] {msg} ({time.perf_counter() - t0:.1f} s)", flush=True)
 
+    noise_model = None
+    if args.noise is not None:
+        from jaxnav.noise_file import NoiseFileError, read_noise_file
+
+        try:
+            noise_model = read_noise_file(args.noise)
+        except NoiseFileError as e:
+            raise SystemExit(f"jaxnav: --noise: {e}") from None
     try:
         seq, tracks = load_dataset(args.dataset, args.path, drop_bad_rows=args.drop_bad_rows,
                                    groundtruth=args.groundtruth)  # fmt: skip
@@ -128,7 +139,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             args.dataset, seq, features=features, tracks=tracks, start=start, duration=args.duration,
             keyframe_every=args.keyframe_every, max_features=args.max_features, pixel_sigma=args.pixel_sigma,
             seed=args.seed, updates=args.updates, imu_noise_scale=args.imu_noise_scale, progress=say,
-            frontend=args.frontend, loop_min_age=args.loop_min_age,
+            frontend=args.frontend, loop_min_age=args.loop_min_age, noise_model=noise_model,
         )  # fmt: skip
     except (ValueError, OSError) as e:  # PipelineError, the readers' DataError, a missing file
         raise SystemExit(f"jaxnav: {e}") from None

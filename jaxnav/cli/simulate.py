@@ -78,6 +78,17 @@ def _simulate_filter(  # noqa: ANN001
     from jaxnav import plots
     from jaxnav.experiments import monte_carlo_filter
 
+    noise, noise_report = None, {"source": "the simulation's own (the true noise of the preset)"}
+    if getattr(args, "noise", None):
+        from jaxnav.noise_file import NoiseFileError, read_noise_file
+
+        try:
+            model = read_noise_file(args.noise)
+            model.check_rate(cfg.imu_rate_hz, f"preset {cfg.name!r}")
+            noise = model.filter_noise("synthetic")
+        except NoiseFileError as e:
+            raise SystemExit(f"jaxnav: --noise: {e}") from None
+        noise_report = model.report()
     out = _out_folder(args, cfg.name)
     t0 = time.perf_counter()
     world = build_world(cfg)
@@ -94,7 +105,7 @@ def _simulate_filter(  # noqa: ANN001
     seeds = np.arange(args.seed, args.seed + args.runs)
     smooth = bool(getattr(args, "smooth", False))
     stats = monte_carlo_filter(cfg, seeds, methods, modes, workers=args.workers, progress=progress,
-                               batched=getattr(args, "batched", False), smooth=smooth)  # fmt: skip
+                               batched=getattr(args, "batched", False), smooth=smooth, noise=noise)  # fmt: skip
     files = ["report.json"]
     results: dict[str, dict[str, dict]] = {}
     t_kf = np.asarray(sch.kf_t)
@@ -138,6 +149,7 @@ def _simulate_filter(  # noqa: ANN001
         "sequential_triplets": int(sch.seq_valid.sum()),
         "loop_triplets": int(sch.loop_valid.sum()),
         "nees_dof": 15,
+        "noise": noise_report,
         "modes": results,
         "config": dataclasses.asdict(cfg),
         "compile_cache_dir": cache,
@@ -187,6 +199,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="update mode: sequential triplets, loop triplets (sequential in the first pass), or both",
     )
     s.add_argument("--workers", type=int, default=2, help="worker processes for the filter runs (default 2)")
+    s.add_argument("--noise", default=None, metavar="NOISE.JSON",
+                   help="the filter's noise from a noise file (jaxnav.noise_file; pixel sigma 'synthetic') instead "
+                   "of the simulation's true noise")  # fmt: skip
     s.add_argument("--smooth", action="store_true",
                    help="also smooth the sequential-mode runs (RTS over the cloned state, MATH.md §16): "
                    "modes.sequential.<m>.smoothed in report.json, '<m> smoothed' curves in the figures")  # fmt: skip
