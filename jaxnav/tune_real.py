@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -118,6 +118,19 @@ def pad_intervals(inputs: FilterInputs, L: int) -> FilterInputs:
     return inputs._replace(dts=pad(inputs.dts), gyro=pad(inputs.gyro), accel=pad(inputs.accel))
 
 
+def intervals(seg: Segment) -> int:
+    """IMU steps per keyframe interval of a segment's filter inputs."""
+    inp = seg.episode.inputs
+    return int(inp.dts.shape[0]) // (int(inp.schedule.do_seq.shape[0]) - 1)
+
+
+def pad_segments(segments: list[Segment], L: int) -> list[Segment]:
+    """Segments with at most ``L`` IMU steps per interval padded to ``L`` (:func:`pad_intervals`),
+    so that they share one compiled filter; longer ones as they are."""
+    return [Segment(s.label, replace(s.episode, inputs=pad_intervals(s.episode.inputs, L))) if intervals(s) <= L else s
+            for s in segments]  # fmt: skip
+
+
 def stack_segments(segments: list[Segment]) -> tuple[FilterInputs, NavState]:
     """The training batch: every segment's filter inputs (IMU intervals padded to the longest)
     and keyframe truth positions, stacked on axis 0 (refused when the shapes differ otherwise)."""
@@ -129,9 +142,8 @@ def stack_segments(segments: list[Segment]) -> tuple[FilterInputs, NavState]:
     shapes = {(s.episode.inputs.schedule.seq_uv.shape) for s in segments}
     if len(shapes) > 1:
         raise ValueError(f"segments with different keyframe or feature-slot counts: {sorted(shapes)}")
-    L = max(int(s.episode.inputs.dts.shape[0]) // (int(s.episode.inputs.schedule.do_seq.shape[0]) - 1)
-            for s in segments)  # fmt: skip
-    inputs = stack_inputs([pad_intervals(s.episode.inputs, L) for s in segments])
+    L = max(intervals(s) for s in segments)
+    inputs = stack_inputs([s.episode.inputs for s in pad_segments(segments, L)])
     K = int(segments[0].episode.inputs.schedule.do_seq.shape[0])
     z = jnp.zeros((K, 3))
     truth = stack_inputs([NavState(jnp.asarray(s.episode.truth_p), z, jnp.zeros((K, 3, 3)), z, z) for s in segments])
@@ -191,6 +203,6 @@ def geometric_mean_ratio(after: list[float | None], before: list[float | None]) 
 
 
 __all__ = [
-    "IMU_FREE", "Segment", "default_trainable", "geometric_mean_ratio", "pad_intervals",
+    "IMU_FREE", "Segment", "default_trainable", "geometric_mean_ratio", "intervals", "pad_intervals", "pad_segments",
     "real_segments", "segment_errors", "stack_segments", "start_params", "tuned_model",
 ]  # fmt: skip

@@ -64,3 +64,21 @@ def full_world():
     """The whole 215 s paper-loop world (built once, about 3 s)."""
     w = build_world(get_preset("paper-loop"))
     return w, world_arrays(w)
+
+
+#: the test files by their measured cold cost on 2 cores, heaviest first (README, "Tests"):
+#: ``-n 2 --dist loadfile`` hands whole files to the workers in collection order, so the long
+#: files start first and the short ones fill in at the end (longest-processing-time-first
+#: scheduling) instead of the alphabetical order leaving the heaviest for last
+HEAVY_FIRST = (
+    "test_tune_cli.py", "test_tune.py", "test_tune_gradients.py", "test_filter_consistency.py", "test_batch.py",
+    "test_loop_anchors.py", "test_linearization.py", "test_constraints.py", "test_run_e2e.py", "test_pipeline.py",
+    "test_smooth.py", "test_analytic.py", "test_validate.py", "test_notebooks.py", "test_iekf.py", "test_cli.py",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Order the collected tests by :data:`HEAVY_FIRST` (a stable sort: within a file, and
+    among the files not listed, which come after, the order stays as collected)."""
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda it: rank.get(Path(str(it.fspath)).name, len(HEAVY_FIRST)))

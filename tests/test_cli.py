@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -54,11 +55,23 @@ def test_simulate_end_to_end(tmp_path):
 
 
 def test_simulate_filter_monte_carlo(tmp_path):
-    """``--method ins,trifocal --mode sequential`` on 2 worker processes: report fields,
-    trajectory CSV and the Figure-3 style PNG; the trifocal filter beats INS only."""
+    """``--method ins,trifocal --mode sequential --smooth --noise FILE`` on 2 worker processes:
+    report fields, trajectory CSV and the Figure-3 style PNG; the trifocal filter beats INS
+    only.  The noise file doubles the true pixel σ (1 px): the innovations then fall to about
+    a quarter of their predicted variance in the pixel part, so NIS/dof < 0.5 (near 1 with the
+    true noise) shows the file reached the filter.  The smoother's entry is there, and its
+    final error is the filter's own (an RTS pass ends on the filter's last posterior)."""
+    from jaxnav.experiments import filter_noise
+    from jaxnav.noise_file import from_physical, write_noise_file
+    from jaxnav.sim import get_preset
+    from jaxnav.tune import NoiseParams
+
+    phys = NoiseParams.from_noise(filter_noise(get_preset("paper-loop"))).physical()
+    noise = write_noise_file(tmp_path / "noise.json", from_physical(phys, {"synthetic": 2.0 * phys["pixel_sigma_px"]},
+                                                                     rate_hz=200.0))  # fmt: skip
     out = tmp_path / "mc"
     r = _run(["simulate", "--method", "ins,trifocal", "--mode", "sequential", "--duration", "6", "--runs", "2",
-              "--workers", "2", "--out", str(out)], tmp_path)  # fmt: skip
+              "--workers", "2", "--smooth", "--noise", str(noise), "--out", str(out)], tmp_path)  # fmt: skip
     assert r.returncode == 0, r.stderr
     rep = json.loads((out / "report.json").read_text())
     res = rep["modes"]["sequential"]
@@ -72,6 +85,14 @@ def test_simulate_filter_monte_carlo(tmp_path):
     assert (out / "monte_carlo_sequential.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = np.genfromtxt(out / "trajectory_sequential_trifocal.csv", delimiter=",", names=True)
     assert len(rows) == 13
+    assert rep["noise"]["source"] == f"file {noise}" and rep["noise"]["pixel_sigma_px"] == {"synthetic": 2.0}
+    assert res["trifocal"]["nis_per_dof_mean"] < 0.5
+    sm = res["trifocal"]["smoothed"]
+    assert sm["runs"] == 2 and sm["all_finite"] is True
+    assert sm["final_position_error_m"] == pytest.approx(res["trifocal"]["final_position_error_m"], rel=1e-9)
+    assert "trifocal smoothed" in r.stdout
+    r = _run(["simulate", "--noise", str(tmp_path / "none.json"), "--out", str(tmp_path / "n")], tmp_path)
+    assert r.returncode != 0 and "none.json: cannot read the noise file" in r.stderr
 
 
 def test_simulate_bad_arguments(tmp_path):
@@ -81,27 +102,3 @@ def test_simulate_bad_arguments(tmp_path):
     assert r.returncode != 0 and "--runs must be at least 1" in r.stderr
     r = _run(["simulate", "--method", "kalman", "--out", str(tmp_path / "z")], tmp_path)
     assert r.returncode != 0 and "--method 'kalman'" in r.stderr
-
-
-def test_tune_end_to_end(tmp_path):
-    """``jaxnav tune mems-loop``: per-step progress, report keys in physical units with the true
-    values, loss CSV/PNG, held-out metrics for the initial, tuned and true noise; the NLL falls
-    from the 5x start (Adam moves every log-σ by about the learning rate per step)."""
-    out = tmp_path / "tune"
-    r = _run(["tune", "mems-loop", "--duration", "3", "--runs", "1", "--holdout", "1", "--steps", "3",
-              "--out", str(out)], tmp_path)  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    assert "step 3/3" in r.stdout and "tuned/true" in r.stdout
-    rep = json.loads((out / "report.json").read_text())
-    keys = set(rep["true_noise"])
-    assert keys == set(rep["initial_noise"]) == set(rep["tuned_noise"]) and "pixel_sigma_px" in keys
-    assert rep["initial_noise"]["pixel_sigma_px"] == 5 * rep["true_noise"]["pixel_sigma_px"]
-    assert rep["tuned_noise"]["pixel_sigma_px"] < rep["initial_noise"]["pixel_sigma_px"]
-    assert rep["loss_final"] < rep["loss_initial"] and rep["skipped_steps"] == []
-    for which in ("initial", "tuned", "true"):
-        assert rep["held_out"][which]["all_finite"] is True
-    rows = np.genfromtxt(out / "loss.csv", delimiter=",", names=True)
-    assert len(rows) == 3 and np.all(rows["finite"] == 1)
-    assert (out / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    bad = _run(["tune", "mems-loop", "--loss", "mse", "--out", str(tmp_path / "b")], tmp_path)
-    assert bad.returncode != 0 and "loss must be one of" in bad.stderr

@@ -255,6 +255,8 @@ def cmd_tune_real(args: argparse.Namespace) -> int:
     from jaxnav.tune_real import (
         default_trainable,
         geometric_mean_ratio,
+        intervals,
+        pad_segments,
         real_segments,
         segment_errors,
         stack_segments,
@@ -282,6 +284,8 @@ def cmd_tune_real(args: argparse.Namespace) -> int:
                  count=args.segments, start=start, seed=args.seed, progress=say, **kw)]  # fmt: skip
         held = [s for p in (args.holdout or []) for s in real_segments(args.target, p, segment_s=args.segment,
                 count=args.segments, start=start, seed=args.seed + 100, progress=say, **kw)]  # fmt: skip
+        L = -(-max(intervals(s) for s in train) // 4) * 4  # rounded up: fewer distinct programs across runs
+        train, held = pad_segments(train, L), pad_segments(held, L)  # one compiled filter for the before/after
         inputs, truth = stack_segments(train)
     except (ValueError, OSError) as e:  # PipelineError, NoiseFileError, a reader's DataError
         raise SystemExit(f"jaxnav: {e}") from None
