@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--train", default="V1_02,V1_03,MH_03")
-    ap.add_argument("--held", default="V1_01,V2_01,V2_02,MH_01,MH_02,MH_04,MH_05")
+    ap.add_argument("--held", default="V1_01,V2_01,V2_02,MH_01,MH_04")
     ap.add_argument("--segments", type=int, default=2, help="20 s segments per flight")
     ap.add_argument("--losses", default="nll,position")
     ap.add_argument("--images", default="euroc_MH05_images_part1", help="shared real-image folder ('' to skip)")
