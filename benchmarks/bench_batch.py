@@ -51,8 +51,8 @@ def _child(args: argparse.Namespace) -> None:
     configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
     from jaxnav.batch import run_many
     from jaxnav.experiments import filter_noise, simulated_batch
-    from jaxnav.filter import FilterConfig
     from jaxnav.sim import get_preset
+    from jaxnav.types import FilterConfig
 
     cfg = get_preset("paper-loop").replace(duration=args.duration)
     batches = [int(b) for b in args.batches.split(",")]

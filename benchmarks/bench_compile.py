@@ -19,15 +19,16 @@ import time
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ["JAXNAV_CACHE_DIR"] = "off"
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax()
 
-import jax  # noqa: E402
+import jax
 
-from jaxnav.experiments import filter_inputs, filter_noise  # noqa: E402
-from jaxnav.filter import FilterConfig, _run_filter, validate  # noqa: E402
-from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays  # noqa: E402
+from jaxnav.experiments import filter_inputs, filter_noise
+from jaxnav.filter import _run_filter, validate
+from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
+from jaxnav.types import FilterConfig
 
 CONFIGS = {
     "ins": FilterConfig(method="ins"),

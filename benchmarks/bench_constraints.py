@@ -17,23 +17,23 @@ import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+from jaxnav.jax_setup import set_cpu_flags
 
 set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
-import jax  # noqa: E402
+import jax
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from jaxnav import measurement_jacobians, trifocal_residual  # noqa: E402
-from jaxnav.constraints import residual_and_jacobians  # noqa: E402
-from tests.geometry import config  # noqa: E402
-from tests.reference.numpy_filter import trifocal4  # noqa: E402
+from jaxnav import measurement_jacobians, trifocal_residual
+from jaxnav.constraints import residual_and_jacobians
+from tests.geometry import config
+from tests.reference.numpy_filter import trifocal4
 
 
 def numpy_trifocal(p, C, y, R_cb, lever, rows):

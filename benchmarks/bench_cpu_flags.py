@@ -61,9 +61,10 @@ def _child(duration: float, repeats: int, numpy: bool, grad_duration: float) -> 
 
     jax.config.update("jax_enable_x64", True)
     from jaxnav.experiments import filter_inputs, filter_noise, simulate_once
-    from jaxnav.filter import FilterConfig, run_filter, validate
+    from jaxnav.filter import run_filter, validate
     from jaxnav.sim import cached_world, get_preset
     from jaxnav.tune import NoiseParams, nll_loss, stack_inputs
+    from jaxnav.types import FilterConfig
 
     cfg = get_preset("paper-loop").replace(duration=duration)
     world, arrays = cached_world(cfg)

@@ -32,26 +32,29 @@ import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+from jaxnav.jax_setup import set_cpu_flags
 
 set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from jaxnav.experiments import filter_config, filter_inputs, filter_noise, monte_carlo_filter  # noqa: E402
-from jaxnav.filter import FilterConfig, run_filter, triplet_update  # noqa: E402
-from jaxnav.ins import nav_error  # noqa: E402
-from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays  # noqa: E402
-from jaxnav.types import NavState  # noqa: E402
-from tests.reference import numpy_filter as nf  # noqa: E402
+from jaxnav.error_state import nav_error
+from jaxnav.experiments import filter_config, filter_inputs, filter_noise, monte_carlo_filter
+from jaxnav.filter import run_filter, triplet_update
+from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
+from jaxnav.types import (
+    FilterConfig,
+    NavState,
+)
+from tests.reference import numpy_filter as nf
 
 
 def _table(head: tuple, rows: list) -> None:

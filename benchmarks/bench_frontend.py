@@ -22,12 +22,12 @@ import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from jaxnav.camera import PinholeCamera  # noqa: E402
-from jaxnav.datasets import DataError  # noqa: E402
-from jaxnav.vision import (  # noqa: E402
+from jaxnav.camera import PinholeCamera
+from jaxnav.datasets import DataError
+from jaxnav.vision import (
     Frame,
     FrontEnd,
     FrontEndConfig,

@@ -16,20 +16,20 @@ import statistics
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+from jaxnav.jax_setup import set_cpu_flags
 
 set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
-import jax  # noqa: E402
+import jax
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax.numpy as jnp
+import numpy as np
 
-from jaxnav.ins import G0, run_ins  # noqa: E402
-from jaxnav.types import ImuNoise, NavState  # noqa: E402
+from jaxnav.ins import G0, run_ins
+from jaxnav.types import ImuNoise, NavState
 
 
 def numpy_reference(nav0, P0, t, gyro, accel, noise: ImuNoise) -> tuple[np.ndarray, np.ndarray]:

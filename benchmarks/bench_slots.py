@@ -20,13 +20,13 @@ import sys
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax()
 
-from jaxnav.datasets import data_root  # noqa: E402
-from jaxnav.pipeline import prepare, run_method, summarize  # noqa: E402
-from jaxnav.run_data import load_dataset  # noqa: E402
+from jaxnav.datasets import data_root
+from jaxnav.pipeline import prepare, run_method, summarize
+from jaxnav.run_data import load_dataset
 
 METHODS = ("epipolar", "threeview", "trifocal")
 

@@ -28,13 +28,13 @@ import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from jaxnav.datasets import data_root, read_euroc_asl  # noqa: E402
-from jaxnav.run_features import frontend_config  # noqa: E402
-from jaxnav.sim.along import interpolate_truth  # noqa: E402
-from jaxnav.vision import Frame, FrontEnd  # noqa: E402
+from jaxnav.datasets import data_root, read_euroc_asl
+from jaxnav.run_features import frontend_config
+from jaxnav.sim.along import interpolate_truth
+from jaxnav.vision import Frame, FrontEnd
 
 
 def _skew(t: np.ndarray) -> np.ndarray:

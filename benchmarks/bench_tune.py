@@ -26,7 +26,7 @@ import subprocess
 import sys
 import time
 
-from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+from jaxnav.jax_setup import set_cpu_flags
 
 set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
@@ -41,9 +41,9 @@ def _variant(which: str, duration: float) -> dict:
 
     configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
     from jaxnav.experiments import filter_noise, simulated_batch
-    from jaxnav.filter import FilterConfig
     from jaxnav.sim import get_preset
     from jaxnav.tune import NoiseParams, nll_loss
+    from jaxnav.types import FilterConfig
 
     cfg = get_preset("paper-loop").replace(duration=duration)
     _, inputs, _ = simulated_batch(cfg, [0])
@@ -91,9 +91,10 @@ def _crb() -> None:
 
     configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
     from jaxnav.experiments import filter_noise, simulated_batch
-    from jaxnav.filter import FilterConfig, run_filter
+    from jaxnav.filter import run_filter
     from jaxnav.sim import get_preset
     from jaxnav.tune import PHYSICAL_KEYS, NoiseParams, nll_loss
+    from jaxnav.types import FilterConfig
 
     print("Cramér-Rao bound of ln σ from the innovation NLL, per 20 s run (F = Hessian of the total NLL)")
     for name in ("mems-loop", "paper-loop"):

@@ -20,22 +20,22 @@ import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+from jaxnav.jax_setup import set_cpu_flags
 
 set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
-import jax  # noqa: E402
+import jax
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
-import numpy as np  # noqa: E402
+import numpy as np
 
-from jaxnav.iekf import structured_update  # noqa: E402
-from jaxnav.smallmat import mmt, tmm  # noqa: E402
+from jaxnav.iekf import structured_update
+from jaxnav.smallmat import mmt, tmm
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from tests.reference.dense import dense_update  # noqa: E402
+from tests.reference.dense import dense_update
 
 
 def numpy_structured(P, H, z, R):

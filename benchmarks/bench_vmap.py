@@ -31,25 +31,26 @@ import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+from jaxnav.jax_setup import set_cpu_flags
 
 set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import numpy as np
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from benchmarks.bench_filter import _time_jax  # noqa: E402
-from jaxnav.batch import run_many  # noqa: E402
-from jaxnav.experiments import filter_noise, simulated_batch  # noqa: E402
-from jaxnav.filter import FilterConfig, run_filter, validate  # noqa: E402
-from jaxnav.sim import get_preset  # noqa: E402
-from tests.reference import numpy_filter as nf  # noqa: E402
+from benchmarks.bench_filter import _time_jax
+from jaxnav.batch import run_many
+from jaxnav.experiments import filter_noise, simulated_batch
+from jaxnav.filter import run_filter, validate
+from jaxnav.sim import get_preset
+from jaxnav.types import FilterConfig
+from tests.reference import numpy_filter as nf
 
 
 def _timed(f, repeats: int) -> tuple[float, float, object]:  # noqa: ANN001

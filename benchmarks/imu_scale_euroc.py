@@ -22,14 +22,14 @@ import sys
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax()
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from jaxnav.datasets import load_shared_euroc  # noqa: E402
-from jaxnav.pipeline import prepare, run_method  # noqa: E402
+from jaxnav.datasets import load_shared_euroc
+from jaxnav.pipeline import prepare, run_method
 
 FACTORS = (1.0, 2.0, 3.0, 5.0, 10.0)
 

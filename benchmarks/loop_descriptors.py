@@ -30,14 +30,14 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import numpy as np
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
-from jaxnav import pipeline as pl  # noqa: E402
+from jaxnav import pipeline as pl
 
 
 def main() -> None:

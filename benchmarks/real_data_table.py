@@ -22,14 +22,14 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
-from jaxnav import datasets as ds  # noqa: E402
-from jaxnav import pipeline as pl  # noqa: E402
+from jaxnav import datasets as ds
+from jaxnav import pipeline as pl
 
 METHODS = ("ins", "epipolar", "threeview", "trifocal")
 

@@ -21,20 +21,19 @@ import json
 import time
 from pathlib import Path
 
-from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+from jaxnav.jax_setup import set_cpu_flags
 
 set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax()
 
-from jaxnav.filter import FilterConfig  # noqa: E402
-from jaxnav.noise_file import write_noise_file  # noqa: E402
-from jaxnav.tune import PHYSICAL_KEYS, TuneConfig, trainable_mask, tune  # noqa: E402
-from jaxnav.tune_real import (  # noqa: E402
+from jaxnav.noise_file import write_noise_file
+from jaxnav.tune import PHYSICAL_KEYS, TuneConfig, trainable_mask, tune
+from jaxnav.tune_real import (
     IMU_FREE,
     geometric_mean_ratio,
     intervals,
@@ -45,6 +44,7 @@ from jaxnav.tune_real import (  # noqa: E402
     start_params,
     tuned_model,
 )
+from jaxnav.types import FilterConfig
 
 
 def main(argv: list[str] | None = None) -> None:

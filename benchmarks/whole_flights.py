@@ -23,17 +23,17 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-from jaxnav.jax_setup import set_cpu_flags  # noqa: E402
+from jaxnav.jax_setup import set_cpu_flags
 
 set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
 
 
-from jaxnav.jax_setup import configure_jax  # noqa: E402
+from jaxnav.jax_setup import configure_jax
 
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
-from jaxnav import datasets as ds  # noqa: E402
-from jaxnav import pipeline as pl  # noqa: E402
+from jaxnav import datasets as ds
+from jaxnav import pipeline as pl
 
 BEFORE = {"image_points": "measured", "coordinates": "standard", "mean_jacobian": "iterate",
           "joint_gate_probability": None}  # fmt: skip

@@ -15,20 +15,9 @@ from jaxnav.constraints import (
     trifocal_tensor,
     trilinearities,
 )
-from jaxnav.ins import (
-    G0,
-    error_state_F,
-    gravity_vector,
-    inject,
-    integrate_ins,
-    mechanize_step,
-    nav_error,
-    noise_G,
-    normal_gravity,
-    propagate_covariance,
-    run_ins,
-    van_loan,
-)
+from jaxnav.discretize import error_state_F, noise_G, van_loan
+from jaxnav.error_state import inject, nav_error
+from jaxnav.ins import G0, gravity_vector, integrate_ins, mechanize_step, normal_gravity, propagate_covariance, run_ins
 from jaxnav.types import (
     ERROR_STATE_NAMES,
     GroundTruth,

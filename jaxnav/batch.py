@@ -91,7 +91,7 @@ A simulated entry::
      "method": "trifocal", "updates": "sequential"}
 
 optional keys: ``"sim"`` (other :class:`~jaxnav.sim.SimConfig` fields, e.g.
-``{"max_features": 32}``), ``"filter"`` (other :class:`~jaxnav.filter.FilterConfig`
+``{"max_features": 32}``), ``"filter"`` (other :class:`~jaxnav.types.FilterConfig`
 fields), ``"independent_noise"`` (bool, default false).  A real-data entry, e.g.
 
     {"name": "v101", "dataset": "euroc", "path": "V1_01", "duration": 30, "method": "trifocal"}
@@ -118,7 +118,8 @@ from jax import Array
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, run_filter, validate
+from jaxnav.filter import run_filter, validate
+from jaxnav.types import FilterConfig, FilterInputs, FilterNoise, FilterOutput
 
 AXIS = "batch"
 #: the ``vmap`` axis over one device's runs (``strategy="vmap"``; ``FilterConfig.batch_axis``)
@@ -270,10 +271,10 @@ def run_many(
     """Filter a batch of equal-shape sequences (leading axis ``B`` on every input leaf).
 
     Args:
-        inputs: stacked :class:`~jaxnav.filter.FilterInputs` (``jaxnav.tune.stack_inputs``,
+        inputs: stacked :class:`~jaxnav.types.FilterInputs` (``jaxnav.tune.stack_inputs``,
             :func:`pad_sequences` or ``experiments.simulated_batch``).
-        config: static :class:`~jaxnav.filter.FilterConfig` (one for the whole batch).
-        noise: :class:`~jaxnav.filter.FilterNoise`, shared by every run (replicated).
+        config: static :class:`~jaxnav.types.FilterConfig` (one for the whole batch).
+        noise: :class:`~jaxnav.types.FilterNoise`, shared by every run (replicated).
         mesh: 1-D device mesh with axis ``"batch"`` (default :func:`batch_mesh`: all devices).
         strategy: ``"map"`` (each device filters its runs one after another with
             ``lax.map``) or ``"vmap"`` (each device vmaps over its runs, with
@@ -288,7 +289,7 @@ def run_many(
             runs after process ``i − 1``'s), see :func:`to_host`/:func:`local_rows`.
 
     Returns:
-        :class:`~jaxnav.filter.FilterOutput` with the leading axis ``B`` (sharded over the
+        :class:`~jaxnav.types.FilterOutput` with the leading axis ``B`` (sharded over the
         mesh when the batch was split; entries for padding runs are removed).
     """
     if strategy is not None and strategy not in STRATEGIES:

@@ -25,7 +25,7 @@ import numpy as np
 
 from jaxnav.batch import WorkerPool, run_many, to_host
 from jaxnav.episode import Episode, simulated_episode
-from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput
+from jaxnav.types import FilterConfig, FilterInputs, FilterNoise, FilterOutput
 
 
 class NotSupportedError(ValueError):

@@ -1,7 +1,7 @@
 """One sequence ready to filter, whatever its source (issue 16): :class:`Episode`.
 
-An episode holds the filter's :class:`~jaxnav.filter.FilterInputs` (initial state and
-covariance, IMU, camera, schedule of triplets), its :class:`~jaxnav.filter.FilterNoise`, the
+An episode holds the filter's :class:`~jaxnav.types.FilterInputs` (initial state and
+covariance, IMU, camera, schedule of triplets), its :class:`~jaxnav.types.FilterNoise`, the
 truth at the keyframes (interpolated once, where the source has it) and where it came from.
 Two builders make one:
 
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxnav.filter import FilterInputs, FilterNoise
+from jaxnav.types import FilterInputs, FilterNoise
 
 
 @dataclass(frozen=True)
@@ -31,8 +31,8 @@ class Episode:
 
     Attributes:
         name: a label (file names, reports).
-        inputs: the unbatched :class:`~jaxnav.filter.FilterInputs` (``K`` keyframes).
-        noise: the filter's :class:`~jaxnav.filter.FilterNoise`.
+        inputs: the unbatched :class:`~jaxnav.types.FilterInputs` (``K`` keyframes).
+        noise: the filter's :class:`~jaxnav.types.FilterNoise`.
         kf_t: ``(K,)`` keyframe times, s (the source's clock).
         truth_p: ``(K, 3)`` true IMU positions at the keyframes in the navigation frame, m.
         truth_C: ``(K, 3, 3)`` true attitudes ``C_b^n`` at the keyframes.
@@ -94,7 +94,7 @@ def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_
     ``updates``, ``imu_noise_scale``, ...), on ``jaxnav run``'s defaults: ``start`` 0.25 s
     before the motion onset (``None``; a number is seconds after the beginning), features
     synthetic (EqVIO: its tracks); ``provenance["path"]`` is ``path``.  Raises
-    :class:`jaxnav.pipeline.PipelineError` naming the file or field for unusable input."""
+    :class:`jaxnav.run_data.PipelineError` naming the file or field for unusable input."""
     from dataclasses import replace
 
     from jaxnav.pipeline import prepare

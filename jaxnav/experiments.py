@@ -12,20 +12,8 @@ import numpy as np
 from jax import Array
 
 from jaxnav.batch import run_many, to_host
-from jaxnav.filter import (
-    Camera,
-    FilterConfig,
-    FilterInputs,
-    FilterNoise,
-    FilterOutput,
-    FilterReference,
-    make_schedule,
-    on_host,
-    run_filter,
-    update_checks,
-    with_independent_noise,
-)
-from jaxnav.ins import nav_error
+from jaxnav.error_state import nav_error
+from jaxnav.filter import make_schedule, on_host, run_filter, update_checks, with_independent_noise
 from jaxnav.program_cache import persistent_jit
 from jaxnav.sim import (
     SimConfig,
@@ -37,7 +25,7 @@ from jaxnav.sim import (
     simulate_run,
 )
 from jaxnav.tune import stack_inputs
-from jaxnav.types import NavState
+from jaxnav.types import Camera, FilterConfig, FilterInputs, FilterNoise, FilterOutput, FilterReference, NavState
 
 # ---- the vision-aided filter ------------------------------------------------------------------
 
@@ -45,14 +33,14 @@ FILTER_METHODS = ("ins", "epipolar", "threeview", "trifocal")
 
 
 def filter_camera(world: World) -> Camera:
-    """The world's camera as the filter's :class:`~jaxnav.filter.Camera` pytree."""
+    """The world's camera as the filter's :class:`~jaxnav.types.Camera` pytree."""
     from jaxnav.pipeline import filter_camera_from
 
     return filter_camera_from(world.camera, world.R_cb, world.lever_arm)
 
 
 def filter_noise(cfg: SimConfig) -> FilterNoise:
-    """The simulation's true noise as the filter's :class:`~jaxnav.filter.FilterNoise`."""
+    """The simulation's true noise as the filter's :class:`~jaxnav.types.FilterNoise`."""
     return FilterNoise(cfg.imu_noise, jax.device_put(cfg.pixel_sigma))
 
 
@@ -65,7 +53,7 @@ def filter_inputs(
     fresh_noise_key: Array | None = None,
     reference: bool = False,
 ) -> FilterInputs:
-    """:class:`~jaxnav.filter.FilterInputs` of one simulated run (pure JAX in ``run``).
+    """:class:`~jaxnav.types.FilterInputs` of one simulated run (pure JAX in ``run``).
 
     ``fresh_noise_key``: when given, the triplets are built from the clean pixels and every
     update gets its own pixel noise (:func:`~jaxnav.filter.with_independent_noise`), so that

@@ -44,13 +44,11 @@ from jaxnav.discretize import DiscretizationMethod, resolve_method
 from jaxnav.ins import InsCarry, ins_step_accumulate
 from jaxnav.program_cache import persistent_jit
 from jaxnav.types import (
-    METHODS,
     Camera,
     FilterConfig,
     FilterInputs,
     FilterNoise,
     FilterOutput,
-    FilterReference,
     FilterSchedule,
     NavState,
     SmootherTape,
@@ -58,11 +56,19 @@ from jaxnav.types import (
 from jaxnav.update import POSE, Carry, TruthPoints, UpdateInfo, any_run, triplet_update_carry
 
 __all__ = [
-    "METHODS", "Camera", "FilterConfig", "FilterInputs", "FilterNoise", "FilterOutput", "FilterReference",
-    "FilterSchedule", "TripletUpdate", "end_keyframe", "make_anchor",
-    "make_schedule", "on_host", "propagate_anchors", "ring_slots", "run_filter", "triplet_update", "update_checks",
-    "validate", "with_independent_noise",
-]  # fmt: skip
+    "TripletUpdate",
+    "end_keyframe",
+    "make_anchor",
+    "make_schedule",
+    "on_host",
+    "propagate_anchors",
+    "ring_slots",
+    "run_filter",
+    "triplet_update",
+    "update_checks",
+    "validate",
+    "with_independent_noise",
+]
 
 
 def on_host(fn: Callable[..., Any], *xs: Any) -> Any:

@@ -5,7 +5,7 @@
 * Error state (MATH.md §2.2), order and signs: ``δx = (δp, δv, φ, δb_a, δb_g)``, true =
   estimate + error, ``C = Exp(φ) Ĉ``; δp, δv, φ in n, bias errors in b.
 * Continuous error dynamics ``F``, ``G``, ``Q_c``: MATH.md §4.1.
-* Discretization (MATH.md §4.2): :mod:`jaxnav.discretize` (re-exported here): Van Loan, a
+* Discretization (MATH.md §4.2): :mod:`jaxnav.discretize`: Van Loan, a
   series for any bias correlation time, and the closed form for random walks whose coupling
   block the scans multiply by.
 
@@ -27,26 +27,15 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-# the error model's discretization lives in jaxnav.discretize; re-exported here, where it always was
-from jaxnav.discretize import (  # noqa: F401
+from jaxnav.discretize import (
     DiscretizationMethod,
-    TracedCorrelationTimeWarning,
     apply_coupling,
     closed_form_coupling,
     closed_form_noise,
-    closed_form_transition,
-    discretize_series,
-    error_state_F,
-    noise_G,
-    noise_Qc,
     resolve_method,
     step_point,
     step_transition,
-    van_loan,
 )
-
-# the error-state algebra lives in jaxnav.error_state; re-exported here, where it always was
-from jaxnav.error_state import from_indelman_error, inject, nav_error, to_indelman_error  # noqa: F401
 from jaxnav.rotations import so3_exp
 from jaxnav.types import ImuNoise, InsOutput, NavState
 

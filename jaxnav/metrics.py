@@ -12,7 +12,6 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from jaxnav import rotations_np
-from jaxnav.stats import chi2_quantile, nees_band  # noqa: F401  (re-exported: the χ² helpers live in stats)
 
 
 def rmse(x: ArrayLike, axis: int | tuple[int, ...] | None = None) -> Array:

@@ -67,19 +67,15 @@ import numpy as np
 
 from jaxnav.episode import Episode
 from jaxnav.filter import update_checks
-from jaxnav.run_data import (  # noqa: F401  (re-exported: the pipeline's public names)
+from jaxnav.run_data import (
     DATASETS,
-    ImuIntervals,
     PipelineError,
     clean_imu,
     imu_intervals,
-    load_dataset,
     no_calibration_message,
 )
-from jaxnav.run_features import centre_loop_finder, image_triplets, rendered_triplets  # noqa: F401
-from jaxnav.run_keyframes import (  # noqa: F401  (re-exported)
-    KEYFRAME_SPACING_S,
-    SFLY_CAMERA_RATE_HZ,
+from jaxnav.run_features import centre_loop_finder, image_triplets, rendered_triplets
+from jaxnav.run_keyframes import (
     blackout_mask,
     camera_times,
     default_keyframe_every,
@@ -88,7 +84,6 @@ from jaxnav.run_keyframes import (  # noqa: F401  (re-exported)
     motion_onset,
     select_keyframes,
 )
-from jaxnav.run_outputs import plot_figures, report_dict, write_outputs  # noqa: F401
 
 if TYPE_CHECKING:
     from jaxnav.filter import FilterOutput
@@ -140,7 +135,7 @@ def nav_state_at(at, k: int):  # noqa: ANN001, ANN201
 
 
 def filter_camera_from(camera, R_cb: np.ndarray, lever_arm: np.ndarray):  # noqa: ANN001, ANN201
-    """The filter's :class:`~jaxnav.filter.Camera` from a :class:`~jaxnav.camera.PinholeCamera`."""
+    """The filter's :class:`~jaxnav.types.Camera` from a :class:`~jaxnav.camera.PinholeCamera`."""
     import jax
 
     from jaxnav.filter import Camera
@@ -166,13 +161,13 @@ def sequence_noise(seq, *, scale: float = 1.0):  # noqa: ANN001, ANN201
 
 def filter_inputs_from_sequence(seq, kf_times: np.ndarray, schedule, camera, P0: np.ndarray | None = None, *,  # noqa: ANN001
                                 nav0=None, pad_to: int | None = None):  # noqa: ANN001, ANN201  # fmt: skip
-    """:class:`~jaxnav.filter.FilterInputs` of a real sequence.
+    """:class:`~jaxnav.types.FilterInputs` of a real sequence.
 
     Args:
         seq: the :class:`~jaxnav.types.Sequence` (IMU; ground truth for the initial state).
         kf_times: ``(K,)`` keyframe times, s, inside the IMU record.
-        schedule: the :class:`~jaxnav.filter.FilterSchedule` (``K`` keyframes).
-        camera: the filter's :class:`~jaxnav.filter.Camera`.
+        schedule: the :class:`~jaxnav.types.FilterSchedule` (``K`` keyframes).
+        camera: the filter's :class:`~jaxnav.types.Camera`.
         P0: ``(15, 15)``; default :func:`initial_covariance` (bias σ by whether the ground
             truth has biases).
         nav0: initial estimate; default :func:`initial_state` at ``kf_times[0]``.
@@ -476,7 +471,7 @@ def run_method(
     smooth: bool = False,
 ) -> MethodResult:
     """Run one method on prepared inputs (and time its updates, see :func:`time_updates`);
-    ``config``: further :class:`~jaxnav.filter.FilterConfig` fields (e.g. the linearization);
+    ``config``: further :class:`~jaxnav.types.FilterConfig` fields (e.g. the linearization);
     ``smooth``: also smooth the keyframe states (:func:`jaxnav.smooth.smooth`, sequential
     updates only)."""
     import jax
@@ -592,30 +587,18 @@ def run_pipeline(ep: Episode, methods: tuple[str, ...] = METHODS, *, timing: boo
 
 
 __all__ = [
-    "DATASETS",
     "FEATURES",
     "METHODS",
-    "ImuIntervals",
     "MethodResult",
-    "PipelineError",
-    "camera_times",
-    "clean_imu",
     "filter_camera_from",
     "filter_inputs_from_sequence",
-    "imu_intervals",
     "initial_covariance",
     "initial_state",
-    "load_dataset",
-    "motion_onset",
     "nav_state_at",
-    "plot_figures",
     "prepare",
-    "report_dict",
     "run_method",
     "run_pipeline",
-    "select_keyframes",
     "sequence_noise",
     "summarize",
     "time_updates",
-    "write_outputs",
 ]

@@ -1,7 +1,7 @@
 """Keyframes and per-source defaults of ``jaxnav run``: the camera times, which of them are
 keyframes (:data:`KEYFRAME_SPACING_S` apart from the listed frame times), the motion onset
 a run starts from, fault-injection blackouts, and the default slots and image noise per
-feature source.  Used by :func:`jaxnav.pipeline.prepare` (which re-exports these names)."""
+feature source.  Used by :func:`jaxnav.pipeline.prepare`."""
 
 from __future__ import annotations
 

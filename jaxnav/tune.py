@@ -40,11 +40,11 @@ import numpy as np
 import optax
 from jax import Array
 
-from jaxnav.filter import FilterConfig, FilterInputs, FilterNoise, FilterOutput, on_host, run_filter, validate
-from jaxnav.ins import nav_error
+from jaxnav.error_state import nav_error
+from jaxnav.filter import on_host, run_filter, validate
 from jaxnav.noise_file import IMU_DENSITIES, IMU_TIMES
 from jaxnav.program_cache import persistent_jit
-from jaxnav.types import ImuNoise, NavState
+from jaxnav.types import FilterConfig, FilterInputs, FilterNoise, FilterOutput, ImuNoise, NavState
 
 LOSSES = ("nll", "position", "nees")
 
@@ -52,7 +52,7 @@ LOSSES = ("nll", "position", "nees")
 class NoiseParams(NamedTuple):
     """Unconstrained noise parameters: natural logarithms of standard deviations and times.
 
-    Lossless against :class:`~jaxnav.filter.FilterNoise`: ``NoiseParams.from_noise(n).to_noise()``
+    Lossless against :class:`~jaxnav.types.FilterNoise`: ``NoiseParams.from_noise(n).to_noise()``
     gives ``n`` back (every field, the ``P0`` scale and correlation times included), so a
     tuned model is evaluated on held-out data through the same :func:`jaxnav.filter.run_filter`
     path it was tuned on.
@@ -84,14 +84,14 @@ class NoiseParams(NamedTuple):
 
     @classmethod
     def from_noise(cls, noise: FilterNoise) -> NoiseParams:
-        """From the filter's :class:`~jaxnav.filter.FilterNoise` (physical units)."""
+        """From the filter's :class:`~jaxnav.types.FilterNoise` (physical units)."""
         f = lambda x: jnp.log(jnp.asarray(x, dtype=jnp.result_type(float)))  # noqa: E731
         imu = noise.imu
         return cls(f(imu.sigma_a), f(imu.sigma_g), f(imu.sigma_ba), f(imu.sigma_bg), f(noise.pixel_sigma),
                    f(noise.P0_scale), _log_tau(imu.tau_a), _log_tau(imu.tau_g))  # fmt: skip
 
     def to_noise(self) -> FilterNoise:
-        """The :class:`~jaxnav.filter.FilterNoise` these parameters stand for (differentiable)."""
+        """The :class:`~jaxnav.types.FilterNoise` these parameters stand for (differentiable)."""
         e = jnp.exp
         tau = lambda x: math.inf if x is None else e(x)  # noqa: E731
         imu = ImuNoise(e(self.log_accel_noise), e(self.log_gyro_noise), e(self.log_accel_bias_rw),

@@ -59,8 +59,9 @@ def real_segments(
     ``start`` s after the beginning (``None``: 0.25 s before the motion onset); each with the
     same keyframe count (``segment_s`` over the keyframe spacing).  ``prepare_kw`` go to
     :func:`jaxnav.pipeline.prepare` (``features``, ``max_features``, ``noise_model``, ...)."""
-    from jaxnav.pipeline import PipelineError, camera_times, default_keyframe_every, motion_onset, prepare
-    from jaxnav.run_data import load_dataset
+    from jaxnav.pipeline import prepare
+    from jaxnav.run_data import PipelineError, load_dataset
+    from jaxnav.run_keyframes import camera_times, default_keyframe_every, motion_onset
 
     say = progress or (lambda msg: None)
     seq, tracks = load_dataset(dataset, path)

@@ -219,7 +219,7 @@ class FilterConfig:
         second_order_noise: add the second-order image-noise term to ``D R Dᵀ``
             (:func:`jaxnav.linearize.second_order_noise`); ``None``: only for ``rows=4``, whose
             fourth row has nearly no first-order noise.
-        discretization: ``Φ``/``Q_d`` per IMU step (:func:`jaxnav.ins.step_transition`):
+        discretization: ``Φ``/``Q_d`` per IMU step (:func:`jaxnav.discretize.step_transition`):
             ``"auto"`` (default: chosen from the noise by :func:`jaxnav.filter.validate`, the
             closed form for random-walk biases, else the series), ``"closed_form"`` (exact for
             random-walk biases; refused with a finite correlation time), ``"series"`` or

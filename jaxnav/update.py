@@ -60,13 +60,11 @@ from jaxnav.iekf import (
     state_test_threshold,
     whiten,
 )
-from jaxnav.linearize import (  # noqa: F401  (re-exported: step 3 of the update)
+from jaxnav.linearize import (
     Features,
     linearize_features,
-    raw_residual_fn,
     residual_rows,
     retract_pose,
-    sampson_points,
     second_order_noise,
     state_second_order_noise,
 )

@@ -13,9 +13,10 @@ import pytest
 from jaxnav.constraints.analytic import full_jacobians, pose_jacobians, residual_and_pose_jacobians
 from jaxnav.constraints.autodiff import residual_and_jacobians
 from jaxnav.experiments import filter_inputs, filter_noise, simulate_once
-from jaxnav.filter import FilterConfig, run_filter
+from jaxnav.filter import run_filter
 from jaxnav.linearize import raw_residual_fn
 from jaxnav.sim import cached_world, get_preset
+from jaxnav.types import FilterConfig
 from tests.geometry import config
 from tests.test_constraints import _configs
 

@@ -19,9 +19,10 @@ import pytest
 from jaxnav import batch, batch_manifest
 from jaxnav.cli import batch as cli_batch
 from jaxnav.experiments import filter_noise, simulated_batch
-from jaxnav.filter import FilterConfig, run_filter
+from jaxnav.filter import run_filter
 from jaxnav.run_data import PipelineError
 from jaxnav.sim import get_preset
+from jaxnav.types import FilterConfig
 
 # tiny shapes keep the compiles short; the epipolar filter uses the same update code
 # (structured_update: eigh and cholesky) as the trifocal one and compiles in half the time

@@ -9,11 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxnav.error_state import nav_error
 from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth
-from jaxnav.filter import FilterConfig, make_schedule, run_filter
-from jaxnav.ins import nav_error, run_ins
-from jaxnav.metrics import chi2_quantile
+from jaxnav.filter import make_schedule, run_filter
+from jaxnav.ins import run_ins
 from jaxnav.sim import simulate_run
+from jaxnav.stats import chi2_quantile
+from jaxnav.types import FilterConfig
 
 SIM = jax.jit(simulate_run, static_argnames="cfg")
 

@@ -14,11 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxnav.error_state import nav_error
 from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth, run_filter_seeds
-from jaxnav.filter import FilterConfig, run_filter
-from jaxnav.ins import nav_error
+from jaxnav.filter import run_filter
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
 from jaxnav.stats import chi2_quantile, nees_band
+from jaxnav.types import FilterConfig
 
 SIM = jax.jit(simulate_run, static_argnames="cfg")
 CONSISTENT = get_preset("paper-loop").replace(duration=25.0, accel_bias_mg=3.0, init_vel_sigma=0.015)

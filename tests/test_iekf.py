@@ -19,7 +19,7 @@ from jaxnav.iekf import (
     structured_update,
     whiten,
 )
-from jaxnav.metrics import nees_band
+from jaxnav.stats import nees_band
 from tests.reference.dense import dense_update
 
 UPDATE = jax.jit(structured_update, static_argnames=())

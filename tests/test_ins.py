@@ -9,8 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnav import ins
-from jaxnav.metrics import nees_band
+from jaxnav import discretize, error_state, ins
 from jaxnav.rotations import so3_exp
 from jaxnav.sim import (
     get_preset,
@@ -19,6 +18,7 @@ from jaxnav.sim import (
     trajectory_kinematics,
     truth_by_discrete_mechanization,
 )
+from jaxnav.stats import nees_band
 from jaxnav.types import ImuNoise, NavState
 
 NOISE = ImuNoise(sigma_a=2e-3, sigma_g=1.7e-4, sigma_ba=3e-3, sigma_bg=1.9e-5)
@@ -39,14 +39,14 @@ def _nav(seed: int = 0) -> NavState:
 
 def test_van_loan_with_zero_F_is_Q_dt():
     Q = np.diag(np.arange(1.0, 16.0))
-    Phi, Qd = ins.van_loan(jnp.zeros((15, 15)), Q, 0.01)
+    Phi, Qd = discretize.van_loan(jnp.zeros((15, 15)), Q, 0.01)
     np.testing.assert_allclose(np.asarray(Phi), np.eye(15), atol=1e-15)
     np.testing.assert_allclose(np.asarray(Qd), Q * 0.01, rtol=1e-13)
 
 
 def test_van_loan_double_integrator_closed_form():
     q, dt = 0.7, 0.3
-    Phi, Qd = ins.van_loan(jnp.array([[0.0, 1.0], [0.0, 0.0]]), jnp.array([[0.0, 0.0], [0.0, q]]), dt)
+    Phi, Qd = discretize.van_loan(jnp.array([[0.0, 1.0], [0.0, 0.0]]), jnp.array([[0.0, 0.0], [0.0, q]]), dt)
     np.testing.assert_allclose(np.asarray(Phi), [[1, dt], [0, 1]], atol=1e-15)
     ref = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
     np.testing.assert_allclose(np.asarray(Qd), ref, rtol=1e-12)
@@ -56,15 +56,15 @@ def _ins_F_Q(seed: int = 1) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]
     r = np.random.default_rng(seed)
     C = so3_exp(jnp.asarray(r.normal(size=3)))
     f = jnp.asarray(r.normal(size=3) + [0.0, 0.0, 9.8])
-    F = ins.error_state_F(C, f)
-    G = ins.noise_G(C)
-    return C, f, F, G @ ins.noise_Qc(NOISE) @ G.T
+    F = discretize.error_state_F(C, f)
+    G = discretize.noise_G(C)
+    return C, f, F, G @ discretize.noise_Qc(NOISE) @ G.T
 
 
 def test_van_loan_agrees_with_rk4_lyapunov():
     _, _, F, Q = _ins_F_Q()
     dt = 0.5  # a long step, so that every block of Q_d is non-trivial
-    _, Qd = ins.van_loan(F, Q, dt)
+    _, Qd = discretize.van_loan(F, Q, dt)
     P = jnp.zeros((15, 15))
     n = 2000
     h = dt / n
@@ -82,9 +82,9 @@ def test_van_loan_agrees_with_rk4_lyapunov():
 @pytest.mark.parametrize("dt", [0.005, 0.01, 0.5])
 def test_closed_form_and_series_equal_van_loan(dt):
     C, f, F, Q = _ins_F_Q(2)
-    Phi_vl, Qd_vl = ins.van_loan(F, Q, dt)
-    Phi_cf, Qd_cf = ins.closed_form_transition(C, f, dt, NOISE)
-    Phi_s, Qd_s = ins.discretize_series(F, Q, dt)
+    Phi_vl, Qd_vl = discretize.van_loan(F, Q, dt)
+    Phi_cf, Qd_cf = discretize.closed_form_transition(C, f, dt, NOISE)
+    Phi_s, Qd_s = discretize.discretize_series(F, Q, dt)
     scale = float(jnp.abs(Qd_cf).max())
     # Φ: all three exact for random-walk biases (F⁴ = 0), agreement to rounding
     np.testing.assert_allclose(np.asarray(Phi_cf), np.asarray(Phi_vl), atol=1e-13)
@@ -123,12 +123,12 @@ def test_structured_step_equals_dense_products(dt):
     np.testing.assert_array_equal(np.asarray(step.P), 0.5 * (np.asarray(fast.P) + np.asarray(fast.P).T))
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), fast.nav, dense.nav)
     C = 0.5 * (nav.C + dense.nav.C)
-    N = ins.closed_form_coupling(C, C @ (f - nav.ba), jnp.asarray(dt))
+    N = discretize.closed_form_coupling(C, C @ (f - nav.ba), jnp.asarray(dt))
     off = np.asarray(Phi) - np.eye(15)
     np.testing.assert_array_equal(off[0:9, 3:15], np.asarray(N))
     off[0:9, 3:15] = 0.0
     assert not off.any()  # Φ is the identity outside its coupling block
-    np.testing.assert_allclose(np.asarray(ins.apply_coupling(N, Phi_acc)), np.asarray(Phi @ Phi_acc), rtol=0,
+    np.testing.assert_allclose(np.asarray(discretize.apply_coupling(N, Phi_acc)), np.asarray(Phi @ Phi_acc), rtol=0,
                                atol=eps * float(jnp.abs(Phi).max() * jnp.abs(Phi_acc).max()) * 15)  # fmt: skip
 
 
@@ -141,25 +141,25 @@ def test_auto_with_traced_correlation_times_warns_and_takes_the_series():
 
     @jax.jit
     def pick(noise):
-        seen.append(ins.resolve_method(noise))
+        seen.append(discretize.resolve_method(noise))
         return noise.sigma_a
 
-    with pytest.warns(ins.TracedCorrelationTimeWarning, match="closed_form"):
+    with pytest.warns(discretize.TracedCorrelationTimeWarning, match="closed_form"):
         pick(NOISE)
     assert seen == ["series"]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert ins.resolve_method(NOISE) == "closed_form"
-        assert ins.resolve_method(NOISE._replace(tau_a=100.0)) == "series"
+        assert discretize.resolve_method(NOISE) == "closed_form"
+        assert discretize.resolve_method(NOISE._replace(tau_a=100.0)) == "series"
 
 
 def test_gauss_markov_bias_needs_series_or_van_loan():
     gm = NOISE._replace(tau_a=100.0)
-    assert ins.resolve_method(gm) == "series"
+    assert discretize.resolve_method(gm) == "series"
     with pytest.raises(ValueError, match="random-walk"):
-        ins.resolve_method(gm, "closed_form")
+        discretize.resolve_method(gm, "closed_form")
     C, f, _, _ = _ins_F_Q()
-    F = ins.error_state_F(C, f, tau_a=100.0)
+    F = discretize.error_state_F(C, f, tau_a=100.0)
     np.testing.assert_allclose(np.asarray(F[9:12, 9:12]), -np.eye(3) / 100.0)
 
 
@@ -179,12 +179,12 @@ def test_error_model_matches_nonlinear_mechanization():
     ests = _propagate(est, steps, gyro, accel, dt)
     Phi = jnp.eye(15)
     for j in range(steps):
-        Phi_j, _ = ins.step_transition(ests[j], ests[j + 1], accel, dt, NOISE)
+        Phi_j, _ = discretize.step_transition(ests[j], ests[j + 1], accel, dt, NOISE)
         Phi = Phi_j @ Phi
 
     def nonlinear(dx0):
-        true = _propagate(ins.inject(est, dx0), steps, gyro, accel, dt)[-1]
-        return ins.nav_error(true, ests[-1])
+        true = _propagate(error_state.inject(est, dx0), steps, gyro, accel, dt)[-1]
+        return error_state.nav_error(true, ests[-1])
 
     # linear part: the exact Jacobian of the discrete mechanization equals Φ up to the
     # O(dt²) difference between the discrete map and exp(F dt) (per step ≤ dt² |ω|(|f| + 1))
@@ -302,11 +302,13 @@ def test_float32_input_warns():
 def test_inject_and_error_are_inverse_and_indelman_signs():
     est = _nav(5)
     dx = jnp.asarray(np.random.default_rng(6).normal(size=15) * 0.01)
-    np.testing.assert_allclose(np.asarray(ins.nav_error(ins.inject(est, dx), est)), np.asarray(dx), atol=1e-14)
-    ind = ins.to_indelman_error(dx)
+    np.testing.assert_allclose(
+        np.asarray(error_state.nav_error(error_state.inject(est, dx), est)), np.asarray(dx), atol=1e-14
+    )
+    ind = error_state.to_indelman_error(dx)
     np.testing.assert_allclose(np.asarray(ind[0:3]), -np.asarray(dx[0:3]))
     np.testing.assert_allclose(np.asarray(ind[9:12]), -np.asarray(dx[12:15]))  # d = −δb_g first
-    np.testing.assert_allclose(np.asarray(ins.from_indelman_error(ind)), np.asarray(dx))
+    np.testing.assert_allclose(np.asarray(error_state.from_indelman_error(ind)), np.asarray(dx))
 
 
 def test_gravity_helpers():
@@ -344,7 +346,7 @@ def test_propagated_covariance_matches_monte_carlo(short_world):
         out = []
         for c, j in ((c5, half), (c10, n10)):
             truth = NavState(arrays.p[j], arrays.v[j], arrays.C[j], run.ba[j], run.bg[j])
-            out.append((ins.nav_error(truth, c.nav), c.P))
+            out.append((error_state.nav_error(truth, c.nav), c.P))
         return out
 
     keys = jax.vmap(jax.random.key)(jnp.arange(200))

@@ -2,7 +2,11 @@
 
 * the estimator imports nothing from the sources, results or CLI above it;
 * no module imports a private name (``_x``) of another module, nor a private module of
-  another package.
+  another package;
+* no module re-exports another module's names (issue 34): one import path per name, so a
+  module's ``__all__`` lists only what it defines, and no ``from jaxnav... import`` is kept
+  unused under a ``noqa: F401``.  A package's ``__init__`` (its public face) may collect
+  the names of its modules.
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "jaxnav"
 ESTIMATOR = {"types", "ins", "discretize", "error_state", "constraints", "linearize", "update", "anchors", "iekf",
-             "linalg", "filter", "stats", "rotations", "camera", "smallmat", "program_cache"}  # fmt: skip
+             "linalg", "filter", "stats", "rotations", "camera", "smallmat", "program_cache", "smooth"}  # fmt: skip
 
 
 def _modules() -> dict[str, tuple[ast.Module, str]]:
@@ -65,3 +69,37 @@ def test_no_private_names_across_modules():
                 if n.startswith("_") and not n.startswith("__"):
                     bad.append(f"{name}:{line} imports the private name {mod}.{n}")
     assert not bad, bad
+
+
+def _defined(tree: ast.Module) -> set[str]:
+    """Names a module defines at its top level (functions, classes, assignments)."""
+    out: set[str] = set()
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+            out.add(node.name)
+        elif isinstance(node, ast.Assign):
+            out |= {t.id for t in node.targets if isinstance(t, ast.Name)}
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            out.add(node.target.id)
+    return out
+
+
+def test_no_re_export_shims():
+    bad = []
+    for path in sorted(PKG.rglob("*.py")):
+        if path.name == "__init__.py":
+            continue
+        text = path.read_text()
+        tree = ast.parse(text, str(path))
+        for node in tree.body:
+            if isinstance(node, ast.Assign) and any(
+                isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets
+            ):
+                names = [e.value for e in node.value.elts if isinstance(e, ast.Constant)]  # type: ignore[attr-defined]
+                bad += [
+                    f"{path.name}: __all__ lists {n!r}, defined elsewhere" for n in names if n not in _defined(tree)
+                ]
+        for i, line in enumerate(text.splitlines(), 1):
+            if line.lstrip().startswith("from jaxnav") and "noqa: F401" in line:
+                bad.append(f"{path.name}:{i}: an unused jaxnav import kept for re-export")
+    assert not bad, "\n".join(bad)

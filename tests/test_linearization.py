@@ -13,13 +13,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxnav.error_state import nav_error
 from jaxnav.experiments import filter_camera, filter_inputs, filter_noise, keyframe_truth
-from jaxnav.filter import FilterConfig, run_filter, triplet_update
+from jaxnav.filter import run_filter, triplet_update
 from jaxnav.iekf import select
-from jaxnav.ins import nav_error
+from jaxnav.linearize import linearize_features
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
-from jaxnav.types import NavState
-from jaxnav.update import joint_jacobian, joint_spans, linearize_features
+from jaxnav.types import FilterConfig, NavState
+from jaxnav.update import joint_jacobian, joint_spans
 
 SIM = jax.jit(simulate_run, static_argnames="cfg")
 # 3 px and 0.2 s keyframes: the errors-in-variables bias of the measured-point linearization
@@ -143,7 +144,7 @@ def test_invariant_update_equals_standard_to_first_order(bias_setup):
     ε shrinks the difference at least 30× (quadratic: 100×) while the correction shrinks 10×."""
     cfg, cam, P, nav, past_p, past_C, clean, mask = bias_setup
     sig = jnp.asarray(cfg.pixel_sigma)
-    from jaxnav.ins import inject
+    from jaxnav.error_state import inject
 
     e0 = np.array([0.05, -0.03, 0.02, 0.01, 0.02, -0.01, 0.002, -0.001, 0.004, 0, 0, 0, 0, 0, 0])
     out = {}

@@ -14,12 +14,12 @@ import pytest
 
 from jaxnav.anchors import anchor_slots, cross_update, keyframe_anchor_slots, no_anchors
 from jaxnav.experiments import filter_camera, keyframe_truth
-from jaxnav.filter import FilterConfig, end_keyframe, propagate_anchors
+from jaxnav.filter import end_keyframe, propagate_anchors
 from jaxnav.iekf import Information, information_posterior, information_sums, prior_sqrt, whiten
 from jaxnav.linalg import psd_sqrt_checked
 from jaxnav.rotations import so3_exp
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
-from jaxnav.types import FilterSchedule, NavState
+from jaxnav.types import FilterConfig, FilterSchedule, NavState
 from jaxnav.update import (
     POSE,
     Carry,

@@ -4,7 +4,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnav.metrics import chi2_quantile, nees, nees_band, rmse
+from jaxnav.metrics import nees, rmse
+from jaxnav.stats import chi2_quantile, nees_band
 
 
 @pytest.mark.parametrize(

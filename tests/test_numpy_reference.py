@@ -11,8 +11,9 @@ import jax
 import numpy as np
 
 from jaxnav.experiments import filter_inputs, filter_noise
-from jaxnav.filter import FilterConfig, run_filter
+from jaxnav.filter import run_filter
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
+from jaxnav.types import FilterConfig
 from tests.reference import numpy_filter
 
 #: The README's claim: the NumPy reference matches ``run_filter`` to 1e-9 m.  Both are float64

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from jaxnav import pipeline as pl
-from jaxnav import run_outputs
+from jaxnav import run_data, run_features, run_keyframes, run_outputs
 from jaxnav.cli import run as run_cli
 from jaxnav.sim import along
 
@@ -28,7 +28,7 @@ K, L, M = 96, 42, 48
 
 def _prep(dataset: str, path: str, seq=None, **kw):  # noqa: ANN001
     require_data()
-    seq, tracks = pl.load_dataset(dataset, path) if seq is None else (seq, None)
+    seq, tracks = run_data.load_dataset(dataset, path) if seq is None else (seq, None)
     kw.setdefault("keyframe_every", 10 if dataset == "sfly" else 4)
     return pl.prepare(dataset, seq, tracks=tracks, num_keyframes=K, pad_to=L, max_features=M, **kw)
 
@@ -37,7 +37,7 @@ def _prep(dataset: str, path: str, seq=None, **kw):  # noqa: ANN001
 def sfly_seq():
     """The shared 1LoopDown sequence (read once)."""
     require_data()
-    return pl.load_dataset("sfly", "shared")[0]
+    return run_data.load_dataset("sfly", "shared")[0]
 
 
 @pytest.fixture(scope="module")
@@ -130,10 +130,10 @@ def _ins_vs_run_ins(t, gyro, accel, kf_t, ref_t, ref_gyro, ref_accel, pad_to):
     import jax.numpy as jnp
 
     from jaxnav.camera import PinholeCamera
-    from jaxnav.filter import FilterConfig, FilterNoise, FilterSchedule, run_filter
+    from jaxnav.filter import run_filter
     from jaxnav.ins import run_ins
     from jaxnav.rotations import euler_zyx_to_dcm
-    from jaxnav.types import ImuNoise, NavState, Sequence
+    from jaxnav.types import FilterConfig, FilterNoise, FilterSchedule, ImuNoise, NavState, Sequence
 
     seq = Sequence(name="irregular", t=t, gyro=gyro, accel=accel)
     Kk = len(kf_t)
@@ -187,7 +187,7 @@ def test_clean_imu_drops_nan_and_duplicates_and_reports_gaps():
     g2 = np.insert(gyro, 100, gyro[99], axis=0)
     a2 = np.insert(accel, 100, accel[99], axis=0)
     g2[7, 1] = np.nan
-    tc, gc, ac, notes = pl.clean_imu(t2, g2, a2, gap_factor=2.0)
+    tc, gc, ac, notes = run_data.clean_imu(t2, g2, a2, gap_factor=2.0)
     assert len(tc) == len(t) - 1 and np.all(np.diff(tc) > 0) and np.isfinite(gc).all()
     text = " ".join(notes)
     assert "NaN" in text and "duplicates" in text and "gaps" in text
@@ -392,8 +392,9 @@ def eqvio_wrong_matches():
     import jax
     import jax.numpy as jnp
 
-    from jaxnav.filter import FilterConfig, run_filter
+    from jaxnav.filter import run_filter
     from jaxnav.metrics import ate
+    from jaxnav.types import FilterConfig
 
     prep = _prep("eqvio", "shared", features="tracks", start=5.0)
     v = prep.truth_valid
@@ -490,7 +491,7 @@ def test_centre_loop_finder_picks_overlapping_older_pairs():
     centres = np.stack([2 * np.cos(a), 2 * np.sin(a), np.full_like(a, 1.5)], axis=1)
     down = np.diag([1.0, -1.0, -1.0])  # camera z along n's -z
     R_nc = np.repeat(down[None], len(kf_t), axis=0)
-    find = pl.centre_loop_finder(centres, R_nc, kf_t, min_age=10.0, interval=2.0, max_offset=0.35)
+    find = run_features.centre_loop_finder(centres, R_nc, kf_t, min_age=10.0, interval=2.0, max_offset=0.35)
     pairs = {k: find(k) for k in range(2, len(kf_t))}
     loops = {k: p for k, p in pairs.items() if p is not None}
     assert all(kf_t[k] >= 20.0 for k in loops)  # first-pass places are revisited after 20 s
@@ -510,7 +511,7 @@ def test_centre_loop_finder_picks_overlapping_older_pairs():
     side = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
     R_mixed = R_nc.copy()
     R_mixed[kf_t >= 20.0] = side
-    find = pl.centre_loop_finder(centres, R_mixed, kf_t, min_age=10.0)
+    find = run_features.centre_loop_finder(centres, R_mixed, kf_t, min_age=10.0)
     assert all(find(k) is None for k in range(2, len(kf_t)))
 
 
@@ -521,8 +522,9 @@ def test_loop_triplets_need_a_config_that_keeps_keyframes():
     import jax.numpy as jnp
 
     from jaxnav.experiments import filter_inputs, filter_noise
-    from jaxnav.filter import FilterConfig, run_filter
+    from jaxnav.filter import run_filter
     from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
+    from jaxnav.types import FilterConfig
 
     cfg = get_preset("paper-loop").replace(duration=2.0, max_features=8)
     w = build_world(cfg)
@@ -540,9 +542,9 @@ def test_default_keyframe_spacing_follows_the_frame_times():
     20 Hz, 2 at 10 Hz (a folder holding every second 20 Hz frame), and dropped frames do not
     move the median interval."""
     t = np.arange(0.0, 10.0, 0.05)
-    assert pl.default_keyframe_every(np.arange(0.0, 10.0, 0.02)) == 10
-    assert pl.default_keyframe_every(t) == 4
-    assert pl.default_keyframe_every(t[::2]) == 2
+    assert run_keyframes.default_keyframe_every(np.arange(0.0, 10.0, 0.02)) == 10
+    assert run_keyframes.default_keyframe_every(t) == 4
+    assert run_keyframes.default_keyframe_every(t[::2]) == 2
     dropped = np.delete(t, np.arange(5, 200, 17))  # 6 % of the frames missing
-    assert pl.default_keyframe_every(dropped) == 4
-    assert pl.default_keyframe_every(np.array([1.0])) == 1
+    assert run_keyframes.default_keyframe_every(dropped) == 4
+    assert run_keyframes.default_keyframe_every(np.array([1.0])) == 1

@@ -110,7 +110,7 @@ def test_runs_are_reproducible_independent_and_have_the_stated_noise(short_world
     assert abs(px[:, mask].std() / cfg.pixel_sigma - 1) < 0.01
     assert np.all(np.asarray(runs.kf_uv)[:, ~mask] == 0.0)
     # the initial estimate differs from the truth by exactly −δx0
-    from jaxnav.ins import nav_error
+    from jaxnav.error_state import nav_error
     from jaxnav.sim import true_state
 
     e = nav_error(true_state(arrays, r1, 0), r1.nav0)

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
+from jaxnav.error_state import nav_error
 from jaxnav.experiments import filter_inputs, filter_noise, fresh_noise_key, keyframe_truth, simulate_once
-from jaxnav.filter import FilterConfig, run_filter
-from jaxnav.ins import nav_error
+from jaxnav.filter import run_filter
 from jaxnav.rotations import so3_exp
 from jaxnav.sim import cached_world, get_preset
 from jaxnav.smooth import SmoothingError, imu_rate_trajectory, rts_pass, smooth, transition_augmented
 from jaxnav.stats import nees_band
-from jaxnav.types import NavState, SmootherTape
+from jaxnav.types import FilterConfig, NavState, SmootherTape
 from jaxnav.update import POSE
 
 #: the means of the linear chain are scaled by this, so that Exp/Log (MATH.md §2.2) are linear:

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from jaxnav.experiments import filter_noise, simulated_batch
-from jaxnav.filter import FilterConfig, FilterInputs, FilterOutput
 from jaxnav.program_cache import _code_digest, persistent_jit
 from jaxnav.sim import get_preset
 from jaxnav.tune import (
@@ -26,7 +25,7 @@ from jaxnav.tune import (
     trainable_mask,
     tune,
 )
-from jaxnav.types import NavState
+from jaxnav.types import FilterConfig, FilterInputs, FilterOutput, NavState
 
 MEMS = get_preset("mems-loop")
 NO_GATE = FilterConfig(gate_probability=None)

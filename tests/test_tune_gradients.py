@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from jaxnav.experiments import filter_noise, simulated_batch
-from jaxnav.filter import FilterConfig
 from jaxnav.tune import LOSSES, NoiseParams
+from jaxnav.types import FilterConfig
 
 from .test_tune import MEMS, NO_GATE, _fresh_process, fwd_fn, grad_fn, jvp_fn, losses_fn, vjp_fn
 

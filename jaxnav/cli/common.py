@@ -7,8 +7,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from jaxnav.reports import json_default  # noqa: F401  (the commands' JSON encoder)
-
 
 def configure_jax(args: object | None = None) -> str | None:
     """:func:`jaxnav.jax_setup.configure_jax` with the command's ``--no-compile-cache``

@@ -17,12 +17,12 @@ from jaxnav.cli.common import (
     add_cache_argument,
     build_world,
     configure_jax,
-    json_default,
     prepare_out,
     preset,
     preset_names,
     print_table,
 )
+from jaxnav.reports import json_default
 
 
 def _out_folder(args: argparse.Namespace, name: str) -> Path:

@@ -21,12 +21,12 @@ from jaxnav.cli.common import (
     add_cache_argument,
     build_world,
     configure_jax,
-    json_default,
     prepare_out,
     preset,
     preset_names,
     print_table,
 )
+from jaxnav.reports import json_default
 
 #: short names of the parameters in the progress lines
 SHORT = {"log_accel_noise": "σa", "log_gyro_noise": "σg", "log_accel_bias_rw": "σba", "log_gyro_bias_rw": "σbg",
@@ -250,7 +250,7 @@ def cmd_tune_real(args: argparse.Namespace) -> int:
     cache = configure_jax(args)
     from jaxnav.experiments import filter_config
     from jaxnav.noise_file import NoiseFileError, git_revision, write_noise_file
-    from jaxnav.pipeline import PipelineError
+    from jaxnav.run_data import PipelineError
     from jaxnav.tune import PHYSICAL_KEYS, tune
     from jaxnav.tune_real import (
         default_trainable,

@@ -32,7 +32,7 @@ Pipeline (all NumPy, nothing traced):
    geometry, MATH.md O19), are not scheduled, so the filter skips them.
 
 :func:`synthetic_along` does all four and returns :class:`AlongTrack`, whose ``schedule`` is
-the filter's :class:`~jaxnav.filter.FilterSchedule` (pixels ``(K, M, 3, 2)`` plus masks).
+the filter's :class:`~jaxnav.types.FilterSchedule` (pixels ``(K, M, 3, 2)`` plus masks).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from jaxnav.sim.world import match_slots
 from jaxnav.types import GroundTruth
 
 if TYPE_CHECKING:
-    from jaxnav.filter import FilterSchedule
+    from jaxnav.types import FilterSchedule
 
 # ---- ground truth at arbitrary times -------------------------------------------------------
 
@@ -256,7 +256,7 @@ def build_schedule(
     centres: np.ndarray | None = None, min_baseline: float = 0.0,
     loop: Callable[[int], tuple[int, int] | None] | None = None, blackout: np.ndarray | None = None,
 ) -> tuple[dict[str, np.ndarray], ScheduleInfo]:  # fmt: skip
-    """Static-shape triplet schedule (NumPy arrays of the :class:`~jaxnav.filter.FilterSchedule`
+    """Static-shape triplet schedule (NumPy arrays of the :class:`~jaxnav.types.FilterSchedule`
     fields, plus :class:`ScheduleInfo`).
 
     Args:
@@ -320,11 +320,11 @@ def build_schedule(
 
 
 def to_filter_schedule(arrays: dict[str, np.ndarray]) -> FilterSchedule:
-    """:class:`~jaxnav.filter.FilterSchedule` (device arrays, one ``device_put``) from
+    """:class:`~jaxnav.types.FilterSchedule` (device arrays, one ``device_put``) from
     :func:`build_schedule`'s arrays."""
     import jax
 
-    from jaxnav.filter import FilterSchedule
+    from jaxnav.types import FilterSchedule
 
     return FilterSchedule(**jax.device_put({k: np.asarray(v) for k, v in arrays.items()}))
 
@@ -384,7 +384,7 @@ class AlongTrack:
         camera, R_cb, lever_arm: the camera used (undistorted pinhole; ``C_c^b``; ``ℓ^b`` m).
         kf_ids, kf_uv, kf_mask: ``(K, M)`` / ``(K, M, 2)`` / ``(K, M)`` keyframe observations
             (noisy pixels).
-        schedule: the filter's :class:`~jaxnav.filter.FilterSchedule`.
+        schedule: the filter's :class:`~jaxnav.types.FilterSchedule`.
         info: :class:`ScheduleInfo`.
         layout: ``"ground"`` or ``"room"``.
     """

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxnav.ins import inject
+from jaxnav.error_state import inject
 from jaxnav.sim.presets import SimConfig
 from jaxnav.sim.world import World, build_world
 from jaxnav.types import NavState

@@ -29,8 +29,8 @@ What it computes, one step at a time in NumPy (float64), nothing traced or compi
   again from the prior).  Only the valid (masked
   in) features are evaluated, which gives the same numbers as JAX's zero-padded slots.
 
-``run_filter_numpy(inputs, noise)`` takes the same :class:`~jaxnav.filter.FilterInputs` and
-:class:`~jaxnav.filter.FilterNoise` (converted to NumPy on entry) and returns a dict with the
+``run_filter_numpy(inputs, noise)`` takes the same :class:`~jaxnav.types.FilterInputs` and
+:class:`~jaxnav.types.FilterNoise` (converted to NumPy on entry) and returns a dict with the
 per-keyframe ``p, v, C, ba, bg`` (after updates), ``P`` ``(K, 15, 15)``, ``nis``, ``dof``,
 ``used`` ``(K,)`` of the sequential updates.
 """
@@ -269,7 +269,7 @@ def structured_update(P: np.ndarray, H: np.ndarray, z: np.ndarray, R: np.ndarray
 
 def _check_config(config: object) -> object:
     if config is None:
-        from jaxnav.filter import FilterConfig
+        from jaxnav.types import FilterConfig
 
         config = FilterConfig()
     want = dict(method="trifocal", rows=3, mode="clone", updates="sequential", normalize_scale=True,
@@ -303,7 +303,7 @@ def invariant_map(p_live: np.ndarray, v_live: np.ndarray, p2: np.ndarray, p1: np
 def run_filter_numpy(inputs, noise, config=None) -> dict[str, np.ndarray]:  # noqa: ANN001
     """The default-configuration filter on ``FilterInputs`` (see the module docstring).
 
-    ``config``: a :class:`~jaxnav.filter.FilterConfig` (only its gate probability,
+    ``config``: a :class:`~jaxnav.types.FilterConfig` (only its gate probability,
     iterations and consensus rounds may differ from the defaults); ``None`` means
     ``FilterConfig()``.
     """
