@@ -83,6 +83,8 @@ def per_method(w, arrays, run, noise, repeats: int) -> None:  # noqa: ANN001
     for mode in ("sequential", "loop"):
         inputs = filter_inputs(w, arrays, run, mode)
         for method in ("ins", "epipolar", "threeview", "trifocal"):
+            if method == "ins" and mode != "sequential":
+                continue  # INS only does not depend on the mode (and runs no loop triplets)
             fc = filter_config(method, mode)
             first, med, _, _ = _time_jax(lambda inputs=inputs, fc=fc: run_filter(inputs, fc, noise), repeats)
             base = med if method == "ins" and base is None else base

@@ -25,8 +25,9 @@ from jaxnav.jax_setup import configure_jax
 configure_jax()
 
 from jaxnav.datasets import data_root
-from jaxnav.pipeline import prepare, run_method, summarize
+from jaxnav.pipeline import prepare, run_method
 from jaxnav.run_data import load_dataset
+from jaxnav.run_outputs import summarize
 
 METHODS = ("epipolar", "threeview", "trifocal")
 

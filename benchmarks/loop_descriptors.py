@@ -38,6 +38,7 @@ from jaxnav.jax_setup import configure_jax
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import pipeline as pl
+from jaxnav.run_outputs import summarize
 
 
 def main() -> None:
@@ -70,9 +71,9 @@ def main() -> None:
             "matches_per_loop_triplet_mean": float(loop_n.mean()) if len(loop_n) else 0.0,
             "matches_per_loop_triplet_min": int(loop_n.min()) if len(loop_n) else 0,
             "loop_features_kept_by_gate": float(loop_used.sum() / max(loop_n.sum(), 1)),
-            "ate_sequential_m": pl.summarize(prep, seq_only)["ate_rmse_m"],
-            "ate_with_loops_m": pl.summarize(prep, both)["ate_rmse_m"],
-            "final_error_with_loops_m": pl.summarize(prep, both)["final_position_error_m"],
+            "ate_sequential_m": summarize(prep, seq_only)["ate_rmse_m"],
+            "ate_with_loops_m": summarize(prep, both)["ate_rmse_m"],
+            "final_error_with_loops_m": summarize(prep, both)["final_position_error_m"],
             "prepare_s": t_prep,
         }
         rows[desc] = row

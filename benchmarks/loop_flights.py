@@ -33,6 +33,7 @@ configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds
 from jaxnav import pipeline as pl
+from jaxnav.run_outputs import summarize
 
 
 def cases() -> list[tuple[str, str]]:
@@ -64,12 +65,12 @@ def main() -> None:
             continue
         loops = int(both.inputs.schedule.do_loop.sum())
         row: dict = {"seconds": float(seq_prep.kf_t[-1] - seq_prep.kf_t[0]), "loop_triplets": loops}
-        row["ins"] = pl.summarize(seq_prep, pl.run_method(seq_prep, "ins", timing=False))["ate_rmse_m"]
-        row["sequential"] = pl.summarize(seq_prep, pl.run_method(seq_prep, "trifocal", timing=False))["ate_rmse_m"]
+        row["ins"] = summarize(seq_prep, pl.run_method(seq_prep, "ins", timing=False))["ate_rmse_m"]
+        row["sequential"] = summarize(seq_prep, pl.run_method(seq_prep, "trifocal", timing=False))["ate_rmse_m"]
         for prior in ("independent", "schmidt"):
             if loops:
                 r = pl.run_method(both, "trifocal", timing=False, config={"loop_prior": prior})
-                row[prior] = pl.summarize(both, r)["ate_rmse_m"]
+                row[prior] = summarize(both, r)["ate_rmse_m"]
             else:
                 row[prior] = None
         rows[name] = row

@@ -30,6 +30,7 @@ configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds
 from jaxnav import pipeline as pl
+from jaxnav.run_outputs import summarize
 
 METHODS = ("ins", "epipolar", "threeview", "trifocal")
 
@@ -56,7 +57,7 @@ def main() -> None:
             continue
         name = f"{dataset} {seq.name}" + (f" ({features})" if features != "synthetic" else "")
         res = {m: pl.run_method(prep, m, timing=(m == "trifocal"), max_timed=40) for m in METHODS}
-        summ = {m: pl.summarize(prep, r) for m, r in res.items()}
+        summ = {m: summarize(prep, r) for m, r in res.items()}
         rows[name] = {
             "seconds": float(prep.kf_t[-1] - prep.kf_t[0]),
             "triplets_scheduled": int(np.asarray(prep.inputs.schedule.do_seq).sum()),

@@ -34,6 +34,7 @@ configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds
 from jaxnav import pipeline as pl
+from jaxnav.run_outputs import summarize
 
 BEFORE = {"image_points": "measured", "coordinates": "standard", "mean_jacobian": "iterate",
           "joint_gate_probability": None}  # fmt: skip
@@ -71,11 +72,11 @@ def main() -> None:
             continue
         name = f"{dataset} {seq.name}" + (f" ({features})" if features != "synthetic" else "")
         row: dict = {"seconds": float(prep.kf_t[-1] - prep.kf_t[0]), "keyframes": len(prep.kf_t)}
-        ins = pl.summarize(prep, pl.run_method(prep, "ins", timing=False))
+        ins = summarize(prep, pl.run_method(prep, "ins", timing=False))
         row["ins"] = ins["ate_rmse_m"]
         for m in CONSTRAINTS:
             for label, cfg in (("before", BEFORE), ("after", {})):
-                s = pl.summarize(prep, pl.run_method(prep, m, timing=False, config=cfg))
+                s = summarize(prep, pl.run_method(prep, m, timing=False, config=cfg))
                 row[f"{m}_{label}"] = s["ate_rmse_m"]
                 row[f"{m}_{label}_responses"] = s["joint_test_responses"]
         t, e = row["trifocal_after"], row["epipolar_after"]

@@ -96,10 +96,11 @@ fields), ``"independent_noise"`` (bool, default false).  A real-data entry, e.g.
 
     {"name": "v101", "dataset": "euroc", "path": "V1_01", "duration": 30, "method": "trifocal"}
 
-goes through :func:`jaxnav.episode.real_episode` (``jaxnav run``'s readers and defaults; the
+goes through :func:`jaxnav.pipeline.real_episode` (``jaxnav run``'s readers and defaults; the
 keys ``features``, ``start``, ``updates``, ``seed``, ``imu_noise_scale``, ``max_features``,
 ``pixel_sigma``, ``keyframe_every``, ``frontend`` and ``filter`` as there; ``noise``: a noise
-file, :mod:`jaxnav.noise_file`, also on simulated entries, where it replaces the filter's noise).  Other dataset
+file, :mod:`jaxnav.noise_file`, also on simulated entries, where it replaces the filter's noise;
+``"smooth": true`` adds the keyframe smoother's ``smoothed`` entry to the sequence's report).  Other dataset
 names need a loader registered with :func:`jaxnav.batch_manifest.register_dataset`, else
 they raise :class:`~jaxnav.batch_manifest.NotSupportedError`.
 """

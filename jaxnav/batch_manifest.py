@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from jaxnav.batch import WorkerPool, run_many, to_host
-from jaxnav.episode import Episode, simulated_episode
+from jaxnav.episode import Episode
 from jaxnav.types import FilterConfig, FilterInputs, FilterNoise, FilterOutput
 
 
@@ -88,12 +88,13 @@ def registered_datasets() -> tuple[str, ...]:
     return tuple(_DATASETS)
 
 
-_SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "filter", "independent_noise", "noise"}
+_SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "filter", "independent_noise", "noise",
+             "smooth"}  # fmt: skip
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
 def _sim_sequence(entry: dict) -> LoadedSequence:
-    from jaxnav.experiments import filter_config
+    from jaxnav.experiments import filter_config, simulated_episode
     from jaxnav.sim import get_preset
 
     extra = set(entry) - _SIM_KEYS
@@ -107,7 +108,7 @@ def _sim_sequence(entry: dict) -> LoadedSequence:
         changes["duration"] = float(entry["duration"])
     cfg = cfg.replace(**changes) if changes else cfg
     method, updates = entry.get("method", "trifocal"), entry.get("updates", "sequential")
-    fcfg = filter_config(method, updates, **entry.get("filter", {}))
+    fcfg = _with_smoother(entry, filter_config(method, updates, **entry.get("filter", {})))
     indep = bool(entry.get("independent_noise", False))
     ep = simulated_episode(cfg, int(entry.get("seed", 0)), fcfg.updates, independent_noise=indep, name=entry["name"])
     if "noise" in entry:  # the filter's noise from a noise file (the simulation keeps its own)
@@ -117,6 +118,20 @@ def _sim_sequence(entry: dict) -> LoadedSequence:
         ep = replace(ep, noise=model.filter_noise("synthetic"),
                      provenance={**ep.provenance, "noise": model.report()})  # fmt: skip
     return LoadedSequence(entry, ep, fcfg)
+
+
+def _with_smoother(entry: dict, cfg: FilterConfig) -> FilterConfig:
+    """``"smooth": true``: the filter also keeps the smoother's tape (:mod:`jaxnav.smooth`),
+    refused for a configuration the smoother cannot use, naming the entry."""
+    if not entry.get("smooth", False):
+        return cfg
+    from jaxnav.smooth import SmoothingError, check_smoothable
+
+    try:
+        check_smoothable(cfg, None)
+    except SmoothingError as e:
+        raise ValueError(f"entry {entry['name']!r}: smooth: {e}") from None
+    return cfg.replace(smoother_tape=True)
 
 
 def _noise_model(entry: dict):  # noqa: ANN202
@@ -132,14 +147,15 @@ def _noise_model(entry: dict):  # noqa: ANN202
 #: what a real-data entry may hold besides ``name``, ``dataset`` and ``path``: ``method`` and
 #: ``filter`` (the :class:`FilterConfig`), the rest :func:`jaxnav.pipeline.prepare`'s arguments
 _REAL_KEYS = {"name", "dataset", "path", "method", "filter", "features", "duration", "start", "updates", "seed",
-              "imu_noise_scale", "max_features", "pixel_sigma", "keyframe_every", "frontend", "noise"}  # fmt: skip
+              "imu_noise_scale", "max_features", "pixel_sigma", "keyframe_every", "frontend", "noise",
+              "smooth"}  # fmt: skip
 
 
 def _real_sequence(entry: dict) -> LoadedSequence:
     """A real-data entry ``{"dataset": "euroc", "path": "MH_05", ...}`` through
-    :func:`jaxnav.episode.real_episode`."""
-    from jaxnav.episode import real_episode
+    :func:`jaxnav.pipeline.real_episode`."""
     from jaxnav.experiments import filter_config
+    from jaxnav.pipeline import real_episode
 
     extra = set(entry) - _REAL_KEYS
     if extra:
@@ -147,12 +163,17 @@ def _real_sequence(entry: dict) -> LoadedSequence:
                          f"{sorted(_REAL_KEYS)}")  # fmt: skip
     if "path" not in entry:
         raise ValueError(f"entry {entry['name']!r}: a real-data entry needs a 'path' (a folder, file or 'shared')")
-    kw = {k: entry[k] for k in _REAL_KEYS - {"name", "dataset", "path", "method", "filter", "noise"} if k in entry}
+    kw = {
+        k: entry[k]
+        for k in _REAL_KEYS - {"name", "dataset", "path", "method", "filter", "noise", "smooth"}
+        if k in entry
+    }
     if "noise" in entry:
         kw["noise_model"] = _noise_model(entry)
     if kw.get("start") == "auto":
         kw["start"] = None
     fcfg = filter_config(entry.get("method", "trifocal"), entry.get("updates", "sequential"), **entry.get("filter", {}))
+    fcfg = _with_smoother(entry, fcfg)
     ep = real_episode(entry["dataset"], str(entry["path"]), name=entry["name"], **kw)
     return LoadedSequence(entry, ep, fcfg)
 
@@ -280,8 +301,21 @@ def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: 
             "est_p_m": est.round(6).tolist(),
             "true_p_m": ep.truth_p.round(6).tolist(),
         },  # fmt: skip
+        **({"smoothed": _smoothed_report(s, out)} if out.tape is not None else {}),
         "complete": True,
     }
+
+
+def _smoothed_report(s: LoadedSequence, out: FilterOutput) -> dict:
+    """``smoothed`` of a sequence report: the keyframe smoother's ATE (no alignment, m), final
+    error and positions (:func:`jaxnav.smooth.smooth`)."""
+    from jaxnav.smooth import smooth
+
+    p = np.asarray(smooth(s.config, out).nav.p)
+    ep = s.episode
+    err = np.linalg.norm(p - ep.truth_p, axis=-1)[np.asarray(ep.truth_valid, dtype=bool)]
+    return {"ate_m": float(np.sqrt(np.mean(err**2))), "final_position_error_m": float(err[-1]),
+            "est_p_m": p.round(6).tolist()}  # fmt: skip
 
 
 SUMMARY_COLUMNS = ("name", "source", "keyframes", "imu_steps", "ate_m", "final_position_error_m", "time_s", "status")

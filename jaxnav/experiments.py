@@ -6,12 +6,14 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import numpy as np
 from jax import Array
 
 from jaxnav.batch import run_many, to_host
+from jaxnav.episode import Episode
 from jaxnav.error_state import nav_error
 from jaxnav.filter import make_schedule, on_host, run_filter, update_checks, with_independent_noise
 from jaxnav.program_cache import persistent_jit
@@ -25,16 +27,23 @@ from jaxnav.sim import (
     simulate_run,
 )
 from jaxnav.tune import stack_inputs
-from jaxnav.types import Camera, FilterConfig, FilterInputs, FilterNoise, FilterOutput, FilterReference, NavState
+from jaxnav.types import (
+    METHODS,
+    Camera,
+    FilterConfig,
+    FilterInputs,
+    FilterNoise,
+    FilterOutput,
+    FilterReference,
+    NavState,
+    filter_camera_from,
+)
 
 # ---- the vision-aided filter ------------------------------------------------------------------
-
-FILTER_METHODS = ("ins", "epipolar", "threeview", "trifocal")
 
 
 def filter_camera(world: World) -> Camera:
     """The world's camera as the filter's :class:`~jaxnav.types.Camera` pytree."""
-    from jaxnav.pipeline import filter_camera_from
 
     return filter_camera_from(world.camera, world.R_cb, world.lever_arm)
 
@@ -104,13 +113,13 @@ def filter_config(method: str, updates: str, **kw: object) -> FilterConfig:
 
 
 def check_methods(methods: tuple[str, ...]) -> None:
-    """Raise ``ValueError`` for a method name that is neither one of :data:`FILTER_METHODS`
+    """Raise ``ValueError`` for a method name that is neither one of :data:`METHODS`
     nor ``"<constraint>-ideal"``."""
     for m in methods:
         base = m[: -len(IDEAL)] if m.endswith(IDEAL) else m
-        if base not in FILTER_METHODS or (base == "ins" and m != base):
+        if base not in METHODS or (base == "ins" and m != base):
             raise ValueError(
-                f"unknown method {m!r}; choose from {FILTER_METHODS} or a constraint with the suffix {IDEAL!r} "
+                f"unknown method {m!r}; choose from {METHODS} or a constraint with the suffix {IDEAL!r} "
                 "(its truth-Jacobian reference)"
             )
 
@@ -448,7 +457,7 @@ def _worker(args: tuple) -> dict:
 def monte_carlo_filter(
     cfg: SimConfig,
     seeds: list[int] | np.ndarray,
-    methods: tuple[str, ...] = FILTER_METHODS,
+    methods: tuple[str, ...] = METHODS,
     modes: tuple[str, ...] = ("sequential",),
     *,
     workers: int = 2,
@@ -526,3 +535,20 @@ def monte_carlo_filter(
         for fut in cf.as_completed(futs):
             fold(fut.result(), futs[fut])
     return total
+
+
+def simulated_episode(
+    cfg: Any, seed: int, updates: str = "sequential", *, independent_noise: bool = False, name: str | None = None
+) -> Episode:
+    """Run ``seed`` of the simulation preset ``cfg`` (:class:`~jaxnav.sim.SimConfig`) with the
+    triplets of ``updates`` (``"sequential"``, ``"loop"`` or ``"both"``); ``independent_noise``:
+    every update gets its own image noise (:func:`jaxnav.filter.with_independent_noise`)."""
+    from jaxnav.sim import cached_world
+
+    world, _ = cached_world(cfg)
+    inputs, truth = simulated_inputs(cfg, int(seed), updates, independent_noise=independent_noise)
+    K = int(truth.p.shape[0])
+    prov = {"source": "simulated", "preset": cfg.name, "seed": int(seed), "duration_s": cfg.duration,
+            "updates": updates, "independent_noise": independent_noise}  # fmt: skip
+    return Episode(name or f"{cfg.name}-{seed}", inputs, filter_noise(cfg), np.asarray(world.schedule.kf_t),
+                   np.asarray(truth.p), np.asarray(truth.C), np.ones(K, dtype=bool), prov)  # fmt: skip

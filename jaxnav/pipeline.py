@@ -61,12 +61,11 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from jaxnav.episode import Episode
-from jaxnav.filter import update_checks
 from jaxnav.run_data import (
     DATASETS,
     PipelineError,
@@ -84,13 +83,14 @@ from jaxnav.run_keyframes import (
     motion_onset,
     select_keyframes,
 )
+from jaxnav.run_outputs import summarize
+from jaxnav.types import METHODS, filter_camera_from
 
 if TYPE_CHECKING:
     from jaxnav.filter import FilterOutput
     from jaxnav.noise_file import NoiseModel
     from jaxnav.smooth import SmoothedOutput
 
-METHODS = ("ins", "epipolar", "threeview", "trifocal")
 FEATURES = ("synthetic", "tracks", "images", "rendered")
 
 
@@ -132,17 +132,6 @@ def nav_state_at(at, k: int):  # noqa: ANN001, ANN201
     bg = at.bg[k] if at.bg is not None else z
     # one device_put, not jnp.asarray per array (each loads a one-op program: jaxnav.filter.on_host)
     return NavState(*jax.device_put(tuple(np.asarray(x) for x in (at.p[k], at.v[k], at.C[k], ba, bg))))
-
-
-def filter_camera_from(camera, R_cb: np.ndarray, lever_arm: np.ndarray):  # noqa: ANN001, ANN201
-    """The filter's :class:`~jaxnav.types.Camera` from a :class:`~jaxnav.camera.PinholeCamera`."""
-    import jax
-
-    from jaxnav.filter import Camera
-
-    f = lambda x: jax.device_put(float(x))  # noqa: E731  (weak-typed scalars, as jnp.asarray(float) gives)
-    return Camera(f(camera.fx), f(camera.fy), f(camera.cx), f(camera.cy),
-                  *jax.device_put((np.asarray(R_cb, float), np.asarray(lever_arm, float))))  # fmt: skip
 
 
 def imu_rate_hz(seq) -> float:  # noqa: ANN001
@@ -511,63 +500,6 @@ def run_method(
     return MethodResult(method, out, p, C, err, feats, used, ran, ms, ks, run_s, finite, smoothed, err_s)
 
 
-def summarize(ep: Episode, r: MethodResult) -> dict:
-    """The per-method entry of ``report.json``."""
-    from jaxnav.metrics import ate
-
-    v = ep.truth_valid & np.all(np.isfinite(r.p), axis=1)
-    entry: dict = {"all_finite": r.finite, "keyframes_with_truth": int(v.sum())}
-    if v.sum() >= 3 and r.finite:
-        entry["ate_rmse_m"] = ate(r.p[v], ep.truth_p[v], align="none").rmse
-        entry["ate_rmse_se3_m"] = ate(r.p[v], ep.truth_p[v], align="se3").rmse
-        last = int(np.nonzero(v)[0][-1])
-        entry["final_position_error_m"] = float(r.pos_err[last])
-    else:
-        entry.update(ate_rmse_m=None, ate_rmse_se3_m=None, final_position_error_m=None)
-    n_upd = int(r.ran.sum())
-    entry["updates"] = n_upd
-    ran = np.asarray(r.out.dof) > 0  # (K, 2): the sequential and the loop update of each keyframe
-    entry["sequential_updates"], entry["loop_updates"] = int(ran[:, 0].sum()), int(ran[:, 1].sum())
-    entry["features_per_update_mean"] = float(r.features[r.ran].mean()) if n_upd else 0.0
-    entry["features_used_per_update_mean"] = float(r.used[r.ran].mean()) if n_upd else 0.0
-    if len(r.update_ms):
-        entry["update_time_ms_median"] = float(np.median(r.update_ms))
-        entry["update_time_ms_max"] = float(np.max(r.update_ms))
-    else:
-        entry["update_time_ms_median"] = entry["update_time_ms_max"] = None
-    entry["filter_run_s"] = r.run_s
-    entry.update(update_checks(r.out))
-    if r.smoothed is not None:
-        entry["smoothed"] = smoothed_summary(ep, r)
-    return entry
-
-
-def smoothed_summary(ep: Episode, r: MethodResult) -> dict:
-    """``methods.<m>.smoothed`` of ``report.json``: the smoothed keyframe states' ATE (as the
-    filter's: no alignment, and SE(3)-aligned), final error and ratio to the filter's ATE, and
-    the same ATE of the fixed-lag estimate the clones give (:class:`jaxnav.smooth.SmoothedOutput`)."""
-    from jaxnav.metrics import ate
-
-    assert r.smoothed is not None
-    p = np.asarray(r.smoothed.nav.p)
-    lag = np.asarray(r.smoothed.fixed_lag_p)
-    v = ep.truth_valid & np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(r.p), axis=1)
-    if v.sum() < 3:
-        keys = ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "fixed_lag_ate_rmse_m")
-        return dict.fromkeys(keys)
-    last = int(np.nonzero(v)[0][-1])
-    a = ate(p[v], ep.truth_p[v], align="none").rmse
-    return {
-        "ate_rmse_m": a,
-        "ate_rmse_se3_m": ate(p[v], ep.truth_p[v], align="se3").rmse,
-        "final_position_error_m": float(np.linalg.norm(p[last] - ep.truth_p[last])),
-        "ate_ratio_to_filter": a / max(ate(r.p[v], ep.truth_p[v], align="none").rmse, 1e-300),
-        "fixed_lag_ate_rmse_m": ate(lag[v], ep.truth_p[v], align="none").rmse,
-        "definition": "RTS pass over the filter's cloned state (jaxnav.smooth, MATH.md §16); fixed lag: each keyframe "
-        "as corrected by the updates up to two keyframes later",
-    }
-
-
 def run_pipeline(ep: Episode, methods: tuple[str, ...] = METHODS, *, timing: bool = True,
                  progress=None, smooth: bool = False) -> dict[str, MethodResult]:  # noqa: ANN001  # fmt: skip
     """Every method on the same inputs (``smooth``: and the keyframe smoother after each)."""
@@ -586,11 +518,30 @@ def run_pipeline(ep: Episode, methods: tuple[str, ...] = METHODS, *, timing: boo
     return res
 
 
+def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_kw: Any) -> Episode:
+    """Load ``dataset`` (``euroc``, ``tumvi``, ``sfly`` or ``eqvio``) at ``path`` (a folder or
+    file, or ``shared``/a shared sequence name) and prepare it with
+    :func:`jaxnav.pipeline.prepare` (``prepare_kw``: ``features``, ``duration``, ``start``,
+    ``updates``, ``imu_noise_scale``, ...), on ``jaxnav run``'s defaults: ``start`` 0.25 s
+    before the motion onset (``None``; a number is seconds after the beginning), features
+    synthetic (EqVIO: its tracks); ``provenance["path"]`` is ``path``.  Raises
+    :class:`jaxnav.run_data.PipelineError` naming the file or field for unusable input."""
+    from dataclasses import replace
+
+    from jaxnav.run_data import load_dataset
+
+    prepare_kw.setdefault("start", None)
+    prepare_kw.setdefault("features", "tracks" if dataset == "eqvio" else "synthetic")
+
+    seq, tracks = load_dataset(dataset, path)
+    ep = prepare(dataset, seq, tracks=tracks, **prepare_kw)
+    return replace(ep, name=name or ep.name, provenance={**ep.provenance, "path": str(path)})
+
+
 __all__ = [
+    "real_episode",
     "FEATURES",
-    "METHODS",
     "MethodResult",
-    "filter_camera_from",
     "filter_inputs_from_sequence",
     "initial_covariance",
     "initial_state",
@@ -599,6 +550,5 @@ __all__ = [
     "run_method",
     "run_pipeline",
     "sequence_noise",
-    "summarize",
     "time_updates",
 ]

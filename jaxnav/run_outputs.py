@@ -21,7 +21,6 @@ def report_dict(ep: Episode, results: dict[str, MethodResult], extra: dict | Non
     """The content of ``report.json``: the episode's provenance (dataset, sequence, features
     and the choices of :func:`jaxnav.pipeline.prepare`), its keyframe span and noise, ``extra``
     (e.g. the compilation cache) and one entry per method (:func:`jaxnav.pipeline.summarize`)."""
-    from jaxnav.pipeline import summarize  # the pipeline imports this module
     from jaxnav.types import ImuNoise
 
     n: ImuNoise = ep.noise.imu
@@ -83,3 +82,61 @@ def plot_figures(out: Path, ep: Episode, results: dict[str, MethodResult]) -> li
 
     features = str(ep.provenance.get("features", ep.provenance.get("source", "")))
     return plot_run_figures(out, ep.name, features, ep.kf_t - ep.kf_t[0], results)
+
+
+def summarize(ep: Episode, r: MethodResult) -> dict:
+    """The per-method entry of ``report.json``."""
+    from jaxnav.filter import update_checks
+    from jaxnav.metrics import ate
+
+    v = ep.truth_valid & np.all(np.isfinite(r.p), axis=1)
+    entry: dict = {"all_finite": r.finite, "keyframes_with_truth": int(v.sum())}
+    if v.sum() >= 3 and r.finite:
+        entry["ate_rmse_m"] = ate(r.p[v], ep.truth_p[v], align="none").rmse
+        entry["ate_rmse_se3_m"] = ate(r.p[v], ep.truth_p[v], align="se3").rmse
+        last = int(np.nonzero(v)[0][-1])
+        entry["final_position_error_m"] = float(r.pos_err[last])
+    else:
+        entry.update(ate_rmse_m=None, ate_rmse_se3_m=None, final_position_error_m=None)
+    n_upd = int(r.ran.sum())
+    entry["updates"] = n_upd
+    ran = np.asarray(r.out.dof) > 0  # (K, 2): the sequential and the loop update of each keyframe
+    entry["sequential_updates"], entry["loop_updates"] = int(ran[:, 0].sum()), int(ran[:, 1].sum())
+    entry["features_per_update_mean"] = float(r.features[r.ran].mean()) if n_upd else 0.0
+    entry["features_used_per_update_mean"] = float(r.used[r.ran].mean()) if n_upd else 0.0
+    if len(r.update_ms):
+        entry["update_time_ms_median"] = float(np.median(r.update_ms))
+        entry["update_time_ms_max"] = float(np.max(r.update_ms))
+    else:
+        entry["update_time_ms_median"] = entry["update_time_ms_max"] = None
+    entry["filter_run_s"] = r.run_s
+    entry.update(update_checks(r.out))
+    if r.smoothed is not None:
+        entry["smoothed"] = smoothed_summary(ep, r)
+    return entry
+
+
+def smoothed_summary(ep: Episode, r: MethodResult) -> dict:
+    """``methods.<m>.smoothed`` of ``report.json``: the smoothed keyframe states' ATE (as the
+    filter's: no alignment, and SE(3)-aligned), final error and ratio to the filter's ATE, and
+    the same ATE of the fixed-lag estimate the clones give (:class:`jaxnav.smooth.SmoothedOutput`)."""
+    from jaxnav.metrics import ate
+
+    assert r.smoothed is not None
+    p = np.asarray(r.smoothed.nav.p)
+    lag = np.asarray(r.smoothed.fixed_lag_p)
+    v = ep.truth_valid & np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(r.p), axis=1)
+    if v.sum() < 3:
+        keys = ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "fixed_lag_ate_rmse_m")
+        return dict.fromkeys(keys)
+    last = int(np.nonzero(v)[0][-1])
+    a = ate(p[v], ep.truth_p[v], align="none").rmse
+    return {
+        "ate_rmse_m": a,
+        "ate_rmse_se3_m": ate(p[v], ep.truth_p[v], align="se3").rmse,
+        "final_position_error_m": float(np.linalg.norm(p[last] - ep.truth_p[last])),
+        "ate_ratio_to_filter": a / max(ate(r.p[v], ep.truth_p[v], align="none").rmse, 1e-300),
+        "fixed_lag_ate_rmse_m": ate(lag[v], ep.truth_p[v], align="none").rmse,
+        "definition": "RTS pass over the filter's cloned state (jaxnav.smooth, MATH.md §16); fixed lag: each keyframe "
+        "as corrected by the updates up to two keyframes later",
+    }

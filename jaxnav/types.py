@@ -391,6 +391,16 @@ class Camera(NamedTuple):
     lever_arm: Array
 
 
+def filter_camera_from(camera, R_cb: np.ndarray, lever_arm: np.ndarray):  # noqa: ANN001, ANN201
+    """The filter's :class:`Camera` (intrinsics, ``R_cb``, lever arm ``(3,)`` m in b) from a
+    :class:`~jaxnav.camera.PinholeCamera`."""
+    import jax
+
+    f = lambda x: jax.device_put(float(x))  # noqa: E731  (weak-typed scalars, as jnp.asarray(float) gives)
+    return Camera(f(camera.fx), f(camera.fy), f(camera.cx), f(camera.cy),
+                  *jax.device_put((np.asarray(R_cb, float), np.asarray(lever_arm, float))))  # fmt: skip
+
+
 class FilterNoise(NamedTuple):
     """The noise parameters of :func:`jaxnav.filter.run_filter`, a pytree (differentiable):
     the IMU's continuous-time densities and bias correlation times (:class:`ImuNoise`,

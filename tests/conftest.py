@@ -33,6 +33,23 @@ if os.environ.get("CI", "").lower() == "true":
 from jaxnav.datasets import DataError, data_root  # noqa: E402
 from jaxnav.sim import build_world, get_preset, world_arrays  # noqa: E402
 
+#: XLA's LLVM back end at optimization level 0, for the subprocesses of the tests whose cost is
+#: compiling ``jax.grad`` of the whole filter (the tuning commands, the gradient checks, the
+#: tuning notebook): measured 59 → 41 s for the finite-difference gradient check, while a
+#: run-time-bound test gets slower (test_filter_consistency.py: 112 → 162 s), so only those.
+#: The arithmetic is the same program; the assertions' tolerances come from the math, far
+#: above the rounding-level differences of the generated code.
+COMPILE_BOUND_XLA_FLAG = "--xla_backend_optimization_level=0"
+
+
+def compile_bound_env(env: dict[str, str] | None = None) -> dict[str, str]:
+    """``env`` (default: this process's) for a compile-bound subprocess: OpenBLAS on one
+    thread and :data:`COMPILE_BOUND_XLA_FLAG` added to ``XLA_FLAGS``."""
+    env = dict(os.environ if env is None else env)
+    env["OPENBLAS_NUM_THREADS"] = "1"
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {COMPILE_BOUND_XLA_FLAG}".strip()
+    return env
+
 
 def require_data(sub: str = "") -> Path:
     """The data folder (or a sub-path of it); skip, or fail in CI, when it is missing."""
@@ -75,6 +92,14 @@ HEAVY_FIRST = (
     "test_loop_anchors.py", "test_linearization.py", "test_constraints.py", "test_run_e2e.py", "test_pipeline.py",
     "test_smooth.py", "test_analytic.py", "test_validate.py", "test_notebooks.py", "test_iekf.py", "test_cli.py",
 )  # fmt: skip
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Keep :data:`HEAVY_FIRST`'s order under pytest-xdist: its ``loadscope``/``loadfile``
+    scheduler otherwise re-sorts the files by their number of tests (``--loadscope-reorder``,
+    on by default), which puts the few long tuning tests last."""
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -379,17 +379,19 @@ def test_worker_pool_matches_single_runs(reference) -> None:  # noqa: ANN001
 
 
 def test_manifest_real_data_entries(tmp_path: Path) -> None:
-    """Real-data manifest entries go through :func:`jaxnav.episode.real_episode` (issue 16):
+    """Real-data manifest entries go through :func:`jaxnav.pipeline.real_episode` (issue 16):
     6 s of the shared EuRoC V1_01 (real IMU and ground truth, synthetic features along it),
-    trifocal; the report holds the real keyframes, updates ran, and the filter ends below the
-    ATE of INS only on the same episode."""
-    from jaxnav.episode import real_episode
+    trifocal, with ``"smooth": true``; the report holds the real keyframes, updates ran, and
+    the filter ends below the ATE of INS only on the same episode; the smoother's entry ends
+    on the filter's own last estimate (an RTS pass does); an entry the smoother cannot use
+    (loop updates) is refused naming it."""
+    from jaxnav.pipeline import real_episode
 
     from .conftest import require_data
 
     require_data()
     m = tmp_path / "real.json"
-    entry = {"name": "v101", "dataset": "euroc", "path": "V1_01", "duration": 6}
+    entry = {"name": "v101", "dataset": "euroc", "path": "V1_01", "duration": 6, "smooth": True}
     m.write_text(json.dumps([entry]))
     args = argparse.Namespace(manifest=str(m), out=str(tmp_path / "o"), batch_size=None, devices=None, workers=0)
     assert cli_batch.cmd_batch(args) == 0
@@ -401,3 +403,10 @@ def test_manifest_real_data_entries(tmp_path: Path) -> None:
     ins = np.asarray(run_filter(ep.inputs, FilterConfig(method="ins"), ep.noise).nav.p)
     ate_ins = float(np.sqrt(np.mean(np.sum((ins - ep.truth_p) ** 2, axis=1)[ep.truth_valid])))
     assert r["ate_m"] < ate_ins, (r["ate_m"], ate_ins)
+    sm = r["smoothed"]
+    assert sm["final_position_error_m"] == pytest.approx(r["final_position_error_m"], rel=1e-9)
+    assert sm["ate_m"] < ate_ins and len(sm["est_p_m"]) == r["keyframes"]
+    from jaxnav.batch_manifest import load_sequence
+
+    with pytest.raises(ValueError, match="entry 'lp': smooth: .*updates='sequential'"):
+        load_sequence({"name": "lp", "preset": "paper-loop", "updates": "both", "smooth": True})

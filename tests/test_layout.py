@@ -6,7 +6,9 @@
 * no module re-exports another module's names (issue 34): one import path per name, so a
   module's ``__all__`` lists only what it defines, and no ``from jaxnav... import`` is kept
   unused under a ``noqa: F401``.  A package's ``__init__`` (its public face) may collect
-  the names of its modules.
+  the names of its modules;
+* no import circle between modules, counting the imports inside functions too (only
+  ``TYPE_CHECKING`` blocks are left out: they never run).
 """
 
 from __future__ import annotations
@@ -103,3 +105,48 @@ def test_no_re_export_shims():
             if line.lstrip().startswith("from jaxnav") and "noqa: F401" in line:
                 bad.append(f"{path.name}:{i}: an unused jaxnav import kept for re-export")
     assert not bad, "\n".join(bad)
+
+
+def _graph() -> dict[str, set[str]]:
+    """Module → the package modules it imports (at any depth of its code, except under
+    ``if TYPE_CHECKING:``)."""
+    mods = _modules()
+    out: dict[str, set[str]] = {}
+    for name, (tree, _) in mods.items():
+        skip = {id(m) for n in ast.walk(tree) if isinstance(n, ast.If) and "TYPE_CHECKING" in ast.unparse(n.test)
+                for m in ast.walk(n)}  # fmt: skip
+        deps: set[str] = set()
+        for n in ast.walk(tree):
+            if id(n) in skip:
+                continue
+            if isinstance(n, ast.ImportFrom) and n.module and n.module.startswith("jaxnav") and n.level == 0:
+                for a in n.names:
+                    sub = f"{n.module}.{a.name}"
+                    deps.add(sub if sub in mods else n.module)
+            elif isinstance(n, ast.Import):
+                deps |= {a.name for a in n.names if a.name.startswith("jaxnav")}
+        out[name] = {d for d in deps if d in mods and d != name}
+    return out
+
+
+def test_no_import_circles():
+    graph = _graph()
+    state: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        state[v] = 1
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if state.get(w) == 1:
+                cycles.append([*stack[stack.index(w) :], w])
+            elif w not in state:
+                visit(w)
+        stack.pop()
+        state[v] = 2
+
+    for v in sorted(graph):
+        if v not in state:
+            visit(v)
+    assert not cycles, "import circles: " + "; ".join(" -> ".join(c) for c in cycles)

@@ -19,7 +19,9 @@ import pytest
 from jaxnav import pipeline as pl
 from jaxnav import run_data, run_features, run_keyframes, run_outputs
 from jaxnav.cli import run as run_cli
+from jaxnav.run_outputs import summarize
 from jaxnav.sim import along
+from jaxnav.types import filter_camera_from
 
 from .conftest import require_data
 
@@ -51,7 +53,7 @@ def sfly_ins(sfly):
 
 
 def _ate(prep, r) -> float:
-    return pl.summarize(prep, r)["ate_rmse_m"]
+    return summarize(prep, r)["ate_rmse_m"]
 
 
 # ---- along.py -----------------------------------------------------------------------------
@@ -143,7 +145,7 @@ def _ins_vs_run_ins(t, gyro, accel, kf_t, ref_t, ref_gyro, ref_accel, pad_to):
     nav0 = NavState(jnp.array([1.0, 2.0, 3.0]), jnp.array([0.5, -0.2, 0.1]), euler_zyx_to_dcm(0.1, -0.05, 0.7),
                     jnp.array([0.01, 0.02, -0.03]), jnp.array([1e-3, -2e-3, 5e-4]))  # fmt: skip
     noise = ImuNoise(0.01, 1e-3, 1e-3, 1e-5)
-    cam = pl.filter_camera_from(PinholeCamera(1.0, 1.0, 0.0, 0.0, 2, 2), np.eye(3), np.zeros(3))
+    cam = filter_camera_from(PinholeCamera(1.0, 1.0, 0.0, 0.0, 2, 2), np.eye(3), np.zeros(3))
     inputs, iv, _ = pl.filter_inputs_from_sequence(seq, kf_t, sched, cam, np.eye(15) * 1e-4, nav0=nav0, pad_to=pad_to)
     assert len(set(iv.counts.tolist())) > 1 and (iv.dts == 0).any()  # really unequal, really padded
     out = run_filter(inputs, FilterConfig(method="ins"), FilterNoise(noise, jnp.asarray(1.0)))
@@ -212,7 +214,7 @@ def test_sfly_1loopdown_synthetic_trifocal_and_threeview_beat_ins(sfly, sfly_ins
     assert tri < ins / 20 and tv < ins / 5
     for r in res.values():
         assert r.finite and r.ran.sum() > K / 3
-    e = pl.summarize(sfly, res["trifocal"])
+    e = summarize(sfly, res["trifocal"])
     assert e["update_time_ms_median"] is not None and 0 < e["update_time_ms_median"] <= e["update_time_ms_max"]
 
 

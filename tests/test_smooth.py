@@ -122,7 +122,7 @@ def test_rts_equals_the_dense_batch_solution_on_a_linear_chain():
     least-squares means and the diagonal blocks of the dense inverse, to rounding."""
     K = 9
     tape, prior, post, mean, cov = _linear_chain(K)
-    out = rts_pass(_nav(post * SCALE), _nav(prior * SCALE), _tape(tape, SCALE))
+    out = jax.jit(rts_pass)(_nav(post * SCALE), _nav(prior * SCALE), _tape(tape, SCALE))  # one program
     got = np.concatenate([np.asarray(out.nav.p), np.asarray(out.nav.v), np.zeros((K, 3)), np.asarray(out.nav.ba),
                           np.asarray(out.nav.bg)], axis=1) / SCALE  # fmt: skip
     from jaxnav.rotations import so3_log
@@ -148,9 +148,8 @@ def test_rts_gradient_matches_finite_differences():
         out = rts_pass(nav, _nav(prior * 1e-2), tp._replace(P_post=P_post))
         return jnp.sum(jnp.square(out.nav.p)) + 1e-3 * jnp.sum(out.P_diag)
 
-    check_grads(
-        loss, (jnp.asarray(post[:, :3] * 1e-2), tp.P_post), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5
-    )
+    args = (jnp.asarray(post[:, :3] * 1e-2), tp.P_post)
+    check_grads(jax.jit(loss), args, order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
 
 
 @pytest.fixture(scope="module")

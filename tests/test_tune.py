@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import jax
@@ -26,6 +25,8 @@ from jaxnav.tune import (
     tune,
 )
 from jaxnav.types import FilterConfig, FilterInputs, FilterOutput, NavState
+
+from .conftest import compile_bound_env
 
 MEMS = get_preset("mems-loop")
 NO_GATE = FilterConfig(gate_probability=None)
@@ -86,7 +87,8 @@ def _fresh_process(code: str, timeout: float = 900):  # noqa: ANN202
     """Run ``code`` in a new Python process at the repository root (``subprocess.run``
     result): compiling the big derivative programs late in one long pytest process
     segfaulted XLA:CPU in CI (``backend_compile``) although each passes alone, so the tests
-    that compile ``jax.grad`` of the whole filter do it in a process of their own."""
+    that compile ``jax.grad`` of the whole filter do it in a process of their own (compile-bound:
+    :func:`tests.conftest.compile_bound_env`)."""
     import subprocess
     import sys
     from pathlib import Path
@@ -94,8 +96,8 @@ def _fresh_process(code: str, timeout: float = 900):  # noqa: ANN202
     root = Path(__file__).resolve().parents[1]
     # float64 and the shared compilation cache, as in conftest.py
     code = "from jaxnav.jax_setup import configure_jax\nconfigure_jax()\n" + code
-    return subprocess.run([sys.executable, "-c", code], cwd=root, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"),
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+    return subprocess.run([sys.executable, "-c", code], cwd=root, env=compile_bound_env(), capture_output=True,
+                          text=True, timeout=timeout)  # fmt: skip
 
 
 def _recovery_checks() -> None:

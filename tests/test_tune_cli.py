@@ -13,7 +13,6 @@ cache by the second), and they run in this one file, in order, on one pytest-xdi
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -23,14 +22,14 @@ import pytest
 
 from jaxnav.noise_file import read_noise_file
 
-from .conftest import require_data
+from .conftest import compile_bound_env, require_data
 
 ROOT = Path(__file__).resolve().parents[1]
 NB = ROOT / "notebooks"
 
 
 def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    env = compile_bound_env()  # the tuning commands compile jax.grad of the whole filter
     return subprocess.run([sys.executable, "-m", "jaxnav.cli", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=900)  # fmt: skip
 
@@ -97,7 +96,7 @@ def test_noise_tuning_notebook_runs():
     from .conftest import require_data
 
     require_data()
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    env = compile_bound_env()
     r = subprocess.run([sys.executable, "-c", _TUNING_SUMMARY], cwd=NB.parent, env=env, capture_output=True,
                        text=True, timeout=900)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
@@ -144,7 +143,7 @@ def test_tune_real_euroc_position_beats_the_datasheet_on_held_out_sequences(tmp_
     model = read_noise_file(out / "noise.json")
     assert model.provenance["loss"] == "position" and model.provenance["data"][0] == "V1_02[0]"
     assert abs(model.rate_hz - 200.0) < 1.0 and model.pixel_sigma("synthetic") == 1.0
-    from jaxnav.episode import real_episode
+    from jaxnav.pipeline import real_episode
 
     ep = real_episode("euroc", "V1_01", duration=2.0, noise_model=model)
     tuned = rep["tuned_noise"]

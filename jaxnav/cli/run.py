@@ -9,10 +9,11 @@ import time
 from pathlib import Path
 
 from jaxnav.cli.common import add_cache_argument, configure_jax, prepare_out, print_table
-from jaxnav.pipeline import FEATURES, METHODS, prepare, run_pipeline
+from jaxnav.pipeline import FEATURES, prepare, run_pipeline
 from jaxnav.run_data import DATASETS, load_dataset
 from jaxnav.run_features import FRONTENDS
 from jaxnav.run_outputs import write_outputs
+from jaxnav.types import METHODS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:

@@ -49,18 +49,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     """Simulate a preset and filter it with each method (INS only included), write report,
     CSV and figures: one report schema, ``modes.<mode>.<method>``, whatever the methods."""
     cache = configure_jax(args)
-    from jaxnav.experiments import FILTER_METHODS, IDEAL, check_methods
+    from jaxnav.experiments import IDEAL, check_methods
+    from jaxnav.types import METHODS
 
     cfg = preset(args.preset, args.duration)
     if args.runs < 1:
         raise SystemExit("jaxnav: --runs must be at least 1")
-    methods = FILTER_METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
+    methods = METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))
     for m in methods:
         try:
             check_methods((m,))
         except ValueError:
             raise SystemExit(
-                f"jaxnav: --method {m!r}: choose 'all' or a comma list of {', '.join(FILTER_METHODS)} "
+                f"jaxnav: --method {m!r}: choose 'all' or a comma list of {', '.join(METHODS)} "
                 f"(a constraint with the suffix {IDEAL!r} is its truth-Jacobian reference)"
             ) from None
     if args.reference:
