@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import jax
@@ -83,12 +84,14 @@ def tiny():
     return cfg, inputs, truth
 
 
-def _fresh_process(code: str, timeout: float = 900):  # noqa: ANN202
+def _fresh_process(code: str, timeout: float = 900, *, compile_bound: bool = True):  # noqa: ANN202
     """Run ``code`` in a new Python process at the repository root (``subprocess.run``
     result): compiling the big derivative programs late in one long pytest process
     segfaulted XLA:CPU in CI (``backend_compile``) although each passes alone, so the tests
-    that compile ``jax.grad`` of the whole filter do it in a process of their own (compile-bound:
-    :func:`tests.conftest.compile_bound_env`)."""
+    that compile ``jax.grad`` of the whole filter do it in a process of their own
+    (``compile_bound``: at :func:`tests.conftest.compile_bound_env`'s optimization level, for
+    the checks whose cost is the compile; the 60-step recovery runs long enough that the
+    optimized code pays: 153 s against 225 s measured)."""
     import subprocess
     import sys
     from pathlib import Path
@@ -96,8 +99,9 @@ def _fresh_process(code: str, timeout: float = 900):  # noqa: ANN202
     root = Path(__file__).resolve().parents[1]
     # float64 and the shared compilation cache, as in conftest.py
     code = "from jaxnav.jax_setup import configure_jax\nconfigure_jax()\n" + code
-    return subprocess.run([sys.executable, "-c", code], cwd=root, env=compile_bound_env(), capture_output=True,
-                          text=True, timeout=timeout)  # fmt: skip
+    env = compile_bound_env() if compile_bound else dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
+                          timeout=timeout)  # fmt: skip
 
 
 def _recovery_checks() -> None:
@@ -120,7 +124,7 @@ def _recovery_checks() -> None:
 @pytest.fixture(scope="module")
 def recovery_run():
     """:func:`_recovery_checks` in a fresh process (see :func:`_fresh_process`)."""
-    r = _fresh_process("from tests.test_tune import _recovery_checks\n_recovery_checks()")
+    r = _fresh_process("from tests.test_tune import _recovery_checks\n_recovery_checks()", compile_bound=False)
     assert r.returncode == 0, r.stderr[-3000:]
     return r.stdout
 

@@ -13,6 +13,7 @@ cache by the second), and they run in this one file, in order, on one pytest-xdi
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -28,8 +29,11 @@ ROOT = Path(__file__).resolve().parents[1]
 NB = ROOT / "notebooks"
 
 
-def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    env = compile_bound_env()  # the tuning commands compile jax.grad of the whole filter
+def _run(args: list[str], cwd: Path, *, compile_bound: bool = True) -> subprocess.CompletedProcess:
+    """``jaxnav <args>`` in a subprocess; ``compile_bound``: at the optimization level of
+    :func:`tests.conftest.compile_bound_env` (the short tuning runs, whose cost is compiling
+    ``jax.grad`` of the filter; the real-data run is long enough that optimized code pays)."""
+    env = compile_bound_env() if compile_bound else dict(os.environ, OPENBLAS_NUM_THREADS="1")
     return subprocess.run([sys.executable, "-m", "jaxnav.cli", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=900)  # fmt: skip
 
@@ -124,7 +128,7 @@ def test_tune_real_euroc_position_beats_the_datasheet_on_held_out_sequences(tmp_
     require_data("euroc_imu_groundtruth")
     out = tmp_path / "tune"
     r = _run(["tune", "euroc", "V1_02", "V1_03", "--loss", "position", "--steps", "10", "--segments", "2",
-              "--holdout", "V1_01", "V2_02", "MH_01", "--out", str(out)], tmp_path)  # fmt: skip
+              "--holdout", "V1_01", "V2_02", "MH_01", "--out", str(out)], tmp_path, compile_bound=False)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     print(r.stdout[-2500:])
     assert "step 10/10" in r.stdout and "ATE tuned / initial" in r.stdout
