@@ -75,7 +75,7 @@ def register_dataset(name: str, loader: DatasetLoader) -> None:
 
 
 def _register_real_datasets() -> None:
-    from jaxnav.run_data import DATASETS
+    from jaxnav.choices import DATASETS
 
     for name in DATASETS:
         _DATASETS.setdefault(name, _real_sequence)

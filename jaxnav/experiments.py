@@ -13,6 +13,7 @@ import numpy as np
 from jax import Array
 
 from jaxnav.batch import run_many, to_host
+from jaxnav.choices import METHODS
 from jaxnav.episode import Episode
 from jaxnav.error_state import nav_error
 from jaxnav.filter import make_schedule, on_host, run_filter, update_checks, with_independent_noise
@@ -28,7 +29,6 @@ from jaxnav.sim import (
 )
 from jaxnav.tune import stack_inputs
 from jaxnav.types import (
-    METHODS,
     Camera,
     FilterConfig,
     FilterInputs,

@@ -65,9 +65,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from jaxnav.choices import DATASETS, FEATURES, METHODS
 from jaxnav.episode import Episode
 from jaxnav.run_data import (
-    DATASETS,
     PipelineError,
     clean_imu,
     imu_intervals,
@@ -84,14 +84,12 @@ from jaxnav.run_keyframes import (
     select_keyframes,
 )
 from jaxnav.run_outputs import summarize
-from jaxnav.types import METHODS, filter_camera_from
+from jaxnav.types import filter_camera_from
 
 if TYPE_CHECKING:
     from jaxnav.filter import FilterOutput
     from jaxnav.noise_file import NoiseModel
     from jaxnav.smooth import SmoothedOutput
-
-FEATURES = ("synthetic", "tracks", "images", "rendered")
 
 
 def _default_imu_noise():  # noqa: ANN202
@@ -209,7 +207,7 @@ def prepare(
     ``blackout``: windows ``(t0, t1)`` in s after the first keyframe where no features are
     available (fault injection: those updates are skipped).
 
-    ``frontend``: ``"klt"``, ``"sift"`` or ``"icimgp"`` (:data:`jaxnav.run_features.FRONTENDS`)
+    ``frontend``: ``"klt"``, ``"sift"`` or ``"icimgp"`` (:data:`jaxnav.choices.FRONTENDS`)
     for ``features="images"``/``"rendered"``; ``None``: KLT for images, SIFT for renders.
     ``updates``: ``"both"`` also schedules loop triplets: for synthetic features by
     landmark id, for images by revisit of the true camera centre (:func:`centre_loop_finder`),
@@ -540,7 +538,6 @@ def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_
 
 __all__ = [
     "real_episode",
-    "FEATURES",
     "MethodResult",
     "filter_inputs_from_sequence",
     "initial_covariance",

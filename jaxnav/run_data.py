@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from jaxnav.choices import DATASETS
+
 if TYPE_CHECKING:
     from jaxnav.types import Sequence
-
-DATASETS = ("euroc", "tumvi", "sfly", "eqvio")
 
 
 class PipelineError(ValueError):

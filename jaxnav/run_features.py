@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxnav.choices import FRONTENDS
 from jaxnav.run_data import PipelineError, no_calibration_message
 
 
@@ -54,11 +55,6 @@ def centre_loop_finder(
         return (best, best + 1)
 
     return find
-
-
-#: Front ends of ``jaxnav run --frontend``: KLT tracks (the default for real images) or the
-#: paper's descriptors (SIFT keypoints with SIFT or ICIMGP descriptors).
-FRONTENDS = ("klt", "sift", "icimgp")
 
 
 def frontend_config(frontend: str):  # noqa: ANN201

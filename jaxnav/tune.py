@@ -40,13 +40,12 @@ import numpy as np
 import optax
 from jax import Array
 
+from jaxnav.choices import LOSSES
 from jaxnav.error_state import nav_error
 from jaxnav.filter import on_host, run_filter, validate
 from jaxnav.noise_file import IMU_DENSITIES, IMU_TIMES
 from jaxnav.program_cache import persistent_jit
 from jaxnav.types import FilterConfig, FilterInputs, FilterNoise, FilterOutput, ImuNoise, NavState
-
-LOSSES = ("nll", "position", "nees")
 
 
 class NoiseParams(NamedTuple):

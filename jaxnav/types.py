@@ -16,6 +16,7 @@ import numpy as np
 from jax import Array
 
 from jaxnav.camera import PinholeCamera
+from jaxnav.choices import METHODS
 
 #: Index slices of the 15-element error state (MATH.md §2.2), in this order and sign
 #: convention: true = estimate + error, attitude error φ with C = Exp(φ) Ĉ.
@@ -191,8 +192,6 @@ class Sequence:
 
 
 # ---- the estimator's types (jaxnav.filter, jaxnav.update) -------------------------------------------
-
-METHODS = ("ins", "epipolar", "threeview", "trifocal")
 
 
 def _choice(name: str, value: object, options: tuple) -> None:

@@ -17,8 +17,9 @@ import ast
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "jaxnav"
-ESTIMATOR = {"types", "ins", "discretize", "error_state", "constraints", "linearize", "update", "anchors", "iekf",
-             "linalg", "filter", "stats", "rotations", "camera", "smallmat", "program_cache", "smooth"}  # fmt: skip
+ESTIMATOR = {"choices", "types", "ins", "discretize", "error_state", "constraints", "linearize", "update", "anchors",
+             "iekf", "linalg", "filter", "stats", "rotations", "camera", "smallmat", "program_cache",
+             "smooth"}  # fmt: skip
 
 
 def _modules() -> dict[str, tuple[ast.Module, str]]:
@@ -150,3 +151,29 @@ def test_no_import_circles():
         if v not in state:
             visit(v)
     assert not cycles, "import circles: " + "; ".join(" -> ".join(c) for c in cycles)
+
+
+def test_the_cli_parsers_start_no_jax():
+    """``jaxnav --help`` (issue 34 item 8): building every parser imports neither JAX nor a
+    module that needs it; the choices come from :mod:`jaxnav.choices`."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, jaxnav.cli; jaxnav.cli.build_parser(); "
+        "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'cv2', 'optax', 'matplotlib')); "
+        "print(heavy); sys.exit(1 if heavy else 0)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_the_public_names_resolve_and_presets_match_their_names():
+    import jaxnav
+    from jaxnav.choices import PRESET_NAMES
+    from jaxnav.sim.presets import PRESETS
+
+    assert tuple(PRESETS) == PRESET_NAMES
+    for name in jaxnav.__all__:
+        assert getattr(jaxnav, name) is not None, name
+    assert sorted(jaxnav.__all__) == sorted(set(jaxnav.__all__))

@@ -10,8 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxnav.choices import LOSSES
 from jaxnav.experiments import filter_noise, simulated_batch
-from jaxnav.tune import LOSSES, NoiseParams
+from jaxnav.tune import NoiseParams
 from jaxnav.types import FilterConfig
 
 from .test_tune import MEMS, NO_GATE, _fresh_process, fwd_fn, grad_fn, jvp_fn, losses_fn, vjp_fn

@@ -8,10 +8,6 @@ import os
 import sys
 from pathlib import Path
 
-import jax
-
-from jaxnav.batch import configure_host_devices
-from jaxnav.batch_manifest import load_sequence, read_manifest, registered_datasets, run_manifest
 from jaxnav.cli.common import add_cache_argument, configure_jax
 
 
@@ -33,7 +29,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 def cmd_batch(args: argparse.Namespace) -> int:
     """Run ``jaxnav batch``; returns the exit code."""
+    from jaxnav.batch import configure_host_devices  # before JAX starts: it sets the host devices
+
     configure_host_devices(getattr(args, "devices", None))
+    import jax
+
+    from jaxnav.batch_manifest import load_sequence, read_manifest, registered_datasets, run_manifest
+
     configure_jax(args)
     if args.batch_size is not None and args.batch_size < 1:
         raise SystemExit("jaxnav: --batch-size must be at least 1")

@@ -74,7 +74,7 @@ def build_world(cfg: Any) -> Any:
 
 
 def preset_names() -> str:
-    """The registered presets, for help texts (``jaxnav.sim.presets.PRESETS``)."""
-    from jaxnav.sim.presets import PRESETS
+    """The registered presets, for help texts (:data:`jaxnav.choices.PRESET_NAMES`: no JAX)."""
+    from jaxnav.choices import PRESET_NAMES
 
-    return ", ".join(PRESETS)
+    return ", ".join(PRESET_NAMES)

@@ -8,12 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from jaxnav.choices import DATASETS, FEATURES, FRONTENDS, METHODS
 from jaxnav.cli.common import add_cache_argument, configure_jax, prepare_out, print_table
-from jaxnav.pipeline import FEATURES, prepare, run_pipeline
-from jaxnav.run_data import DATASETS, load_dataset
-from jaxnav.run_features import FRONTENDS
-from jaxnav.run_outputs import write_outputs
-from jaxnav.types import METHODS
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -90,6 +86,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 def cmd_run(args: argparse.Namespace) -> int:
     """``jaxnav run``: load, prepare, run every method, write report, trajectories, figures."""
     from datetime import datetime
+
+    from jaxnav.pipeline import prepare, run_pipeline
+    from jaxnav.run_data import load_dataset
+    from jaxnav.run_outputs import write_outputs
 
     cache = configure_jax(args)
     methods = METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))

@@ -49,8 +49,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     """Simulate a preset and filter it with each method (INS only included), write report,
     CSV and figures: one report schema, ``modes.<mode>.<method>``, whatever the methods."""
     cache = configure_jax(args)
+    from jaxnav.choices import METHODS
     from jaxnav.experiments import IDEAL, check_methods
-    from jaxnav.types import METHODS
 
     cfg = preset(args.preset, args.duration)
     if args.runs < 1:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxnav.choices import DATASETS, FEATURES, FRONTENDS
 from jaxnav.cli.common import (
     add_cache_argument,
     build_world,
@@ -31,8 +32,6 @@ from jaxnav.reports import json_default
 #: short names of the parameters in the progress lines
 SHORT = {"log_accel_noise": "σa", "log_gyro_noise": "σg", "log_accel_bias_rw": "σba", "log_gyro_bias_rw": "σbg",
          "log_pixel_sigma": "σpx", "log_P0_scale": "P0×", "log_tau_a": "τa", "log_tau_g": "τg"}  # fmt: skip
-#: the datasets ``jaxnav tune`` takes besides presets (those of ``jaxnav run``)
-DATASETS = ("euroc", "tumvi", "sfly", "eqvio")
 #: jaxnav.tune.DEFAULT_FIXED by its physical names (not imported: --help starts no JAX)
 DEFAULT_FIXED_NAMES = "initial_sigma_scale,accel_bias_correlation_time_s,gyro_bias_correlation_time_s"
 
@@ -40,7 +39,8 @@ DEFAULT_FIXED_NAMES = "initial_sigma_scale,accel_bias_correlation_time_s,gyro_bi
 def _tune_config(args: argparse.Namespace, default_free: tuple[str, ...] | None = None):  # noqa: ANN202
     """The :class:`~jaxnav.tune.TuneConfig` of the command line: ``--train`` (the parameters
     that move) or ``--fixed`` (those that do not), else ``default_free`` / the default mask."""
-    from jaxnav.tune import LOSSES, PHYSICAL_KEYS, NoiseParams, TuneConfig, trainable_mask
+    from jaxnav.choices import LOSSES
+    from jaxnav.tune import PHYSICAL_KEYS, NoiseParams, TuneConfig, trainable_mask
 
     names = lambda text: tuple(f.strip() for f in text.split(",") if f.strip())  # noqa: E731
     try:
@@ -410,7 +410,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     t.add_argument(
         "--features",
         default=None,
-        choices=("synthetic", "images", "rendered", "tracks"),
+        choices=FEATURES,
         help="dataset: feature source as in jaxnav run (default synthetic; eqvio: tracks)",
     )
     t.add_argument("--segment", type=float, default=20.0, help="dataset: seconds per training segment (default 20)")
@@ -418,7 +418,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     t.add_argument("--start", default=None, help="dataset: first segment start, s after the beginning, or auto "
                    "(default: 0.25 s before the motion onset)")  # fmt: skip
     t.add_argument("--max-features", type=int, default=None, help="dataset: feature slots per triplet")
-    t.add_argument("--frontend", default=None, choices=("klt", "sift", "icimgp"), help="dataset: images front end")
+    t.add_argument("--frontend", default=None, choices=FRONTENDS, help="dataset: images front end")
     t.add_argument("--pixel-sigma", type=float, default=None, help="dataset: starting pixel sigma, px")
     t.add_argument("--out", default=None, help="output folder (default runs/tune-<target>-<time>)")
     t.add_argument("--force", action="store_true", help="write into a non-empty output folder")
