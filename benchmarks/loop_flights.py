@@ -9,7 +9,11 @@ from 0.25 s before its motion onset.  A flight whose schedule finds no loop trip
 not revisit a place seen at least ``loop_min_age`` s before) is listed with ``no loops``.
 The issue's check: with loops, ATE ≤ sequential-only and never above INS only.
 
-Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/loop_flights.py [--only NAME,...] [--out DIR]``
+``--noise noise.json`` runs every flight on a noise file (:mod:`jaxnav.noise_file`, e.g. from
+``jaxnav tune euroc ...``) instead of each dataset's datasheet figures; a flight the file was
+tuned on is marked ``(trained)``.
+
+Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/loop_flights.py [--only NAME,...] [--noise FILE] [--out DIR]``
 (every flight and configuration compiles once: minutes per flight); prints a Markdown table
 and writes ``DIR/loop_flights.json``.  Nothing is asserted.
 """
@@ -33,6 +37,7 @@ configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds
 from jaxnav import pipeline as pl
+from jaxnav.noise_file import read_noise_file
 from jaxnav.run_outputs import summarize
 
 
@@ -48,7 +53,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--only", default="", help="comma list of sequence names to run (default all)")
+    ap.add_argument("--noise", type=Path, default=None, help="noise file for every flight (default: datasheets)")
     a = ap.parse_args()
+    model = read_noise_file(a.noise) if a.noise is not None else None
+    data = model.provenance.get("data", "") if model is not None else ""
+    trained = data if isinstance(data, str) else " ".join(map(str, data))  # the training segments' labels
     only = {x.strip() for x in a.only.split(",") if x.strip()}
     rows: dict[str, dict] = {}
     for dataset, path in cases():
@@ -58,13 +67,15 @@ def main() -> None:
             continue
         name = f"{dataset} {seq.name}"
         try:
-            seq_prep = pl.prepare(dataset, seq, features="synthetic", tracks=tracks, start=None)
-            both = pl.prepare(dataset, seq, features="synthetic", tracks=tracks, start=None, updates="both")
+            kw = {"features": "synthetic", "tracks": tracks, "start": None, "noise_model": model}
+            seq_prep = pl.prepare(dataset, seq, **kw)
+            both = pl.prepare(dataset, seq, updates="both", **kw)
         except (ValueError, OSError) as e:
             print(f"{name}: skipped ({e})", flush=True)
             continue
         loops = int(both.inputs.schedule.do_loop.sum())
-        row: dict = {"seconds": float(seq_prep.kf_t[-1] - seq_prep.kf_t[0]), "loop_triplets": loops}
+        row: dict = {"seconds": float(seq_prep.kf_t[-1] - seq_prep.kf_t[0]), "loop_triplets": loops,
+                     "trained": bool(trained) and seq.name in trained}  # fmt: skip
         row["ins"] = summarize(seq_prep, pl.run_method(seq_prep, "ins", timing=False))["ate_rmse_m"]
         row["sequential"] = summarize(seq_prep, pl.run_method(seq_prep, "trifocal", timing=False))["ate_rmse_m"]
         for prior in ("independent", "schmidt"):
@@ -84,7 +95,8 @@ def main() -> None:
     for name, r in rows.items():
         cells = [fmt(r[k]) if r["loop_triplets"] or k in ("ins", "sequential") else "no loops"
                  for k in ("ins", "sequential", "independent", "schmidt")]  # fmt: skip
-        print(f"| {name} | {r['seconds']:.0f} | {r['loop_triplets']} | " + " | ".join(cells) + " |")
+        mark = " (trained)" if r.get("trained") else ""
+        print(f"| {name}{mark} | {r['seconds']:.0f} | {r['loop_triplets']} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
