@@ -38,6 +38,7 @@ from jaxnav.jax_setup import configure_jax
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import pipeline as pl
+from jaxnav.run_data import load_dataset
 from jaxnav.run_outputs import summarize
 
 
@@ -47,7 +48,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "jaxnav-loop-descriptors")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args()
-    seq, tracks = pl.load_dataset("sfly", "shared")
+    seq, tracks = load_dataset("sfly", "shared")
     rows, curves = {}, {}
     for desc in ("sift", "icimgp"):
         t0 = time.perf_counter()

@@ -38,6 +38,7 @@ configure_jax()  # float64 and the compilation cache (a study, not a timing)
 from jaxnav import datasets as ds
 from jaxnav import pipeline as pl
 from jaxnav.noise_file import read_noise_file
+from jaxnav.run_data import load_dataset
 from jaxnav.run_outputs import summarize
 
 
@@ -62,7 +63,7 @@ def main() -> None:
     rows: dict[str, dict] = {}
     for dataset, path in cases():
         t0 = time.perf_counter()
-        seq, tracks = pl.load_dataset(dataset, path)
+        seq, tracks = load_dataset(dataset, path)
         if only and seq.name not in only:
             continue
         name = f"{dataset} {seq.name}"

@@ -30,9 +30,9 @@ configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds
 from jaxnav import pipeline as pl
+from jaxnav.choices import METHODS
+from jaxnav.run_data import load_dataset
 from jaxnav.run_outputs import summarize
-
-METHODS = ("ins", "epipolar", "threeview", "trifocal")
 
 
 def main() -> None:
@@ -47,7 +47,7 @@ def main() -> None:
     rows = {}
     for dataset, path, features in cases:
         t0 = time.perf_counter()
-        seq, tracks = pl.load_dataset(dataset, path)
+        seq, tracks = load_dataset(dataset, path)
         start = 5.0 if dataset == "eqvio" else None
         try:
             prep = pl.prepare(dataset, seq, features=features, tracks=tracks, start=start, num_keyframes=K, pad_to=44,

@@ -177,3 +177,49 @@ def test_the_public_names_resolve_and_presets_match_their_names():
     for name in jaxnav.__all__:
         assert getattr(jaxnav, name) is not None, name
     assert sorted(jaxnav.__all__) == sorted(set(jaxnav.__all__))
+
+
+def _jaxnav_names_used(tree: ast.Module) -> list[tuple[str, str, int]]:
+    """``(module, attribute, line)`` of every jaxnav name a script uses: ``from M import x``
+    and ``alias.x`` where ``alias`` is a jaxnav module (``import jaxnav.m as alias``,
+    ``from jaxnav import m as alias``)."""
+    import importlib
+
+    alias, used = {}, []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            alias.update({a.asname or a.name: a.name for a in node.names if a.name.startswith("jaxnav")})
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("jaxnav"):
+            for a in node.names:
+                try:
+                    importlib.import_module(f"{node.module}.{a.name}")
+                    alias[a.asname or a.name] = f"{node.module}.{a.name}"
+                except ImportError:
+                    used.append((node.module, a.name, node.lineno))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in alias:
+            used.append((alias[node.value.id], node.attr, node.lineno))
+    return used
+
+
+def test_benchmarks_and_notebooks_name_only_what_exists():
+    """The scripts outside the test suite (``benchmarks/``, the notebooks' code cells) name
+    only jaxnav attributes that exist: a module move (issue 34's shims) broke four benchmarks
+    once, and nothing ran them."""
+    import importlib
+    import json
+
+    root = PKG.parent
+    sources = {p.name: p.read_text() for p in sorted((root / "benchmarks").glob("*.py"))}
+    for nb in sorted((root / "notebooks").glob("*.ipynb")):
+        cells = json.loads(nb.read_text())["cells"]
+        code = ["".join(c["source"]) for c in cells if c["cell_type"] == "code"]
+        lines = [line for c in code for line in c.splitlines() if not line.lstrip().startswith(("%", "!"))]
+        sources[nb.name] = "\n".join(lines)
+    assert len(sources) > 10, sorted(sources)
+    missing = []
+    for name, text in sources.items():
+        for module, attr, line in _jaxnav_names_used(ast.parse(text, name)):
+            if not hasattr(importlib.import_module(module), attr):
+                missing.append(f"{name}:{line}: {module}.{attr}")
+    assert not missing, missing
