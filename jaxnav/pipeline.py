@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -253,6 +254,14 @@ def prepare(
         from jaxnav.noise_file import feature_source
 
         noise_model.check_rate(imu_rate_hz(seq), f"{seq.name}'s IMU")
+        tuned_on = noise_model.provenance.get("dataset")
+        if isinstance(tuned_on, str) and tuned_on != dataset:  # another vehicle's IMU: say so, run anyway
+            msg = (
+                f"the noise file {noise_model.source or ''} was tuned on {tuned_on} data, and {seq.name} is "
+                f"{dataset} data from another IMU: its densities may not fit (an over-confident filter diverges)"
+            )
+            notes.append(msg)
+            warnings.warn(msg, stacklevel=2)
         sigma = pixel_sigma if pixel_sigma is not None else noise_model.pixel_sigma(feature_source(features, frontend))
     else:
         sigma = pixel_sigma if pixel_sigma is not None else default_pixel_sigma(features, frontend)

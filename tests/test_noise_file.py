@@ -117,3 +117,25 @@ def test_pixel_sigma_per_source_and_the_imu_rate(tmp_path):
         m.check_rate(100.0)
     assert feature_source("images", None) == "klt" and feature_source("rendered", None) == "sift"
     assert feature_source("images", "icimgp") == "icimgp" and feature_source("tracks", None) == "tracks"
+
+
+def test_a_noise_file_of_another_imu_is_named_in_the_notes(tmp_path):
+    """A noise file tuned on one dataset's IMU, applied to another dataset's flight, runs but
+    says so (a warning and a note in the run's provenance): the EuRoC-tuned densities are
+    12× below the sFly IMU's, and that filter diverges (issue 35 note)."""
+    from jaxnav.pipeline import prepare
+    from jaxnav.run_data import load_dataset
+
+    from .conftest import require_data
+
+    require_data("euroc_imu_groundtruth")
+    seq, tracks = load_dataset("euroc", "V1_02")
+    path = write_noise_file(tmp_path / "tumvi.json", parse({**GOOD, "provenance": {"dataset": "tumvi"}}, "n.json"))
+    model = read_noise_file(path)
+    with pytest.warns(UserWarning, match=r"tuned on tumvi data, and V1_02 is euroc data from another IMU"):
+        ep = prepare("euroc", seq, tracks=tracks, start=5.0, num_keyframes=6, noise_model=model)
+    assert any("tuned on tumvi" in n for n in ep.notes)
+    same = read_noise_file(write_noise_file(tmp_path / "euroc.json", parse({**GOOD, "provenance": {"dataset": "euroc"}},
+                                                                             "n.json")))  # fmt: skip
+    ep = prepare("euroc", seq, tracks=tracks, start=5.0, num_keyframes=6, noise_model=same)
+    assert not any("tuned on" in n for n in ep.notes)
