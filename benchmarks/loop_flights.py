@@ -54,6 +54,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--only", default="", help="comma list of sequence names to run (default all)")
+    ap.add_argument(
+        "--config",
+        default="{}",
+        help="JSON of FilterConfig fields for every loop run (e.g. "
+        '\'{"state_gate_probability": 0.999, "state_gate_updates": "loop"}\')',
+    )
     ap.add_argument("--noise", type=Path, default=None, help="noise file for every flight (default: datasheets)")
     a = ap.parse_args()
     model = read_noise_file(a.noise) if a.noise is not None else None
@@ -81,7 +87,7 @@ def main() -> None:
         row["sequential"] = summarize(seq_prep, pl.run_method(seq_prep, "trifocal", timing=False))["ate_rmse_m"]
         for prior in ("independent", "schmidt"):
             if loops:
-                r = pl.run_method(both, "trifocal", timing=False, config={"loop_prior": prior})
+                r = pl.run_method(both, "trifocal", timing=False, config={**json.loads(a.config), "loop_prior": prior})
                 row[prior] = summarize(both, r)["ate_rmse_m"]
             else:
                 row[prior] = None

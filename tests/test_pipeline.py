@@ -59,6 +59,28 @@ def _ate(prep, r) -> float:
 # ---- along.py -----------------------------------------------------------------------------
 
 
+def test_short_baselines_leave_out_sequential_and_loop_triplets_alike():
+    """A triplet whose true camera baselines are shorter than ``min_baseline`` is not
+    scheduled, loop triplets included: MH_04's slow start gave loop pairs 0.000 m apart
+    (issue 35 note), the same degeneracy the sequential rule leaves out."""
+    K, M = 12, 16
+    centres = np.zeros((K, 3))
+    centres[:, 0] = 0.5 * np.arange(K)
+    centres[3] = centres[2]  # keyframes 2 and 3: the vehicle hovered (0 m apart)
+    pixels = np.random.default_rng(0).uniform(0, 100, (M, 3, 2))
+    pairs = {8: (2, 3), 10: (5, 6)}  # a hovering loop pair and a good one
+
+    arrays, info = along.build_schedule(K, M, lambda i1, i2, k: pixels, centres=centres, min_baseline=0.02,
+                                        loop=lambda k: pairs.get(k))  # fmt: skip
+    assert not arrays["do_loop"][8] and arrays["do_loop"][10]
+    assert info.skipped["loop: baseline too short"] == 1
+    assert not arrays["do_seq"][4] and not arrays["do_seq"][3] and arrays["do_seq"][5]
+    assert info.skipped["sequential: baseline too short"] == 2
+    arrays, info = along.build_schedule(K, M, lambda i1, i2, k: pixels, centres=centres, min_baseline=0.0,
+                                        loop=lambda k: pairs.get(k))  # fmt: skip
+    assert arrays["do_loop"][8] and "loop: baseline too short" not in info.skipped
+
+
 def test_interpolate_truth_slerp_and_spline():
     """Midway between two truth samples rotating about z by 0.2 rad, slerp gives exactly the
     0.1 rad rotation (a linear blend of DCMs would not be orthonormal); a quadratic position

@@ -264,7 +264,8 @@ def build_schedule(
         triplet: ``triplet(i1, i2, k) -> uv (n, 3, 2)`` the matched pixels of three keyframes.
         min_triplets: fewer matches: the update is not scheduled (``do_* = False``).
         centres: ``(K, 3)`` true camera centres, for the ``min_baseline`` test (m): both
-            ``|c₂ − c₁|`` and ``|c₃ − c₂|`` must reach it (sequential triplets only).
+            ``|c₂ − c₁|`` and ``|c₃ − c₂|`` must reach it, for sequential and loop triplets alike
+            (a loop pair taken while the vehicle hovers is as degenerate as a sequential one).
         loop: ``loop(k) -> (i1, i2)`` or ``None``: the loop pair for keyframe ``k``.
         blackout: ``(K,)`` bool, keyframes without features (every triplet using one has none).
     """
@@ -312,6 +313,13 @@ def build_schedule(
             if n < min_triplets:
                 skipped["loop: too few features"] = skipped.get("loop: too few features", 0) + 1
                 continue
+            if centres is not None and min_baseline > 0:  # the sequential rule: a pair of anchors
+                # taken while the vehicle hovers (MH_04's slow start: 0.000 m) is a degenerate triplet
+                b12 = np.linalg.norm(centres[i2] - centres[i1])
+                b23 = np.linalg.norm(centres[k] - centres[i2])
+                if min(b12, b23) < min_baseline:
+                    skipped["loop: baseline too short"] = skipped.get("loop: baseline too short", 0) + 1
+                    continue
             do_loop[k] = True
             loop_uv[k, :n], loop_mask[k, :n] = uv, True
     arrays = {"do_seq": do_seq, "seq_idx": seq_idx, "seq_uv": seq_uv, "seq_mask": seq_mask,
