@@ -35,12 +35,13 @@ def main() -> None:
     ap.add_argument("--loop-prior", default="schmidt", choices=("schmidt", "full", "independent"))
     ap.add_argument("--methods", default="trifocal,epipolar")
     ap.add_argument("--gn-chart", default="local", choices=("local", "global"))
+    ap.add_argument("--config", default="{}", help="JSON of further FilterConfig fields (regate_below, ...)")
     ap.add_argument("--json", default=None, help="write the table and every run's final error here")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
     cfg = get_preset("paper-loop")
     t0 = time.perf_counter()
-    kw = {"loop_prior": args.loop_prior, "gn_chart": args.gn_chart}
+    kw = {**json.loads(args.config), "loop_prior": args.loop_prior, "gn_chart": args.gn_chart}
     res = run_filter_seeds(cfg, range(args.runs), tuple(args.methods.split(",")), ("loop",), filter_kw=kw)
     wall = time.perf_counter() - t0
     sch = cached_world(cfg)[0].schedule

@@ -211,6 +211,13 @@ class FilterConfig:
         updates: ``"sequential"``, ``"loop"`` (sequential in the first pass, loop triplets
             after) or ``"both"``.
         gate_probability: χ² gate per feature (``None``: no gating), MATH.md §9.4.
+        regate_below: the gate's breakdown point: when the gate at the prior keeps fewer than
+            this fraction of an update's features (and ``iterations ≥ 2``), the first
+            Gauss-Newton step uses all of them and the gate is applied at its iterate instead
+            (:func:`jaxnav.update.solve`).  ``None`` (default): the gate at the prior only.
+            Measured at 0.5 on 200 runs of loop mode: lost runs 3 → 1, final error mean
+            0.544 → 0.238 m, but keyframes in the 99 % NEES band after the first loop update
+            85 → 56 % (one run finds a self-consistent wrong solution): hence opt-in.
         iterations: Gauss-Newton iterations of each update (1: the plain implicit EKF).
         normalize_scale: divide each residual by the size of its camera-centre baselines,
             which makes it exactly invariant to the overall scale
@@ -308,6 +315,7 @@ class FilterConfig:
     mode: str = "clone"
     updates: str = "sequential"
     gate_probability: float | None = 0.999
+    regate_below: float | None = None
     iterations: int = 2
     normalize_scale: bool = True
     second_order_noise: bool | None = None
@@ -372,6 +380,8 @@ class FilterConfig:
         if self.batch_axis is not None and (not isinstance(self.batch_axis, str) or not self.batch_axis):
             raise ValueError(f"batch_axis must be None or the name of a vmap axis (a str), got {self.batch_axis!r}")
         _choice("state_gate_updates", self.state_gate_updates, ("all", "loop"))
+        if self.regate_below is not None and not 0.0 < self.regate_below <= 1.0:
+            raise ValueError(f"regate_below must be in (0, 1] or None, got {self.regate_below!r}")
         for name in ("gate_probability", "joint_gate_probability", "state_gate_probability"):
             p = getattr(self, name)
             if p is not None and not 0.0 < p < 1.0:

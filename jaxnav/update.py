@@ -142,8 +142,9 @@ class _Loop(NamedTuple):
     (:class:`~jaxnav.iekf.Information`, ``k × k`` in the columns of :func:`joint_spans`:
     all the joint test's re-solve needs, and far smaller to carry than the features' ``H``,
     ``R`` and residuals), the NIS and ``log det S`` at the prior linearization, the iteration
-    within the current solve, the consensus drops so far, and whether the update is
-    finished."""
+    within the current solve, the consensus drops so far, whether the update is finished,
+    and whether the per-feature gate is still to be applied at the first iterate
+    (``cfg.regate_below``)."""
 
     used: Array
     dd: Array
@@ -155,6 +156,7 @@ class _Loop(NamedTuple):
     it: Array
     dropped: Array
     done: Array
+    regate: Array
 
 
 # ---- joint state, coordinates and injection --------------------------------------------------------
@@ -481,10 +483,26 @@ def solve(
     that agrees with the rest); the single worst above the gate is dropped (one at a time: one
     gross error inflates the others' post-fit residuals) and the solve restarts from the
     prior, at most ``cfg.consensus`` times.
+
+    The per-feature gate's breakdown (``cfg.regate_below``, with ``cfg.iterations ≥ 2``): when
+    the gate at the prior keeps fewer than that fraction of the features, the prior's
+    linearization point, not the majority of the features, is taken as wrong (a gate that
+    rejects most of the data contradicts the premise that outliers are a minority).  The first
+    step then uses every feature, and the gate is applied again at its iterate (the same NIS,
+    ``z_j`` against ``H P Hᵀ + R`` of the re-linearized problem); that step's NIS and
+    ``log det S`` are the ones reported and tested.  Measured (200 runs of loop-mode
+    ``paper-loop``, ``regate_below=0.5``): the 3 runs that lost track recover (22.3, 21.0,
+    19.8 m → 0.12, 0.29, 0.36 m final error), but one run finds a self-consistent wrong
+    solution (seed 67, keyframe 285: all 43 features rejected at a prior 0.56 m off, all 43
+    accepted at the iterate with NIS 143 on 129 dof, error 1.96 m, NEES 15 → 130 from then
+    on), and the state statistic does not see it (the move is plausible under that prior):
+    so it is off by default.
     """
     rows = residual_rows(cfg)
     gate = None if cfg.gate_probability is None else chi2_quantile(cfg.gate_probability, rows)
     rounds = cfg.consensus if gate is not None else 0
+    regate = gate is not None and cfg.regate_below is not None and cfg.iterations >= 2
+    breakdown = float(cfg.regate_below or 0.0)
     M, n = mask.shape[0], P.shape[0]
     k = n if spans is None else sum(b - a for a, b in spans)
     P_kk = select(select(P, spans, 0), spans, 1)  # the prior in the columns H holds
@@ -493,7 +511,7 @@ def solve(
     init = _Loop(
         used=mask, dd=zero_pts, dx=jnp.zeros(n, P.dtype), P=P, info=Information(jnp.zeros((k, k), P.dtype),
         jnp.zeros(k, P.dtype), zf, zf, zf), nis=zf, logdet=zf, it=jnp.asarray(0), dropped=jnp.asarray(0),
-        done=jnp.asarray(False),
+        done=jnp.asarray(False), regate=jnp.asarray(False),
     )  # fmt: skip
 
     if sqrtP is None:  # every step updates from the same prior: one square root
@@ -505,14 +523,26 @@ def solve(
             # values as the first step's, recomputed rather than carried through every step
             r, H, R = linearize(L.dd)
             z = -r + jnp.einsum("frk,fk->fr", H, select(L.dd, spans))
-            used = L.used
-            if gate is not None:  # the per-feature χ² gate, at the very first linearization only
+            used, regate_next = L.used, jnp.asarray(False)
+            if gate is not None and not regate:  # the per-feature χ² gate, at the very first linearization only
                 used = jax.lax.cond(s == 0, lambda: mask & (feature_nis(P_kk, H, z, R, mask) <= gate), lambda: used)
+            elif gate is not None:  # the same, and at the first iterate where it broke down at the prior
+
+                def at_prior() -> tuple[Array, Array]:
+                    kept = mask & (feature_nis(P_kk, H, z, R, mask) <= gate)
+                    few = jnp.sum(kept) < breakdown * jnp.sum(mask)
+                    return jnp.where(few, mask, kept), few
+
+                def at_iterate() -> tuple[Array, Array]:
+                    return jax.lax.cond(L.regate, lambda: mask & (feature_nis(P_kk, H, z, R, mask) <= gate),
+                                        lambda: L.used), jnp.asarray(False)  # fmt: skip
+
+                used, regate_next = jax.lax.cond(s == 0, at_prior, at_iterate)
             w = whiten(H, z, R, mask)  # one whitening for the solve and the leave-one-out terms
             info = information_sums(w, used)
             dx, P_post, nis_now, logdet_now = information_posterior(P, info, sqrtP, spans)
             dx_k = select(dx, spans)
-            start = L.it == 0
+            start = (L.it == 0) | L.regate  # the NIS of the prior's (or the re-gate's) linearization
             nis, logdet = jnp.where(start, nis_now, L.nis), jnp.where(start, logdet_now, L.logdet)
             snoop = bool(rounds) and gate is not None  # the consensus rounds need the leave-one-out NIS
             loo = corr = None
@@ -534,6 +564,7 @@ def solve(
             return _Loop(
                 used=used, dd=jnp.where(drop, zero_pts, dd), dx=dx, P=P_post, info=info, nis=nis, logdet=logdet,
                 it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype), done=end & ~drop,
+                regate=regate_next,
             )  # fmt: skip
 
         if cfg.batch_axis is None:

@@ -414,3 +414,29 @@ def test_negative_pivots_are_counted_not_zeroed_silently(loop_triplet):
     c = _carry(truth, k, P, np.zeros(P.shape[0]), [i2, i1])
     _, info = _update(FilterConfig(updates="both"), c, loop_triplet)
     assert int(info.neg_pivots) >= 1
+
+
+def test_regate_at_the_first_iterate_recovers_a_run_that_lost_track():
+    """``FilterConfig.regate_below`` (the per-feature gate's breakdown point, :func:`jaxnav.update.solve`):
+    ``paper-loop`` seed 140 in loop mode loses track in the second pass (every feature of the
+    later loop updates rejected at the prior's linearization; final error 22 m, measured); with
+    the gate applied again at the first iterate when it keeps fewer than half the features,
+    the run recovers to the loop-mode scale of error (0.12 m measured; the 200-run median is
+    0.21 m), while an update whose gate keeps the majority is unchanged."""
+    from jaxnav.experiments import filter_config, filter_noise, simulated_batch
+    from jaxnav.filter import run_filter
+
+    cfg = get_preset("paper-loop")
+    _, inputs, truth = simulated_batch(cfg, [140], "loop", independent_noise=False)
+    inp = jax.tree.map(lambda x: x[0], inputs)
+    final = {}
+    for kw in ({}, {"regate_below": 0.5}):
+        out = run_filter(inp, filter_config("trifocal", "loop", **kw), filter_noise(cfg))
+        final[bool(kw)] = float(np.linalg.norm(np.asarray(out.nav.p[-1]) - np.asarray(truth.p[0, -1])))
+        used = np.asarray(out.feature_used)[:, 1].sum(-1)
+        if not kw:
+            base_used = used
+    assert final[False] > 5.0, final  # the lost run (if this fails, the case no longer exercises the re-gate)
+    assert final[True] < 1.0, final
+    first_loop = int(np.flatnonzero(np.asarray(inp.schedule.do_loop))[0])
+    assert used[first_loop] == base_used[first_loop] > 0  # a healthy first loop update is untouched
