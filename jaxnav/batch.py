@@ -485,20 +485,11 @@ def pad_sequences(seqs: Sequence[FilterInputs]) -> tuple[FilterInputs, np.ndarra
 # ---- Monte Carlo -----------------------------------------------------------------------------
 
 
-def position_ate(est_p: np.ndarray, true_p: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """ATE: position RMSE over the keyframes (``(..., K, 3)`` → ``(...)``), m."""
-    sq = np.sum((np.asarray(est_p) - np.asarray(true_p)) ** 2, axis=-1)
-    if mask is None:
-        return np.sqrt(np.mean(sq, axis=-1))
-    return np.sqrt(np.sum(np.where(mask, sq, 0.0), axis=-1) / np.sum(mask, axis=-1))
-
-
 __all__ = [
     "batch_mesh",
     "configure_host_devices",
     "local_rows",
     "pad_sequences",
-    "position_ate",
     "run_many",
     "to_host",
     "WorkerPool",
