@@ -9,6 +9,10 @@ linearization of the previous release (image points at the measured pixels, stan
 coordinates, Gauss-Newton mean, no joint NIS test); "after" is ``FilterConfig()``.  The
 check of issue 13: trifocal never ends above INS only and stays within 1.5× of epipolar.
 
+``--before JSON`` replaces the "before" configuration by other :class:`~jaxnav.types.FilterConfig`
+fields (e.g. ``'{"iterations": 1}'``: one linearization against the default two, issue 35
+item 6), ``--methods`` restricts the constraints.
+
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/whole_flights.py [--out DIR] [--only NAME,...]``
 (about 40 min here: every sequence and configuration compiles once); prints a Markdown table
 and writes ``DIR/whole_flights.json``.
@@ -58,7 +62,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--only", default="", help="comma list of sequence names to run (default all)")
+    ap.add_argument("--before", default=None, help="JSON of the FilterConfig fields of the 'before' column")
+    ap.add_argument("--methods", default=",".join(CONSTRAINTS), help="comma list of constraints")
     a = ap.parse_args()
+    before = BEFORE if a.before is None else json.loads(a.before)
+    methods = tuple(m.strip() for m in a.methods.split(","))
     only = {x.strip() for x in a.only.split(",") if x.strip()}
     rows = {}
     for dataset, path, features, kw in cases():
@@ -75,12 +83,12 @@ def main() -> None:
         row: dict = {"seconds": float(prep.kf_t[-1] - prep.kf_t[0]), "keyframes": len(prep.kf_t)}
         ins = summarize(prep, pl.run_method(prep, "ins", timing=False))
         row["ins"] = ins["ate_rmse_m"]
-        for m in CONSTRAINTS:
-            for label, cfg in (("before", BEFORE), ("after", {})):
+        for m in methods:
+            for label, cfg in (("before", before), ("after", {})):
                 s = summarize(prep, pl.run_method(prep, m, timing=False, config=cfg))
                 row[f"{m}_{label}"] = s["ate_rmse_m"]
                 row[f"{m}_{label}_responses"] = s["joint_test_responses"]
-        t, e = row["trifocal_after"], row["epipolar_after"]
+        t, e = row.get("trifocal_after"), row.get("epipolar_after")
         row["check"] = bool(t is not None and row["ins"] is not None and t <= row["ins"] and e is not None
                             and t <= 1.5 * e)  # fmt: skip
         rows[name] = row
@@ -94,7 +102,7 @@ def main() -> None:
     print("\n| flight | s | INS only | epipolar before → after | three-view before → after | "
           "trifocal before → after | trifocal ≤ INS and ≤ 1.5 × epipolar |\n|---|---|---|---|---|---|---|")  # fmt: skip
     for name, r in rows.items():
-        cells = [f"{fmt(r[m + '_before'])} → {fmt(r[m + '_after'])}" for m in CONSTRAINTS]
+        cells = [f"{fmt(r.get(m + '_before'))} → {fmt(r.get(m + '_after'))}" for m in CONSTRAINTS]
         print(f"| {name} | {r['seconds']:.0f} | {fmt(r['ins'])} | " + " | ".join(cells)
               + f" | {'yes' if r['check'] else 'no'} |")  # fmt: skip
     if a.out is not None:
