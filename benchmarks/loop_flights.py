@@ -57,8 +57,7 @@ def main() -> None:
     ap.add_argument(
         "--config",
         default="{}",
-        help="JSON of FilterConfig fields for every loop run (e.g. "
-        '\'{"state_gate_probability": 0.999, "state_gate_updates": "loop"}\')',
+        help="JSON of FilterConfig fields for every loop run (e.g. '{\"regate_below\": 0.5}')",
     )
     ap.add_argument("--noise", type=Path, default=None, help="noise file for every flight (default: datasheets)")
     a = ap.parse_args()

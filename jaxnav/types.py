@@ -290,10 +290,6 @@ class FilterConfig:
             dof), it fired at 38 of 68 updates and the inflations compounded (trifocal ATE
             0.127 → 2.08 m, three-view non-finite): what the statistic asks for there is a
             better noise model (``jaxnav tune``), not a bigger prior at each update.
-        state_gate_updates: which updates the state test's response acts on (the statistic is
-            reported for all): ``"all"`` (default) or ``"loop"`` (loop updates only: the ones
-            that correct a long drift against fixed first-pass anchors, where an over-confident
-            prior compounds over the anchor pair's reuse).
         gn_chart: the chart of the Gauss-Newton pseudo-measurement ``z_j = −h(x̂ ⊕ δ_j) + H δ_j``:
             ``"local"`` (default: the local chart at the iterate, ``H_φ − H_p [p_j]×``) or
             ``"global"`` (``H`` the Jacobian in the prior's chart at ``δ_j``,
@@ -334,7 +330,6 @@ class FilterConfig:
     loop_prior: str = "schmidt"
     anchor_slots: int | None = None
     state_gate_probability: float | None = None
-    state_gate_updates: str = "all"
     gn_chart: str = "local"
     smoother_tape: bool = False
     batch_axis: str | None = None
@@ -379,7 +374,6 @@ class FilterConfig:
             raise ValueError(f"ring_slots must be None or an int >= 3, got {self.ring_slots!r}")
         if self.batch_axis is not None and (not isinstance(self.batch_axis, str) or not self.batch_axis):
             raise ValueError(f"batch_axis must be None or the name of a vmap axis (a str), got {self.batch_axis!r}")
-        _choice("state_gate_updates", self.state_gate_updates, ("all", "loop"))
         if self.regate_below is not None and not 0.0 < self.regate_below <= 1.0:
             raise ValueError(f"regate_below must be in (0, 1] or None, got {self.regate_below!r}")
         for name in ("gate_probability", "joint_gate_probability", "state_gate_probability"):

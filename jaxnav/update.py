@@ -439,7 +439,7 @@ def triplet_update_carry(
     L = solve(cfg, P, linearize, mask, loo_points, joint_spans(o), sqrtP)
     test = joint_test(cfg, P, L, mask, joint_spans(o), sqrtP)
     x_dim = 27 if cfg.mode == "clone" else 15
-    test = state_test(cfg, P, test, joint_spans(o), sqrtP, x_dim, loop)
+    test = state_test(cfg, P, test, joint_spans(o), sqrtP, x_dim)
     if cross is not None:  # the x rows of the prior inflated by the state test: √λ
         cross = cross.at[:x_dim].multiply(jnp.sqrt(test.P_inflation))
     # 6. inject into the live state and the poses, and return to the coordinates of §2.2
@@ -638,8 +638,7 @@ def joint_test(
     return JointTest(dx, P_post, response, inflation, apply, info, zero, zero, one)
 
 
-def state_test(cfg: FilterConfig, P: Array, t: JointTest, spans: Spans, sqrtP: Array, x_dim: int,
-               loop: bool = False) -> JointTest:  # fmt: skip
+def state_test(cfg: FilterConfig, P: Array, t: JointTest, spans: Spans, sqrtP: Array, x_dim: int) -> JointTest:
     """Step 5c: the state-space test of the update (MATH.md §9.10,
     :func:`~jaxnav.iekf.state_statistic`) at ``cfg.state_gate_probability``, on the linear
     problem that step 5b left (``t.info``).  When it fails, the prior of the active state
@@ -652,11 +651,10 @@ def state_test(cfg: FilterConfig, P: Array, t: JointTest, spans: Spans, sqrtP: A
     update is solved again from it (its square root ``D L``).  The statistic is always
     computed and reported (``P_inflation = λ``, 1 when the test passed or is off).  The test
     acts only on an update that the joint NIS test accepted (step 5b): when that test failed,
-    the measurement model is in doubt and a large correction is no evidence about the prior.
-    With ``cfg.state_gate_updates == "loop"`` it acts on loop updates (``loop``) only."""
+    the measurement model is in doubt and a large correction is no evidence about the prior."""
     stat, s1, s2 = state_statistic(sqrtP, t.info, spans)
     t = t._replace(state_stat=stat, state_dof=s1)
-    if cfg.state_gate_probability is None or (cfg.state_gate_updates == "loop" and not loop):
+    if cfg.state_gate_probability is None:
         return t
     table = jnp.asarray(chi2_quantile_grid(cfg.state_gate_probability, P.shape[0]))
     threshold = state_test_threshold(s1, s2, table)
