@@ -462,7 +462,7 @@ def pad_sequences(seqs: Sequence[FilterInputs]) -> tuple[FilterInputs, np.ndarra
         if k < 2 or s.dts.shape[0] != (k - 1) * L:
             raise ValueError(f"a sequence has {s.dts.shape[0]} IMU steps for {k} keyframes")
     K, L = max(Ks), max(Ls)
-    M = max(int(s.schedule.seq_mask.shape[1]) for s in seqs)  # slots: jaxnav.filter.slot_width
+    M = max(int(s.schedule.seq_mask.shape[1]) for s in seqs)  # slots: jaxnav.sim.schedule.slot_width
     slotted = {"seq_uv", "seq_mask", "loop_uv", "loop_mask"}
     out = []
     for s, k, Li in zip(seqs, Ks, Ls, strict=True):

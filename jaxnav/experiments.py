@@ -16,7 +16,7 @@ from jaxnav.batch import run_many, to_host
 from jaxnav.choices import METHODS
 from jaxnav.episode import Episode
 from jaxnav.error_state import nav_error
-from jaxnav.filter import make_schedule, on_host, run_filter, update_checks, with_independent_noise
+from jaxnav.filter import on_host, run_filter, update_checks
 from jaxnav.program_cache import persistent_jit
 from jaxnav.sim import (
     SimConfig,
@@ -27,6 +27,7 @@ from jaxnav.sim import (
     initial_covariance,
     simulate_run,
 )
+from jaxnav.sim.schedule import make_schedule, with_independent_noise
 from jaxnav.tune import stack_inputs
 from jaxnav.types import (
     Camera,
@@ -65,7 +66,7 @@ def filter_inputs(
     """:class:`~jaxnav.types.FilterInputs` of one simulated run (pure JAX in ``run``).
 
     ``fresh_noise_key``: when given, the triplets are built from the clean pixels and every
-    update gets its own pixel noise (:func:`~jaxnav.filter.with_independent_noise`), so that
+    update gets its own pixel noise (:func:`~jaxnav.sim.schedule.with_independent_noise`), so that
     the truth follows the filter's model exactly (MATH.md §13 item 15); otherwise each image
     has one noisy pixel per feature, shared by the triplets that use that image.
     ``reference``: attach the true keyframe poses and noise-free pixels
@@ -542,7 +543,7 @@ def simulated_episode(
 ) -> Episode:
     """Run ``seed`` of the simulation preset ``cfg`` (:class:`~jaxnav.sim.SimConfig`) with the
     triplets of ``updates`` (``"sequential"``, ``"loop"`` or ``"both"``); ``independent_noise``:
-    every update gets its own image noise (:func:`jaxnav.filter.with_independent_noise`)."""
+    every update gets its own image noise (:func:`jaxnav.sim.schedule.with_independent_noise`)."""
     from jaxnav.sim import cached_world
 
     world, _ = cached_world(cfg)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import partial
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +32,15 @@ from jaxnav.rotations import so3_exp
 from jaxnav.smallmat import mm, mv, tmm
 from jaxnav.types import Camera, FilterConfig
 
-if TYPE_CHECKING:
-    from jaxnav.update import TruthPoints
+
+class TruthPoints(NamedTuple):
+    """The reference linearization point of one triplet (``jacobians_at="truth"``): true IMU
+    positions ``(3, 3)`` and ``C_b^n`` ``(3, 3, 3)`` at ``(t1, t2, t3)`` and the noise-free
+    pixels ``(M, 3, 2)``."""
+
+    p: Array
+    C: Array
+    uv: Array
 
 
 def retract_pose(p: Array, C: Array, dp: Array, dphi: Array, invariant: bool) -> tuple[Array, Array]:
@@ -251,6 +258,7 @@ def state_second_order_noise(
 
 
 __all__ = [
+    "TruthPoints",
     "Features",
     "linearize_features",
     "raw_residual_fn",

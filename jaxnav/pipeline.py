@@ -60,7 +60,6 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -84,13 +83,11 @@ from jaxnav.run_keyframes import (
     motion_onset,
     select_keyframes,
 )
-from jaxnav.run_outputs import summarize
+from jaxnav.run_outputs import MethodResult, summarize
 from jaxnav.types import filter_camera_from
 
 if TYPE_CHECKING:
-    from jaxnav.filter import FilterOutput
     from jaxnav.noise_file import NoiseModel
-    from jaxnav.smooth import SmoothedOutput
 
 
 def _default_imu_noise():  # noqa: ANN202
@@ -369,26 +366,6 @@ def prepare(
 # ---- running ---------------------------------------------------------------------------------
 
 
-@dataclass
-class MethodResult:
-    """One method on one sequence."""
-
-    method: str
-    out: FilterOutput
-    p: np.ndarray  # (K, 3)
-    C: np.ndarray  # (K, 3, 3)
-    pos_err: np.ndarray  # (K,) m, NaN where no truth
-    features: np.ndarray  # (K,) features handed to the sequential/loop updates that ran
-    used: np.ndarray  # (K,) features that passed the gate
-    ran: np.ndarray  # (K,) an update ran
-    update_ms: np.ndarray  # (n_updates,) per-update wall time, ms
-    update_k: np.ndarray  # keyframes of update_ms
-    run_s: float
-    finite: bool
-    smoothed: SmoothedOutput | None = None  # the keyframe smoother's output (``--smooth``, MATH.md §16)
-    pos_err_smoothed: np.ndarray | None = None  # (K,) m, its position error, NaN where no truth
-
-
 def _config(method: str, updates: str = "sequential", **kw: object):  # noqa: ANN202
     from jaxnav.filter import FilterConfig
 
@@ -547,7 +524,6 @@ def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_
 
 __all__ = [
     "real_episode",
-    "MethodResult",
     "filter_inputs_from_sequence",
     "initial_covariance",
     "initial_state",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -14,13 +15,34 @@ from jaxnav.reports import json_default as _json_default
 
 if TYPE_CHECKING:
     from jaxnav.episode import Episode
-    from jaxnav.pipeline import MethodResult
+    from jaxnav.filter import FilterOutput
+    from jaxnav.smooth import SmoothedOutput
+
+
+@dataclass
+class MethodResult:
+    """One method on one sequence."""
+
+    method: str
+    out: FilterOutput
+    p: np.ndarray  # (K, 3)
+    C: np.ndarray  # (K, 3, 3)
+    pos_err: np.ndarray  # (K,) m, NaN where no truth
+    features: np.ndarray  # (K,) features handed to the sequential/loop updates that ran
+    used: np.ndarray  # (K,) features that passed the gate
+    ran: np.ndarray  # (K,) an update ran
+    update_ms: np.ndarray  # (n_updates,) per-update wall time, ms
+    update_k: np.ndarray  # keyframes of update_ms
+    run_s: float
+    finite: bool
+    smoothed: SmoothedOutput | None = None  # the keyframe smoother's output (``--smooth``, MATH.md §16)
+    pos_err_smoothed: np.ndarray | None = None  # (K,) m, its position error, NaN where no truth
 
 
 def report_dict(ep: Episode, results: dict[str, MethodResult], extra: dict | None = None) -> dict:
     """The content of ``report.json``: the episode's provenance (dataset, sequence, features
     and the choices of :func:`jaxnav.pipeline.prepare`), its keyframe span and noise, ``extra``
-    (e.g. the compilation cache) and one entry per method (:func:`jaxnav.pipeline.summarize`)."""
+    (e.g. the compilation cache) and one entry per method (:func:`summarize`)."""
     from jaxnav.types import ImuNoise
 
     n: ImuNoise = ep.noise.imu

@@ -510,7 +510,7 @@ class FilterOutput(NamedTuple):
     covariance (so ``−½ (nis + logdet + dof log 2π)`` is its log-likelihood);
     ``feature_used`` ``(K, 2, M)`` which features passed the gate; ``finite`` ``(K,)`` every
     state and covariance entry finite; ``response`` ``(K, 2)`` int the joint NIS test's
-    response (:data:`jaxnav.update.RESPONSES`: 0 accepted, 1 inflated, 2 skipped) and
+    response (:data:`jaxnav.consistency.RESPONSES`: 0 accepted, 1 inflated, 2 skipped) and
     ``inflation`` ``(K, 2)`` the image-noise factor applied (1 when none).  The state-space
     test (MATH.md §9.10): ``state_stat`` ``(K, 2)`` the statistic ``δ̃ᵀ(M̃ + εI)⁻¹δ̃``,
     ``state_dof`` ``(K, 2)`` its informed degrees of freedom (its mean under the model),

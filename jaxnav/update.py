@@ -18,11 +18,11 @@ A triplet ``(t1, t2, t3)`` with ``t3`` the current keyframe is fused in six step
 4. **solve** (:func:`solve`): the structured information-form update
    (:func:`jaxnav.iekf.information_sums`, :func:`~jaxnav.iekf.information_posterior`) with
    the per-feature χ² gate, iterated Gauss-Newton from the prior;
-5. **consensus, joint test and state test** (:func:`solve`, :func:`joint_test`,
-   :func:`state_test`): data snooping (one worst feature per round, leave-one-out NIS), then
-   a joint NIS test of the whole update against ``χ²(dof)`` with a defined, reported
-   response (:data:`RESPONSES`): inflate the image noise or skip the update; then the
-   state-space test of the correction against ``P⁻ − P⁺`` (MATH.md §9.10), whose response
+5. **consensus, joint test and state test** (:func:`solve`; :func:`jaxnav.consistency.joint_test`,
+   :func:`jaxnav.consistency.state_test`): data snooping (one worst feature per round,
+   leave-one-out NIS), then a joint NIS test of the whole update against ``χ²(dof)`` with a
+   defined, reported response (:data:`jaxnav.consistency.RESPONSES`): inflate the image noise
+   or skip the update; then the state-space test of the correction against ``P⁻ − P⁺`` (MATH.md §9.10), whose response
    inflates the prior;
 6. **inject** (:func:`inject_joint`): apply the correction to the live state and the poses
    (the invariant retraction ``p ← Exp(φ) p + δp′`` in invariant coordinates), bring the
@@ -45,6 +45,12 @@ import numpy as np
 from jax import Array
 
 from jaxnav.anchors import anchor_block, anchor_columns_invariant, cross_update
+from jaxnav.consistency import (
+    JointTest,
+    any_run,
+    joint_test,
+    state_test,
+)
 from jaxnav.iekf import (
     Information,
     Spans,
@@ -56,12 +62,11 @@ from jaxnav.iekf import (
     prior_sqrt,
     prior_sqrt_checked,
     select,
-    state_statistic,
-    state_test_threshold,
     whiten,
 )
 from jaxnav.linearize import (
     Features,
+    TruthPoints,
     linearize_features,
     residual_rows,
     retract_pose,
@@ -70,14 +75,10 @@ from jaxnav.linearize import (
 )
 from jaxnav.rotations import skew, so3_exp, so3_right_jacobian
 from jaxnav.smallmat import gemm_nt, mv
-from jaxnav.stats import chi2_quantile, chi2_quantile_grid, chi2_quantile_table
+from jaxnav.stats import chi2_quantile
 from jaxnav.types import Camera, FilterConfig, NavState
 
 POSE = np.array([0, 1, 2, 6, 7, 8])  # δp and φ columns of the 15-state
-
-#: response codes of the joint NIS test, as reported in ``FilterOutput.response``
-RESPONSE_NONE, RESPONSE_INFLATED, RESPONSE_SKIPPED = 0, 1, 2
-RESPONSES = {RESPONSE_NONE: "accepted", RESPONSE_INFLATED: "inflated", RESPONSE_SKIPPED: "skipped"}
 
 
 class Carry(NamedTuple):
@@ -105,20 +106,10 @@ class Carry(NamedTuple):
     P_aa: Array  # (6 A, 6 A) anchor × anchor
 
 
-class TruthPoints(NamedTuple):
-    """The reference linearization point of one triplet (``jacobians_at="truth"``): true IMU
-    positions ``(3, 3)`` and ``C_b^n`` ``(3, 3, 3)`` at ``(t1, t2, t3)`` and the noise-free
-    pixels ``(M, 3, 2)``."""
-
-    p: Array
-    C: Array
-    uv: Array
-
-
 class UpdateInfo(NamedTuple):
     """What one triplet update reports: the NIS of the update at the prior over the accepted
     features, its scalar rows, ``log det S``, the accepted features ``(M,)``, the joint-test
-    response code (:data:`RESPONSES`) and the image-noise inflation factor applied (1 when
+    response code (:data:`jaxnav.consistency.RESPONSES`) and the image-noise inflation factor applied (1 when
     none); the state-space statistic and its informed dof (:func:`~jaxnav.iekf.state_statistic`),
     the prior-covariance inflation its test applied (1 when none), and the joint prior's
     negative pivots (:func:`~jaxnav.iekf.prior_sqrt_checked`)."""
@@ -270,13 +261,6 @@ def gn_chart(p0: Array, dphi: Array) -> tuple[Array, Array]:
     return jnp.einsum("mvij,vj->mvi", R, p0), jax.vmap(jax.vmap(so3_right_jacobian))(-dphi)
 
 
-def joint_gate_table(cfg: FilterConfig, rows: int, M: int) -> Array | None:
-    """χ² quantiles of the joint NIS test for ``0 … M`` accepted features (``None``: no test)."""
-    if cfg.joint_gate_probability is None:
-        return None
-    return jnp.asarray(chi2_quantile_table(cfg.joint_gate_probability, rows, M))
-
-
 class Layout(NamedTuple):
     """Where things are in one update's joint error state (static offsets, traced ring slots):
     ``o`` the offset of pose(t2) (15, or 27 when the live clones ride along: a loop update in
@@ -297,25 +281,6 @@ class Layout(NamedTuple):
     def offsets(self) -> list[int]:
         """Offsets of the pose blocks: live, [clone k−1, clone k−2], t2, t1."""
         return _pose_offsets(self.o, self.with_clones)
-
-
-class JointTest(NamedTuple):
-    """Step 5b's outcome: the correction and posterior to inject (inflated when the test
-    failed and ``on_inconsistent="inflate"``), the response code, the inflation factor, and
-    whether to apply the update at all (``False`` for a skipped one); the information sums of
-    the linear problem solved (scaled by the inflation), and from step 5c
-    (:func:`state_test`) the state-space statistic, its informed dof and the prior's
-    inflation factor (1 when none)."""
-
-    dx: Array
-    P: Array
-    response: Array
-    inflation: Array
-    apply: Array
-    info: Information
-    state_stat: Array
-    state_dof: Array
-    P_inflation: Array
 
 
 def triplet_update_carry(
@@ -490,13 +455,9 @@ def solve(
     rejects most of the data contradicts the premise that outliers are a minority).  The first
     step then uses every feature, and the gate is applied again at its iterate (the same NIS,
     ``z_j`` against ``H P Hᵀ + R`` of the re-linearized problem); that step's NIS and
-    ``log det S`` are the ones reported and tested.  Measured (200 runs of loop-mode
-    ``paper-loop``, ``regate_below=0.5``): the 3 runs that lost track recover (22.3, 21.0,
-    19.8 m → 0.12, 0.29, 0.36 m final error), but one run finds a self-consistent wrong
-    solution (seed 67, keyframe 285: all 43 features rejected at a prior 0.56 m off, all 43
-    accepted at the iterate with NIS 143 on 129 dof, error 1.96 m, NEES 15 → 130 from then
-    on), and the state statistic does not see it (the move is plausible under that prior):
-    so it is off by default.
+    ``log det S`` are the ones reported and tested.  Off by default: on 200 loop-mode runs it
+    recovers the 3 lost ones but leads one other to a self-consistent wrong solution
+    (``docs/consistency.md``, "The gate's breakdown").
     """
     rows = residual_rows(cfg)
     gate = None if cfg.gate_probability is None else chi2_quantile(cfg.gate_probability, rows)
@@ -577,109 +538,6 @@ def solve(
         return jax.lax.cond(any_run(cfg, ~L.done), work_where, lambda: L)
 
     return jax.lax.fori_loop(0, cfg.iterations * (rounds + 1), step, init)
-
-
-def any_run(cfg: FilterConfig, pred: Array) -> Array:
-    """``pred`` (a scalar bool), or with ``cfg.batch_axis`` whether it holds for any run of
-    the vmapped batch: then unbatched, so that a ``lax.cond`` on it stays a branch under
-    ``vmap`` (:class:`~jaxnav.types.FilterConfig`, ``batch_axis``)."""
-    if cfg.batch_axis is None:
-        return pred
-    return jax.lax.pmax(pred.astype(jnp.int32), cfg.batch_axis) > 0
-
-
-def joint_test(
-    cfg: FilterConfig, P: Array, L: _Loop, mask: Array, spans: Spans = None, sqrtP: Array | None = None
-) -> JointTest:
-    """Step 5b: the joint NIS test of the accepted features against ``χ²(dof)`` at
-    ``cfg.joint_gate_probability``, with a defined response (``cfg.on_inconsistent``):
-    ``"inflate"`` solves the last linear problem again with the image noise scaled by
-    ``λ = NIS/dof`` (covariance matching), ``"skip"`` leaves the state as it was.  ``P`` is
-    the joint prior (square root ``sqrtP``, :func:`~jaxnav.iekf.prior_sqrt`, computed when
-    ``None``), ``L`` the solve's final state, ``spans`` the columns of ``L.info``.
-    The re-solve needs no features: scaling every used ``Rᵢ`` by ``λ`` divides ``A`` and ``b``
-    by ``λ`` (:meth:`~jaxnav.iekf.Information.scaled`)."""
-    rows = residual_rows(cfg)
-    dx, P_post = L.dx, L.P
-    response = jnp.asarray(RESPONSE_NONE, dtype=jnp.int32)
-    one = jnp.ones((), dtype=P.dtype)
-    inflation = one
-    apply = jnp.asarray(True)
-    table = joint_gate_table(cfg, rows, mask.shape[0])
-    zero = jnp.zeros((), dtype=P.dtype)
-    if table is None:
-        return JointTest(dx, P_post, response, inflation, apply, L.info, zero, zero, one)
-    n_used = jnp.sum(L.used)
-    fails = (n_used > 0) & (L.nis > table[n_used])
-    if cfg.on_inconsistent == "inflate":
-        # covariance matching: the image noise that explains the observed NIS, λ = NIS/dof,
-        # applied to the last linear problem
-        lam = jnp.where(fails, L.nis / jnp.maximum(rows * n_used, 1), 1.0)
-
-        def inflate() -> tuple[Array, Array]:  # the last linear problem with λ R: A / λ, b / λ
-            return information_posterior(P, L.info.scaled(lam), sqrtP, spans)[:2]
-
-        if cfg.batch_axis is None:
-            dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))
-        else:  # inflate where any run of the batch fails; the others keep their solution
-
-            def inflate_where() -> tuple[Array, Array]:
-                dx_i, P_i = inflate()
-                return jnp.where(fails, dx_i, dx), jnp.where(fails, P_i, P_post)
-
-            dx, P_post = jax.lax.cond(any_run(cfg, fails), inflate_where, lambda: (dx, P_post))
-        response = jnp.where(fails, RESPONSE_INFLATED, RESPONSE_NONE).astype(jnp.int32)
-        inflation = lam
-        info = L.info.scaled(lam)
-    else:  # skip
-        response = jnp.where(fails, RESPONSE_SKIPPED, RESPONSE_NONE).astype(jnp.int32)
-        apply = ~fails
-        info = L.info
-    return JointTest(dx, P_post, response, inflation, apply, info, zero, zero, one)
-
-
-def state_test(cfg: FilterConfig, P: Array, t: JointTest, spans: Spans, sqrtP: Array, x_dim: int) -> JointTest:
-    """Step 5c: the state-space test of the update (MATH.md §9.10,
-    :func:`~jaxnav.iekf.state_statistic`) at ``cfg.state_gate_probability``, on the linear
-    problem that step 5b left (``t.info``).  When it fails, the prior of the active state
-    (the first ``x_dim`` joint coordinates: live and clones; old stored poses and anchors are
-    not inflated) is taken as too small by ``λ = statistic / threshold``, the least inflation
-    that would make the correction plausible at the test's level (the statistic of the strongly
-    informed directions scales as ``1/λ``; ``statistic / dof`` over-inflates a single
-    excursion on the 2-5 informed dof of an update by 5-10×, measured): the joint prior
-    becomes ``D P D`` with ``D = diag(√λ I_x, I)`` (semi-definite whenever ``P`` is) and the
-    update is solved again from it (its square root ``D L``).  The statistic is always
-    computed and reported (``P_inflation = λ``, 1 when the test passed or is off).  The test
-    acts only on an update that the joint NIS test accepted (step 5b): when that test failed,
-    the measurement model is in doubt and a large correction is no evidence about the prior."""
-    stat, s1, s2 = state_statistic(sqrtP, t.info, spans)
-    t = t._replace(state_stat=stat, state_dof=s1)
-    if cfg.state_gate_probability is None:
-        return t
-    table = jnp.asarray(chi2_quantile_grid(cfg.state_gate_probability, P.shape[0]))
-    threshold = state_test_threshold(s1, s2, table)
-    # only an update whose measurement model the joint test accepted says something about the
-    # prior: after a failed joint test a large correction is the measurement's doing, and an
-    # inflated prior on top of an inflated R would only undo that response (measured: epipolar
-    # loop updates with R ×21-27 and then P ×9-626 diverged)
-    fails = (stat > threshold) & t.apply & (t.response == RESPONSE_NONE)
-    lam = jnp.where(fails, stat / jnp.where(fails, threshold, 1.0), 1.0)
-    d = jnp.concatenate([jnp.full((x_dim,), 1.0, P.dtype), jnp.zeros(P.shape[0] - x_dim, P.dtype)])
-
-    def inflate() -> tuple[Array, Array]:
-        D = 1.0 + (jnp.sqrt(lam) - 1.0) * d  # (n,) the diagonal of D
-        return information_posterior(D[:, None] * P * D[None, :], t.info, D[:, None] * sqrtP, spans)[:2]
-
-    if cfg.batch_axis is None:
-        dx, P_post = jax.lax.cond(fails, inflate, lambda: (t.dx, t.P))
-    else:
-
-        def inflate_where() -> tuple[Array, Array]:
-            dx_i, P_i = inflate()
-            return jnp.where(fails, dx_i, t.dx), jnp.where(fails, P_i, t.P)
-
-        dx, P_post = jax.lax.cond(any_run(cfg, fails), inflate_where, lambda: (t.dx, t.P))
-    return t._replace(dx=dx, P=P_post, P_inflation=lam)
 
 
 def inject_joint(

@@ -11,9 +11,10 @@ import pytest
 
 from jaxnav.error_state import nav_error
 from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth
-from jaxnav.filter import make_schedule, run_filter
+from jaxnav.filter import run_filter
 from jaxnav.ins import run_ins
 from jaxnav.sim import simulate_run
+from jaxnav.sim.schedule import make_schedule
 from jaxnav.stats import chi2_quantile
 from jaxnav.types import FilterConfig
 
@@ -79,7 +80,7 @@ def test_schedule_keeps_every_matched_feature_in_fewer_slots(short_world):
     """``make_schedule`` sizes the triplets by their fullest one (``slot_width``): every
     matched feature of every triplet is kept, in its order and with its pixels, valid slots
     first, in a multiple of ``ceil(M / SLOT_STEPS)`` slots that is at most ``M``."""
-    from jaxnav.filter import SLOT_STEPS, slot_width
+    from jaxnav.sim.schedule import SLOT_STEPS, slot_width
 
     w, _, run, _, _ = _setup(short_world, clean=False)
     s, uv = w.schedule, np.asarray(run.kf_uv)

@@ -4,7 +4,7 @@ The consistency tests run 100 s (a 25 s horizon hid an attitude drift to 3x INS 
 215 s, MATH.md §9.6), in two worlds: ``paper-loop`` itself (10 mg accelerometer, one noisy
 pixel per image shared by consecutive triplets) and a world whose truth follows the filter's
 own models (3 mg, 1.5 cm/s initial velocity error, every update with its own image noise,
-:func:`jaxnav.filter.with_independent_noise`).  The short gating tests use the latter at 25 s.
+:func:`jaxnav.sim.schedule.with_independent_noise`).  The short gating tests use the latter at 25 s.
 """
 
 from __future__ import annotations

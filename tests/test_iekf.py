@@ -66,7 +66,7 @@ def test_structured_equals_dense_reference(r):
 
 
 def test_scaled_information_is_the_update_with_scaled_noise():
-    """The joint test's covariance-matching re-solve (jaxnav.update.joint_test) scales the
+    """The joint test's covariance-matching re-solve (jaxnav.consistency.joint_test) scales the
     information sums instead of re-whitening the features: A / λ, b / λ must give the dense
     update with every used R_i replaced by λ R_i, NIS and log det S included."""
     P, H, z, R = _problem(4, N=12)

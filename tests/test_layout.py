@@ -19,7 +19,7 @@ from pathlib import Path
 PKG = Path(__file__).resolve().parents[1] / "jaxnav"
 ESTIMATOR = {"choices", "types", "ins", "discretize", "error_state", "constraints", "linearize", "update", "anchors",
              "iekf", "linalg", "filter", "stats", "rotations", "camera", "smallmat", "program_cache",
-             "smooth"}  # fmt: skip
+             "smooth", "consistency"}  # fmt: skip
 
 
 def _modules() -> dict[str, tuple[ast.Module, str]]:
