@@ -85,7 +85,7 @@ def main() -> None:
         fc = validate(batch, FilterConfig(), p.to_noise(), batched=True)
         g = jax.jit(jax.grad(lambda q, b: nll_loss(q, b, fc)))  # the inputs as arguments, as jaxnav.tune does
         rows.append(("trifocal, jax.grad of the NLL", *stages(g, p, batch)))
-    slots = filter_inputs(w, arrays, run, "sequential").schedule.seq_mask.shape[1]  # jaxnav.filter.slot_width
+    slots = filter_inputs(w, arrays, run, "sequential").schedule.seq_mask.shape[1]  # jaxnav.sim.schedule.slot_width
     print(f"\n{a.duration:g} s paper-loop, {len(w.schedule.kf_t)} keyframes, {cfg.max_features} feature slots per "
           f"keyframe, {slots} per triplet; jax {jax.__version__}\n")  # fmt: skip
     print("| configuration | trace [s] | lower [s] | compile [s] | total [s] | StableHLO lines |")
