@@ -11,7 +11,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from jaxnav import rotations_np
+from jaxnav import rotations
 
 
 def rmse(x: ArrayLike, axis: int | tuple[int, ...] | None = None) -> Array:
@@ -38,9 +38,8 @@ def nees(err: ArrayLike, P: ArrayLike) -> Array:
 # Conventions: positions ``p (N, 3)`` m in a world frame; attitudes ``C (N, 3, 3)`` = ``C_b^w``
 # (body to world, MATH.md §1.2).  TUM trajectory files store ``t tx ty tz qx qy qz qw`` with the
 # quaternion **scalar last** (``xyzw``); in memory jaxnav keeps ``wxyz`` (``GroundTruth.q_wxyz``).
-# Reorder with ``jaxnav.rotations.quat_wxyz_to_xyzw`` / ``quat_xyzw_to_wxyz`` (JAX) or their
-# float64 NumPy twins in ``jaxnav.rotations_np`` (used here so that no float32 rounding
-# creeps in when JAX's 64-bit mode is off).
+# Reorder with ``jaxnav.rotations.quat_wxyz_to_xyzw`` / ``quat_xyzw_to_wxyz``; on NumPy inputs
+# they compute in NumPy float64, so no float32 rounding creeps in when JAX's 64-bit mode is off.
 
 
 class Alignment(NamedTuple):
@@ -145,7 +144,7 @@ def umeyama(src: np.ndarray, dst: np.ndarray, mode: str = "se3") -> Alignment:
         a = np.sum(xc[:, 0] * yc[:, 0] + xc[:, 1] * yc[:, 1])
         b = np.sum(xc[:, 0] * yc[:, 1] - xc[:, 1] * yc[:, 0])
         yaw = float(np.arctan2(b, a))
-        R = rotations_np.rot_z(yaw)
+        R = rotations.rot_z(yaw)
         return Alignment(R, my - R @ mx, 1.0)
     sigma = yc.T @ xc / x.shape[0]  # cross-covariance Σ_dst,src
     U, D, Vt = np.linalg.svd(sigma)
@@ -258,7 +257,7 @@ def rpe(est_p: np.ndarray, est_C: np.ndarray, ref_p: np.ndarray, ref_C: np.ndarr
     E_C = dCyT @ dCx
     E_p = np.einsum("nab,nb->na", dCyT, dpx - dpy)
     tr = np.linalg.norm(E_p, axis=1)
-    rot = np.linalg.norm(rotations_np.so3_log(E_C), axis=1)
+    rot = np.linalg.norm(rotations.so3_log(E_C), axis=1)
     return RpeResult(tr, rot, float(np.sqrt(np.mean(tr**2))), float(np.sqrt(np.mean(rot**2))), np.stack([i, j], 1))
 
 

@@ -79,7 +79,7 @@ def write_outputs(out: Path, ep: Episode, results: dict[str, MethodResult], extr
     ``trajectory_<method>_smoothed.tum`` with the smoother), ``truth.tum`` (the
     episode's truth at the keyframes where it holds) and the figures in ``out``."""
     from jaxnav.metrics import write_tum
-    from jaxnav.rotations_np import dcm_to_quat_xyzw
+    from jaxnav.rotations import dcm_to_quat_xyzw
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

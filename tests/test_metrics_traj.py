@@ -8,7 +8,7 @@ import pytest
 from jaxnav import rotations
 from jaxnav.datasets import DataError
 from jaxnav.metrics import Alignment, associate, ate, read_tum, rpe, umeyama, write_tum
-from jaxnav.rotations_np import quat_wxyz_to_dcm, rot_z, so3_exp, so3_log
+from jaxnav.rotations import quat_wxyz_to_dcm, rot_z, so3_exp, so3_log
 
 
 def _random_transform(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

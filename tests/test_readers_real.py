@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxnav import rotations, rotations_np
+from jaxnav import rotations
 from jaxnav.datasets import (
     DataError,
     body_rates_from_attitude,
@@ -86,7 +86,7 @@ def test_shared_tumvi_rooms(room):
     inside = (seq.t >= gt.t[0]) & (seq.t <= gt.t[-1])
     j = np.clip(np.searchsorted(gt.t, seq.t[inside]), 1, len(gt) - 1)
     j = np.where(np.abs(gt.t[j - 1] - seq.t[inside]) < np.abs(gt.t[j] - seq.t[inside]), j - 1, j)
-    fa = np.einsum("nij,nj->ni", rotations_np.quat_wxyz_to_dcm(gt.q_wxyz[j]), seq.accel[inside]).mean(axis=0)
+    fa = np.einsum("nij,nj->ni", rotations.quat_wxyz_to_dcm(gt.q_wxyz[j]), seq.accel[inside]).mean(axis=0)
     assert abs(fa[2] - TUMVI_GRAVITY_Z[room]) < 0.005 and np.all(np.abs(fa[:2]) < 0.1)
 
 
@@ -233,7 +233,7 @@ def test_eqvio_calibration_matches_euroc(eqvio):
         require_data("euroc_V1_01_easy_micro/MicroEurocDataset/mav0/cam0/sensor.yaml")
     )
     assert seq.R_cb is not None and seq.lever_arm is not None
-    assert np.linalg.norm(rotations_np.so3_log(R_cb.T @ seq.R_cb)) < 1e-9  # README: 3e-13
+    assert np.linalg.norm(rotations.so3_log(R_cb.T @ seq.R_cb)) < 1e-9  # README: 3e-13
     np.testing.assert_allclose(seq.lever_arm, lever, atol=1e-12)
     ids, xy = tr.frame(10)
     np.testing.assert_allclose(np.asarray(cam.pixel_to_normalized(tr.pixels(10))), xy, atol=1e-12)
@@ -252,7 +252,7 @@ def test_eqvio_imu_is_euroc_v1_01(eqvio):
 
 def _sampson_px(tr, truth, R_cb, lever, k1, k2):
     """Sampson distance (px) of the common tracks of two frames under the ground-truth relative pose."""
-    C = rotations_np.quat_wxyz_to_dcm(truth.q_wxyz)
+    C = rotations.quat_wxyz_to_dcm(truth.q_wxyz)
     R1, R2 = C[k1] @ R_cb, C[k2] @ R_cb
     c1, c2 = truth.p[k1] + C[k1] @ lever, truth.p[k2] + C[k2] @ lever
     R21, t21 = R2.T @ R1, R2.T @ (c1 - c2)
@@ -397,7 +397,7 @@ def _gravity_slopes(seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
     """Slopes and correlations of d²p/dt² (truth) regressed on C_b^n f (IMU), per axis."""
     gt = seq.truth
     assert gt is not None
-    C = rotations_np.quat_wxyz_to_dcm(gt.q_wxyz)
+    C = rotations.quat_wxyz_to_dcm(gt.q_wxyz)
     f = np.stack([np.interp(gt.t, seq.t, seq.accel[:, j]) for j in range(3)], axis=1)
     cf = _smooth(np.einsum("nij,nj->ni", C, f))[100:-100]
     v = np.gradient(gt.p, gt.t, axis=0)
@@ -423,12 +423,12 @@ def test_sfly_alignment_on_the_flight(sfly):
     # README: gyro and Vicon body rate correlate positively on every axis (x 0.654, y 0.689,
     # z 0.926), so the frames share their axes: the rotation is small, the offset about a sample
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) > 0
-    assert np.degrees(np.linalg.norm(rotations_np.so3_log(R))) < 3.0
+    assert np.degrees(np.linalg.norm(rotations.so3_log(R))) < 3.0
     assert abs(dt) <= 0.010 and rms < 0.2
     assert any("R_imu_to_vicon_body" in n for n in raw.notes) and any("yaw artefact" in n for n in raw.notes)
     # the 'imu' truth is already aligned: nothing left to find
     R2, dt2, rms2 = sfly_alignment(imu)
-    assert np.degrees(np.linalg.norm(rotations_np.so3_log(R2))) < 0.5 and abs(dt2) < 0.001 and rms2 < 0.2
+    assert np.degrees(np.linalg.norm(rotations.so3_log(R2))) < 0.5 and abs(dt2) < 0.001 and rms2 < 0.2
 
 
 def test_sfly_imu_truth_obeys_the_mechanization(sfly):
@@ -437,7 +437,7 @@ def test_sfly_imu_truth_obeys_the_mechanization(sfly):
     np.testing.assert_array_equal(imu.gyro, raw.gyro)
     np.testing.assert_array_equal(imu.accel, raw.accel)
     # specific force rotated by the IMU-body truth: gravity reaction along +z of n (z up)
-    C = rotations_np.quat_wxyz_to_dcm(imu.truth.q_wxyz)
+    C = rotations.quat_wxyz_to_dcm(imu.truth.q_wxyz)
     mean_cf = np.einsum("nij,nj->ni", C, imu.accel).mean(axis=0)
     assert 9.9 < mean_cf[2] < 10.1 and np.all(np.abs(mean_cf[:2]) < 0.3)
     assert 1.0 < imu.truth.p[:, 2].min() < imu.truth.p[:, 2].max() < 2.0
@@ -449,7 +449,7 @@ def test_sfly_imu_truth_obeys_the_mechanization(sfly):
     assert np.all(s_raw < -0.2)
     # the yaw artefact is repaired: no impossible body rates left
     _, w_imu = body_rates_from_attitude(imu.truth.t, C)
-    _, w_raw = body_rates_from_attitude(raw.truth.t, rotations_np.quat_wxyz_to_dcm(raw.truth.q_wxyz))
+    _, w_raw = body_rates_from_attitude(raw.truth.t, rotations.quat_wxyz_to_dcm(raw.truth.q_wxyz))
     assert np.abs(w_imu).max() < 3.0 and np.abs(w_raw).max() > 50.0
 
 
@@ -459,16 +459,16 @@ def test_sfly_alignment_recovers_a_known_rotation_and_offset(sfly):
     _, imu = sfly
     gt = imu.truth
     assert gt is not None
-    R0 = rotations_np.so3_exp(np.radians([20.0, -35.0, 50.0]))
+    R0 = rotations.so3_exp(np.radians([20.0, -35.0, 50.0]))
     d0 = 0.0125
-    tm, w = body_rates_from_attitude(gt.t, rotations_np.quat_wxyz_to_dcm(gt.q_wxyz))
+    tm, w = body_rates_from_attitude(gt.t, rotations.quat_wxyz_to_dcm(gt.q_wxyz))
     t = gt.t[5:-5] - d0
     w_at = np.stack([np.interp(t + d0, tm, w[:, j]) for j in range(3)], axis=1)
     gyro = w_at @ R0 + np.array([0.01, -0.02, 0.005])  # ω^b = R0ᵀ ω^v + b
     truth = GroundTruth(t=gt.t, p=gt.p, q_wxyz=gt.q_wxyz)
     seq = Sequence(name="synthetic", t=t, gyro=gyro, accel=np.zeros_like(gyro), truth=truth)
     R, dt, rms = sfly_alignment(seq)
-    assert np.degrees(np.linalg.norm(rotations_np.so3_log(R.T @ R0))) < 0.05
+    assert np.degrees(np.linalg.norm(rotations.so3_log(R.T @ R0))) < 0.05
     assert abs(dt - d0) < 5e-4 and rms < 0.02
 
 

@@ -13,7 +13,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from jaxnav import rotations, rotations_np
 from jaxnav import rotations as R
 
 vec3 = arrays(np.float64, 3, elements=st.floats(-3.0, 3.0, allow_nan=False))
@@ -136,31 +135,40 @@ def test_orthonormalize_projects_onto_so3():
     assert np.abs(Q - C).max() < 1e-5
 
 
-def test_numpy_rotation_twins_match_jax():
+def test_one_formula_for_both_namespaces():
+    """Each function computes in its inputs' namespace (module docstring): NumPy inputs give
+    NumPy float64, a JAX input gives a JAX array, and the two agree to rounding: exactly where
+    the function only moves or negates entries, within 1e-14 (about 50 ulp of a unit-sized
+    entry: XLA fuses and reorders the few floating-point operations) for the formulas, looser
+    only for the log near π (1e-10: ∂Log/∂C grows like 1/sin θ there)."""
     rng = np.random.default_rng(3)
     phi = rng.normal(size=(200, 3)) * 1.5
     phi[:3] *= 1e-9
     phi[3] = [np.pi - 1e-7, 0.0, 0.0]
-    C = rotations_np.so3_exp(phi)
-    np.testing.assert_allclose(C, np.asarray(rotations.so3_exp(phi)), atol=1e-12)
-    np.testing.assert_allclose(rotations_np.dcm_to_quat_wxyz(C), np.asarray(rotations.dcm_to_quat_wxyz(C)), atol=1e-12)
-    np.testing.assert_allclose(rotations_np.so3_log(C[4:]), np.asarray(rotations.so3_log(C[4:])), atol=1e-10)
     rpy = rng.uniform(-1, 1, size=(50, 3))
-    np.testing.assert_allclose(
-        rotations_np.euler_zyx_to_dcm(*rpy.T), np.asarray(rotations.euler_zyx_to_dcm(*rpy.T)), atol=1e-14
-    )
-    q = rotations_np.dcm_to_quat_wxyz(C)
-    np.testing.assert_array_equal(rotations_np.quat_wxyz_to_xyzw(q), np.asarray(rotations.quat_wxyz_to_xyzw(q)))
     a, b = rng.normal(size=(2, 20, 3))
-    np.testing.assert_allclose(rotations_np.skew(a), np.asarray(rotations.skew(a)), atol=0)
-    np.testing.assert_allclose(np.einsum("nij,nj->ni", rotations_np.skew(a), b), np.cross(a, b), atol=1e-14)
-    qa, qb = rotations_np.dcm_to_quat_wxyz(C[:20]), rotations_np.dcm_to_quat_wxyz(C[20:40])
-    np.testing.assert_allclose(
-        rotations_np.quat_wxyz_multiply(qa, qb), np.asarray(rotations.quat_wxyz_multiply(qa, qb)), atol=1e-15
-    )
-    np.testing.assert_allclose(rotations_np.quat_wxyz_to_dcm(rotations_np.quat_wxyz_multiply(qa, qb)),
-                               C[:20] @ C[20:40], atol=1e-13)  # fmt: skip
+    C = R.so3_exp(phi)
+    q = R.dcm_to_quat_wxyz(C)
+    qa, qb = q[:20], q[20:40]
+    cases = [
+        (R.so3_exp, (phi,), 1e-14), (R.dcm_to_quat_wxyz, (C,), 1e-12), (R.so3_log, (C[4:],), 1e-10),
+        (R.euler_zyx_to_dcm, tuple(rpy.T), 1e-14), (R.dcm_to_euler_zyx, (C[:50],), 1e-12),
+        (R.quat_wxyz_to_xyzw, (q,), 0.0), (R.quat_xyzw_to_wxyz, (q,), 0.0), (R.skew, (a,), 0.0),
+        (R.vee, (R.skew(a),), 0.0), (R.quat_wxyz_multiply, (qa, qb), 1e-14), (R.quat_wxyz_to_dcm, (q,), 1e-14),
+        (R.so3_right_jacobian, (phi[5],), 1e-14), (R.orthonormalize, (C[:10] + 1e-6,), 1e-12),
+        (lambda x: R.rot_axis(1, x), (0.7,), 1e-14),
+    ]  # fmt: skip
+    for f, args, tol in cases:
+        out_np = f(*args)
+        out_jax = f(*(jnp.asarray(x) for x in args))
+        assert type(out_np) is np.ndarray and out_np.dtype == np.float64, f
+        assert isinstance(out_jax, jax.Array), f
+        np.testing.assert_allclose(out_np, np.asarray(out_jax), atol=tol, rtol=0, err_msg=str(f))
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R.skew(a), b), np.cross(a, b), atol=1e-14)
+    np.testing.assert_allclose(R.quat_wxyz_to_dcm(R.quat_wxyz_multiply(qa, qb)), C[:20] @ C[20:40], atol=1e-13)
     for axis in range(3):
         e = np.zeros(3)
         e[axis] = 0.7
-        np.testing.assert_allclose(rotations_np.rot_axis(axis, 0.7), rotations_np.so3_exp(e), atol=1e-15)
+        np.testing.assert_allclose(R.rot_axis(axis, 0.7), R.so3_exp(e), atol=1e-15)
+    Q = R.orthonormalize(np.diag([1.0, 1.0, -1.0]) @ C[7])  # an improper input: the nearest rotation
+    assert np.linalg.det(Q) > 0

@@ -45,7 +45,7 @@ from jaxnav.camera import PinholeCamera
 from jaxnav.datasets._table import DataError
 from jaxnav.datasets.euroc import EUROC_GRAVITY, read_groundtruth
 from jaxnav.datasets.paths import data_root
-from jaxnav.rotations_np import quat_wxyz_to_dcm
+from jaxnav.rotations import quat_wxyz_to_dcm
 from jaxnav.types import GroundTruth, Sequence
 
 #: The shared copy, relative to the data folder.

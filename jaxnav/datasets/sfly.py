@@ -56,7 +56,7 @@ import numpy as np
 
 from jaxnav.datasets._table import DataError, Table, read_table
 from jaxnav.datasets.paths import data_root
-from jaxnav.rotations_np import dcm_to_quat_wxyz, euler_zyx_to_dcm, quat_wxyz_to_dcm, so3_exp, so3_log
+from jaxnav.rotations import dcm_to_quat_wxyz, euler_zyx_to_dcm, quat_wxyz_to_dcm, so3_exp, so3_log
 from jaxnav.types import GroundTruth, Sequence
 
 SHARED_SFLY = Path("sfly_mav_1LoopDown") / "inkyusa_SE3_TRJ_plot" / "data" / "sfly"

@@ -45,7 +45,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from jaxnav.camera import PinholeCamera
-from jaxnav.rotations_np import quat_wxyz_to_dcm
+from jaxnav.rotations import quat_wxyz_to_dcm
 from jaxnav.sim.world import match_slots
 from jaxnav.types import GroundTruth
 

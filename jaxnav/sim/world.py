@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnav import rotations_np
+from jaxnav import rotations
 from jaxnav.camera import PinholeCamera, downward_camera_R_cb
 from jaxnav.program_cache import persistent_jit
 from jaxnav.rotations import euler_zyx_to_dcm, vee
@@ -349,17 +349,17 @@ def truth_by_discrete_mechanization(world: World) -> tuple[np.ndarray, np.ndarra
     v = np.zeros((n, 3))
     q = np.zeros((n, 4))
     p[0], v[0] = world.p[0], world.v[0]
-    q[0] = rotations_np.dcm_to_quat_wxyz(world.C[0])
+    q[0] = rotations.dcm_to_quat_wxyz(world.C[0])
     Cs = np.zeros((n, 3, 3))
-    Cs[0] = rotations_np.quat_wxyz_to_dcm(q[0])
+    Cs[0] = rotations.quat_wxyz_to_dcm(q[0])
     for j in range(n - 1):
         dt = world.t[j + 1] - world.t[j]
         rv = world.omega[j] * dt
         ang = np.linalg.norm(rv)
         dq = np.concatenate([[math.cos(ang / 2)], np.sinc(ang / 2 / math.pi) * rv / 2])
-        qn = rotations_np.quat_wxyz_multiply(q[j], dq)
+        qn = rotations.quat_wxyz_multiply(q[j], dq)
         q[j + 1] = qn / np.linalg.norm(qn)
-        Cs[j + 1] = rotations_np.quat_wxyz_to_dcm(q[j + 1])
+        Cs[j + 1] = rotations.quat_wxyz_to_dcm(q[j + 1])
         v[j + 1] = v[j] + (0.5 * (Cs[j] + Cs[j + 1]) @ world.f[j] + g) * dt
         p[j + 1] = p[j] + 0.5 * (v[j] + v[j + 1]) * dt
     return p, v, Cs

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from jaxnav.camera import PinholeCamera
-from jaxnav.rotations_np import rot_axis
+from jaxnav.rotations import rot_axis
 
 Intrinsics = PinholeCamera | tuple[float, float, float, float, int, int]
 Border = Literal["reflect", "wrap", "constant"]

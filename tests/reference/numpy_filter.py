@@ -43,7 +43,7 @@ import numpy as np
 from scipy.linalg import solve_triangular
 from scipy.stats import chi2
 
-from jaxnav.rotations_np import skew, so3_exp
+from jaxnav.rotations import skew, so3_exp
 
 POSE = np.array([0, 1, 2, 6, 7, 8])
 _OTHER3 = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
