@@ -26,14 +26,14 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from jaxnav.camera import PinholeCamera
-from jaxnav.datasets import DataError
+from jaxnav.datasets import DataError, data_root, read_euroc_asl
+from jaxnav.run_features import sequence_frames
 from jaxnav.vision import (
     Frame,
     FrontEnd,
     FrontEndConfig,
     detect_and_describe,
     downward_R_cn,
-    euroc_frames,
     grace_hopper_texture,
     ground_point_of_pixel,
     match_features,
@@ -87,7 +87,8 @@ def main() -> None:
 
     cases = []  # (name, images a/b, camera, truth or None, frames for triplets)
     try:
-        ef, ecam = euroc_frames()
+        eseq = read_euroc_asl(data_root() / "euroc_V1_01_easy_micro" / "MicroEurocDataset")
+        ef, ecam = sequence_frames(eseq), eseq.camera
         eimg = {i: ef[i].load() for i in (0, 10, 20, 50, 94)}
         trip = [Frame(ef[i].frame_id, image=eimg[i]) for i in (0, 10, 20)]
         for j in (10, 50, 94):

@@ -28,7 +28,8 @@ configure_jax(compile_cache=False)  # float64; no persistent cache: compile time
 import jax.numpy as jnp
 import numpy as np
 
-from jaxnav.ins import G0, run_ins
+from jaxnav.gravity import G0
+from jaxnav.ins import run_ins
 from jaxnav.types import ImuNoise, NavState
 
 

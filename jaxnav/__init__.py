@@ -17,8 +17,8 @@ _PUBLIC = {
                            "trifocal_tensor", "trilinearities"),
     "jaxnav.discretize": ("error_state_F", "noise_G", "van_loan"),
     "jaxnav.error_state": ("inject", "nav_error"),
-    "jaxnav.ins": ("G0", "gravity_vector", "integrate_ins", "mechanize_step", "normal_gravity", "propagate_covariance",
-                   "run_ins"),
+    "jaxnav.gravity": ("G0", "gravity_vector", "normal_gravity"),
+    "jaxnav.ins": ("integrate_ins", "mechanize_step", "propagate_covariance", "run_ins"),
     "jaxnav.types": ("ERROR_STATE_NAMES", "GroundTruth", "ImuNoise", "InsOutput", "NavState", "Sequence"),
 }  # fmt: skip
 _MODULE_OF = {name: module for module, names in _PUBLIC.items() for name in names}
@@ -35,15 +35,8 @@ if TYPE_CHECKING:
     )
     from jaxnav.discretize import error_state_F, noise_G, van_loan
     from jaxnav.error_state import inject, nav_error
-    from jaxnav.ins import (
-        G0,
-        gravity_vector,
-        integrate_ins,
-        mechanize_step,
-        normal_gravity,
-        propagate_covariance,
-        run_ins,
-    )
+    from jaxnav.gravity import G0, gravity_vector, normal_gravity
+    from jaxnav.ins import integrate_ins, mechanize_step, propagate_covariance, run_ins
     from jaxnav.types import ERROR_STATE_NAMES, GroundTruth, ImuNoise, InsOutput, NavState, Sequence
 
 

@@ -14,11 +14,8 @@ import numpy as np
 from jax import Array
 
 from jaxnav.iekf import Information, Spans, select
+from jaxnav.program_cache import is_concrete
 from jaxnav.types import FilterConfig, FilterSchedule
-
-
-def _concrete(*xs: object) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
 def no_anchors(dtype: jnp.dtype, A: int = 0) -> dict[str, Array]:
@@ -64,7 +61,7 @@ def anchor_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool =
         return 0
     b = 1 if batched else 0
     K = sched.do_loop.shape[b]
-    if not _concrete(sched.do_loop, sched.loop_idx):
+    if not is_concrete(sched.do_loop, sched.loop_idx):
         return config.anchor_slots or K
     do = np.asarray(sched.do_loop, dtype=bool).reshape(-1, K)
     idx = np.asarray(sched.loop_idx).reshape(-1, K, 2)

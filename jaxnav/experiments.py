@@ -16,8 +16,8 @@ from jaxnav.batch import run_many, to_host
 from jaxnav.choices import METHODS
 from jaxnav.episode import Episode
 from jaxnav.error_state import nav_error
-from jaxnav.filter import on_host, run_filter, update_checks
-from jaxnav.program_cache import persistent_jit
+from jaxnav.filter import run_filter, update_checks
+from jaxnav.program_cache import on_host, persistent_jit
 from jaxnav.sim import (
     SimConfig,
     SimRun,

@@ -30,7 +30,6 @@ state-space test of MATH.md §9.10, ``FilterOutput.P_inflation``).
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -44,7 +43,7 @@ from jaxnav.consistency import any_run
 from jaxnav.discretize import DiscretizationMethod, resolve_method
 from jaxnav.ins import InsCarry, ins_step_accumulate
 from jaxnav.linearize import TruthPoints
-from jaxnav.program_cache import persistent_jit
+from jaxnav.program_cache import is_concrete, persistent_jit
 from jaxnav.types import (
     Camera,
     FilterConfig,
@@ -61,7 +60,6 @@ __all__ = [
     "TripletUpdate",
     "end_keyframe",
     "make_anchor",
-    "on_host",
     "propagate_anchors",
     "ring_slots",
     "run_filter",
@@ -69,21 +67,6 @@ __all__ = [
     "update_checks",
     "validate",
 ]
-
-
-def on_host(fn: Callable[..., Any], *xs: Any) -> Any:
-    """``fn(np, *xs)`` in NumPy on the host, the result moved to the device in one
-    ``jax.device_put``, for concrete ``xs``; ``fn(jnp, *xs)`` when any of them is a tracer or
-    a typed PRNG key.
-
-    For host glue (gathers, slices, ``diff``) in front of a compiled program: an eager ``jnp``
-    op, and ``jnp.asarray`` of a NumPy array, each compile or load a small program of its own
-    (in a warm process, a compilation-cache read each: issue 15); NumPy and one ``device_put``
-    need none."""
-    keys = any(jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key) for x in xs)
-    if keys or not _concrete(*xs):  # typed PRNG keys have no NumPy form
-        return fn(jnp, *xs)
-    return jax.device_put(fn(np, *(np.asarray(x) for x in xs)))
 
 
 class TripletUpdate(NamedTuple):
@@ -203,7 +186,7 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
             raise ValueError(f"inputs.{name} must have shape {lead}{n}, 3) like dts, got {shape}")
     if inputs.P0.shape[b:] != (15, 15):
         raise ValueError(f"inputs.P0 must be {lead}15, 15), got {inputs.P0.shape}")
-    if _concrete(sched.do_seq, sched.seq_idx):
+    if is_concrete(sched.do_seq, sched.seq_idx):
         do, idx = np.asarray(sched.do_seq, dtype=bool), np.asarray(sched.seq_idx)
         for i in range(do.shape[0]) if batched else [None]:
             _check_sequential_triplets(do if i is None else do[i], idx if i is None else idx[i], i)
@@ -232,7 +215,7 @@ def ring_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = F
     Raises:
         ValueError: ``config.ring_slots`` is smaller than the schedule's longest loop lag needs.
     """
-    if config.updates == "sequential" or not _concrete(sched.do_loop, sched.loop_idx):
+    if config.updates == "sequential" or not is_concrete(sched.do_loop, sched.loop_idx):
         return config.ring_slots
     if config.anchored:  # the loop pairs come from the anchor records: the ring holds the clones only
         return config.ring_slots or 3
@@ -255,10 +238,6 @@ def ring_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = F
     return int(min(K, max(3, -(-need // 8) * 8)))
 
 
-def _concrete(*xs: object) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
 def _check_noise(noise: FilterNoise) -> None:
     """Densities and the image σ positive and finite, correlation times positive (``inf`` allowed)."""
     imu = noise.imu
@@ -266,7 +245,7 @@ def _check_noise(noise: FilterNoise) -> None:
               ("imu.sigma_bg", imu.sigma_bg), ("pixel_sigma", noise.pixel_sigma), ("P0_scale", noise.P0_scale),
               ("imu.tau_a", imu.tau_a), ("imu.tau_g", imu.tau_g)]  # fmt: skip
     for name, x in fields:
-        if not _concrete(x):
+        if not is_concrete(x):
             continue
         a = np.asarray(x, dtype=float)
         ok = (a > 0) & (np.isfinite(a) | name.startswith("imu.tau"))
@@ -279,7 +258,7 @@ def _check_loop_triplets(sched: FilterSchedule, cfg: FilterConfig) -> None:
     """Loop triplets need ``updates="loop"`` or ``"both"``: with ``"sequential"`` only the last
     three keyframes are kept (ring buffer of 3), so a loop pair's poses would not be there.
     Each loop triplet ``(i1, i2, k)`` must use two earlier keyframes, ``0 <= i1, i2 < k``."""
-    if not _concrete(sched.do_loop, sched.loop_idx):
+    if not is_concrete(sched.do_loop, sched.loop_idx):
         return
     do, idx = np.asarray(sched.do_loop, dtype=bool), np.asarray(sched.loop_idx)
     K = do.shape[-1]

@@ -36,32 +36,9 @@ from jaxnav.discretize import (
     step_point,
     step_transition,
 )
+from jaxnav.gravity import G0
 from jaxnav.rotations import so3_exp
 from jaxnav.types import ImuNoise, InsOutput, NavState
-
-#: Standard gravity, m/s² (MATH.md O16: used in simulation).
-G0 = 9.80665
-
-
-def gravity_vector(g0: float = G0, frame: Literal["ENU", "NED"] = "ENU") -> np.ndarray:
-    """Gravity ``g^n`` in a local-level frame: ``(0, 0, -g0)`` in ENU, ``(0, 0, +g0)`` in NED."""
-    if frame == "ENU":
-        return np.array([0.0, 0.0, -g0])
-    if frame == "NED":
-        return np.array([0.0, 0.0, g0])
-    raise ValueError(f"frame must be 'ENU' or 'NED', got {frame!r}")
-
-
-def normal_gravity(latitude_deg: float, height_m: float = 0.0) -> float:
-    """WGS-84 normal gravity (Somigliana) with a free-air correction, m/s² (MATH.md §3.4).
-
-    ``γ(L) = 9.7803253359 (1 + 0.00193185265241 sin²L) / sqrt(1 − 0.00669437999 sin²L)``,
-    times ``1 − 2h/R`` with ``R = 6 371 000 m``.
-    """
-    s2 = math.sin(math.radians(latitude_deg)) ** 2
-    gamma = 9.7803253359 * (1.0 + 0.00193185265241 * s2) / math.sqrt(1.0 - 0.00669437999 * s2)
-    return gamma * (1.0 - 2.0 * height_m / 6_371_000.0)
-
 
 # ---------------------------------------------------------------------------------------
 # Mechanization (MATH.md §3.3)

@@ -109,14 +109,14 @@ def initial_covariance(*, truth_biases: bool) -> np.ndarray:
 
 def initial_state(truth, t0: float):  # noqa: ANN001, ANN201
     """:class:`~jaxnav.types.NavState` from the ground truth at ``t0`` (biases zero where absent)."""
-    from jaxnav.sim.along import interpolate_truth
+    from jaxnav.truth import interpolate_truth
 
     return nav_state_at(interpolate_truth(truth, np.array([t0])), 0)
 
 
 def nav_state_at(at, k: int):  # noqa: ANN001, ANN201
     """:class:`~jaxnav.types.NavState` of row ``k`` of interpolated ground truth
-    (:class:`jaxnav.sim.along.TruthAt`; biases zero where the dataset has none)."""
+    (:class:`jaxnav.truth.TruthAt`; biases zero where the dataset has none)."""
     import jax
 
     from jaxnav.types import NavState
@@ -126,7 +126,7 @@ def nav_state_at(at, k: int):  # noqa: ANN001, ANN201
     z = np.zeros(3)
     ba = at.ba[k] if at.ba is not None else z
     bg = at.bg[k] if at.bg is not None else z
-    # one device_put, not jnp.asarray per array (each loads a one-op program: jaxnav.filter.on_host)
+    # one device_put, not jnp.asarray per array (each loads a one-op program: jaxnav.program_cache.on_host)
     return NavState(*jax.device_put(tuple(np.asarray(x) for x in (at.p[k], at.v[k], at.C[k], ba, bg))))
 
 
@@ -177,7 +177,7 @@ def filter_inputs_from_sequence(seq, kf_times: np.ndarray, schedule, camera, P0:
     n = iv.dts.size
     host = (np.asarray(P0), iv.dts.reshape(n), iv.gyro.reshape(n, 3), iv.accel.reshape(n, 3),
             np.array([0.0, 0.0, -float(seq.gravity)]))  # fmt: skip
-    P0d, dts, gyro_d, accel_d, g_n = jax.device_put(host)  # one device_put: jaxnav.filter.on_host
+    P0d, dts, gyro_d, accel_d, g_n = jax.device_put(host)  # one device_put: jaxnav.program_cache.on_host
     inputs = FilterInputs(nav0, P0d, dts, gyro_d, accel_d, g_n, camera, schedule)
     return inputs, iv, notes
 
@@ -196,7 +196,7 @@ def prepare(
 ) -> Episode:  # fmt: skip
     """The :class:`~jaxnav.episode.Episode` of one real sequence: keyframes, features,
     schedule, filter inputs and noise, the ground truth at the keyframes (interpolated once,
-    :func:`jaxnav.sim.along.interpolate_truth`; the initial state is its first row) and what
+    :func:`jaxnav.truth.interpolate_truth`; the initial state is its first row) and what
     was chosen (``provenance``, ``notes``); see the module docstring.
 
     ``start``: seconds after the later of the IMU and truth beginnings; ``None``: 0.25 s
@@ -217,7 +217,7 @@ def prepare(
     for another IMU rate.  ``provenance["noise"]`` records the noise used and its source.
     """
     from jaxnav.filter import FilterNoise
-    from jaxnav.sim.along import interpolate_truth
+    from jaxnav.truth import interpolate_truth
 
     if dataset not in DATASETS:
         raise PipelineError(f"unknown dataset {dataset!r}; choose one of {', '.join(DATASETS)}")
@@ -408,7 +408,7 @@ def time_updates(ep: Episode, cfg, out, *, max_updates: int | None = None) -> tu
 
     f = _update_fn(cfg)
     # each update's arguments are gathered in NumPy and moved in one device_put (eager jnp ops
-    # would each load a program: jaxnav.filter.on_host)
+    # would each load a program: jaxnav.program_cache.on_host)
     P, p_kf, C_kf = np.asarray(out.P), np.asarray(out.nav.p), np.asarray(out.nav.C)
     nav_prior = jax.tree.map(np.asarray, out.nav_prior)
     uv, mask, idx = np.asarray(sched.seq_uv), np.asarray(sched.seq_mask), np.asarray(sched.seq_idx)

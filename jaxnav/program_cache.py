@@ -51,8 +51,10 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["MAX_BYTES", "persistent_jit", "program_dir", "source_digest"]
+__all__ = ["MAX_BYTES", "is_concrete", "on_host", "persistent_jit", "program_dir", "source_digest"]
 
 #: size limit of the programs folder (bytes); the least recently used programs go beyond it
 MAX_BYTES = 512 * 1024**2
@@ -280,3 +282,26 @@ def _export(
     except OSError as e:
         warnings.warn(f"jaxnav: could not write the cached program {path} ({e})", stacklevel=3)
     return _Program(exported, out_trees[-1]), ""
+
+
+# ---- host glue that needs no program -----------------------------------------------------
+
+
+def is_concrete(*xs: object) -> bool:
+    """Whether none of ``xs`` is a tracer (the caller is not inside ``jit``/``grad``/``vmap``)."""
+    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def on_host(fn: Callable[..., Any], *xs: Any) -> Any:
+    """``fn(np, *xs)`` in NumPy on the host, the result moved to the device in one
+    ``jax.device_put``, for concrete ``xs``; ``fn(jnp, *xs)`` when any of them is a tracer or
+    a typed PRNG key.
+
+    For host glue (gathers, slices, ``diff``) in front of a compiled program: an eager ``jnp``
+    op, and ``jnp.asarray`` of a NumPy array, each compile or load a small program of its own
+    (in a warm process, a compilation-cache read each: issue 15); NumPy and one ``device_put``
+    need none."""
+    keys = any(jax.dtypes.issubdtype(getattr(x, "dtype", None), jax.dtypes.prng_key) for x in xs)
+    if keys or not is_concrete(*xs):  # typed PRNG keys have no NumPy form
+        return fn(jnp, *xs)
+    return jax.device_put(fn(np, *(np.asarray(x) for x in xs)))

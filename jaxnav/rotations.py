@@ -304,3 +304,21 @@ def rot_axis(axis: int, angle: ArrayLike) -> RotArray:
 def rot_z(yaw: ArrayLike) -> RotArray:
     """Rotation by ``yaw`` rad about z, ``(3, 3)``."""
     return rot_axis(2, yaw)
+
+
+def quat_wxyz_slerp(q0: ArrayLike, q1: ArrayLike, s: ArrayLike) -> RotArray:
+    """Spherical linear interpolation of unit quaternions ``(..., 4)`` (scalar first) at
+    fractions ``s (...)`` in [0, 1]; the shorter arc is taken (``q`` and ``−q`` are one
+    rotation).  Below an arc of 1e-8 rad the weights are the linear ones (then exact to rounding)."""
+    xp = _xp(q0, q1, s)
+    q0, q1, s = _asarray(q0, xp), _asarray(q1, xp), _asarray(s, xp)
+    d = xp.sum(q0 * q1, axis=-1)
+    q1 = q1 * xp.where(d < 0, -1.0, 1.0)[..., None]
+    d = xp.abs(d)
+    theta = xp.arccos(xp.clip(d, -1.0, 1.0))
+    small = theta < 1e-8
+    st = xp.where(small, 1.0, xp.sin(theta))
+    w0 = xp.where(small, 1.0 - s, xp.sin((1.0 - s) * theta) / st)
+    w1 = xp.where(small, s, xp.sin(s * theta) / st)
+    q = w0[..., None] * q0 + w1[..., None] * q1
+    return q / xp.linalg.norm(q, axis=-1, keepdims=True)

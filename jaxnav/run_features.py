@@ -85,6 +85,27 @@ class _Progress:
             self.say(f"front end: {self.n}/{self.total} sequential triplets, {ms:.0f} ms each")
 
 
+def sequence_frames(seq, times: np.ndarray | None = None) -> list:  # noqa: ANN001
+    """The camera images of a reader's :class:`~jaxnav.types.Sequence` (an EuRoC ASL folder's
+    cam0 files and times) as front-end :class:`jaxnav.vision.Frame` objects: the frame nearest
+    to each of ``times (K,)`` s, default every frame.  Frame ids are the file stems (EuRoC: the
+    ns timestamps).  Raises :class:`PipelineError` naming the sequence when it has no images
+    or an image file is missing."""
+    from jaxnav.vision import Frame
+
+    if not seq.image_files or seq.cam_t is None:
+        raise PipelineError(f"{seq.name}: no camera images (an ASL folder with cam0/data.csv and its images)")
+    cam_t = np.asarray(seq.cam_t)
+    rows = range(len(cam_t)) if times is None else [int(np.argmin(np.abs(cam_t - x))) for x in times]
+    frames = []
+    for j in rows:
+        path = Path(seq.image_files[j])
+        if not path.is_file():
+            raise PipelineError(f"{seq.name}: image {path} is missing")
+        frames.append(Frame(frame_id=path.stem, path=path, time=float(cam_t[j])))
+    return frames
+
+
 def image_triplets(seq, kf_t, max_features, cache_dir, say, frontend="klt"):  # noqa: ANN001, ANN202
     """Triplet function over an EuRoC ASL folder's cam0 images (:class:`jaxnav.vision.FrontEnd`).
 
@@ -94,20 +115,13 @@ def image_triplets(seq, kf_t, max_features, cache_dir, say, frontend="klt"):  # 
     """
     from dataclasses import replace
 
-    from jaxnav.vision import Frame, FrontEnd
+    from jaxnav.vision import FrontEnd
 
     if not seq.image_files or seq.cam_t is None:
         raise PipelineError(f"{seq.name}: --features images needs an ASL folder with cam0/data.csv and images")
     if seq.camera is None or seq.R_cb is None or seq.lever_arm is None:
         raise PipelineError(no_calibration_message(seq))
-    cam_t = np.asarray(seq.cam_t)
-    frames = []
-    for x in kf_t:
-        j = int(np.argmin(np.abs(cam_t - x)))
-        path = Path(seq.image_files[j])
-        if not path.is_file():
-            raise PipelineError(f"{seq.name}: image {path} is missing")
-        frames.append(Frame(frame_id=path.stem, path=path, time=float(cam_t[j])))
+    frames = sequence_frames(seq, kf_t)
     fe = FrontEnd(config=frontend_config(frontend), camera=seq.camera, dataset=seq.name, cache_dir=cache_dir)
     loop_fe = fe
     if frontend == "klt":
@@ -128,7 +142,8 @@ def image_triplets(seq, kf_t, max_features, cache_dir, say, frontend="klt"):  # 
 def rendered_triplets(seq, dataset, kf_t, max_features, cache_dir, say, frontend="sift"):  # noqa: ANN001, ANN202
     """Triplet function over rendered downward views of a textured floor along the truth."""
     from jaxnav.camera import PinholeCamera
-    from jaxnav.sim.along import downward_R_cb, interpolate_truth
+    from jaxnav.sim.along import downward_R_cb
+    from jaxnav.truth import interpolate_truth
     from jaxnav.vision import Frame, FrontEnd, grace_hopper_texture, render_view
 
     if dataset != "sfly":

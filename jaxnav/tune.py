@@ -42,9 +42,9 @@ from jax import Array
 
 from jaxnav.choices import LOSSES
 from jaxnav.error_state import nav_error
-from jaxnav.filter import on_host, run_filter, validate
+from jaxnav.filter import run_filter, validate
 from jaxnav.noise_file import IMU_DENSITIES, IMU_TIMES
-from jaxnav.program_cache import persistent_jit
+from jaxnav.program_cache import on_host, persistent_jit
 from jaxnav.types import FilterConfig, FilterInputs, FilterNoise, FilterOutput, ImuNoise, NavState
 
 
@@ -237,7 +237,7 @@ def nees_loss(params: NoiseParams, inputs: FilterInputs, cfg: FilterConfig, trut
 
 def stack_inputs(items: list) -> Any:
     """Stack a list of equal-shape pytrees (e.g. :class:`FilterInputs`) along a new axis 0
-    (in NumPy on the host for concrete leaves, :func:`jaxnav.filter.on_host`; weakly typed
+    (in NumPy on the host for concrete leaves, :func:`jaxnav.program_cache.on_host`; weakly typed
     leaves with ``jnp.stack``, which keeps them weak: the programs they go to stay the same)."""
     if not items:
         raise ValueError("need at least one sequence")

@@ -312,9 +312,11 @@ def test_inject_and_error_are_inverse_and_indelman_signs():
 
 
 def test_gravity_helpers():
-    np.testing.assert_allclose(ins.gravity_vector(9.8, "NED"), [0, 0, 9.8])
-    assert abs(ins.normal_gravity(0.0) - 9.7803253359) < 1e-9
-    assert abs(ins.normal_gravity(90.0) - 9.8321849378) < 1e-6  # WGS-84 polar gravity
+    from jaxnav import gravity
+
+    np.testing.assert_allclose(gravity.gravity_vector(9.8, "NED"), [0, 0, 9.8])
+    assert abs(gravity.normal_gravity(0.0) - 9.7803253359) < 1e-9
+    assert abs(gravity.normal_gravity(90.0) - 9.8321849378) < 1e-6  # WGS-84 polar gravity
 
 
 # ---- covariance consistency: Monte Carlo NEES (MATH.md §13.15 band) ---------------------

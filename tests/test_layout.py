@@ -1,6 +1,9 @@
 """The package's import rules (issue 16), read from the source with ``ast``:
 
-* the estimator imports nothing from the sources, results or CLI above it;
+* the estimator imports nothing from the sources, results or CLI above it (only itself and
+  the ground floor);
+* the ground floor imports only itself; readers, simulator and front end only the ground
+  floor and their own package;
 * no module imports a private name (``_x``) of another module, nor a private module of
   another package;
 * no module re-exports another module's names (issue 34): one import path per name, so a
@@ -20,6 +23,12 @@ PKG = Path(__file__).resolve().parents[1] / "jaxnav"
 ESTIMATOR = {"choices", "types", "ins", "discretize", "error_state", "constraints", "linearize", "update", "anchors",
              "iekf", "linalg", "filter", "stats", "rotations", "camera", "smallmat", "program_cache",
              "smooth", "consistency"}  # fmt: skip
+#: the ground floor (issue 34 item 3): data types, geometry and infrastructure that every room
+#: may stand on; it imports only itself
+GROUND = {"choices", "types", "rotations", "camera", "truth", "gravity", "error_state", "program_cache",
+          "jax_setup"}  # fmt: skip
+#: the rooms that make data (readers, simulator, image front end): the ground floor and their own package only
+DATA_ROOMS = ("datasets", "sim", "vision")
 
 
 def _modules() -> dict[str, tuple[ast.Module, str]]:
@@ -54,8 +63,33 @@ def test_the_estimator_imports_nothing_from_above():
             targets = [mod] if mod != "jaxnav" else [f"jaxnav.{n}" for n in names]
             for t in targets:
                 top = t.split(".")[1] if "." in t else ""
-                if top and top not in ESTIMATOR:
+                if top and top not in ESTIMATOR | GROUND:
                     bad.append(f"{name}:{line} imports {t}")
+    assert not bad, bad
+
+
+def _top(module: str) -> str:
+    """``jaxnav.x.y`` -> ``x`` (``jaxnav`` itself -> ``""``)."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def test_readers_simulator_and_front_end_stand_on_the_ground_floor():
+    """No wrong-way arrow (issue 34 item 3): the ground floor imports only itself, and the
+    readers, the simulator and the front end import only the ground floor and their own
+    package (not the estimator, the preparation or the results rooms, nor each other)."""
+    bad = []
+    for name, (tree, _) in _modules().items():
+        top = _top(name)
+        if top in GROUND:
+            allowed = GROUND
+        elif top in DATA_ROOMS:
+            allowed = GROUND | {top}
+        else:
+            continue
+        for mod, names, line in _imports(tree):
+            targets = [mod] if mod != "jaxnav" else [f"jaxnav.{n}" for n in names]
+            bad += [f"{name}:{line} imports {t}" for t in targets if _top(t) not in allowed]
     assert not bad, bad
 
 

@@ -21,6 +21,7 @@ from jaxnav import run_data, run_features, run_keyframes, run_outputs
 from jaxnav.cli import run as run_cli
 from jaxnav.run_outputs import summarize
 from jaxnav.sim import along
+from jaxnav.truth import interpolate_truth
 from jaxnav.types import filter_camera_from
 
 from .conftest import require_data
@@ -91,7 +92,7 @@ def test_interpolate_truth_slerp_and_spline():
     yaw = 0.2 * t
     q = np.stack([np.cos(yaw / 2), 0 * t, 0 * t, np.sin(yaw / 2)], axis=1)
     p = np.stack([t**2, 2 * t, 0 * t], axis=1)
-    at = along.interpolate_truth(GroundTruth(t=t, p=p, q_wxyz=q), np.array([0.5, 2.5, 7.0]), max_gap=1.5)
+    at = interpolate_truth(GroundTruth(t=t, p=p, q_wxyz=q), np.array([0.5, 2.5, 7.0]), max_gap=1.5)
     c, s = math.cos(0.1), math.sin(0.1)
     np.testing.assert_allclose(at.C[0], [[c, -s, 0], [s, c, 0], [0, 0, 1]], atol=1e-12)
     # the not-a-knot cubic spline reproduces every cubic exactly, so a quadratic to rounding

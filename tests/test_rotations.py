@@ -156,7 +156,7 @@ def test_one_formula_for_both_namespaces():
         (R.quat_wxyz_to_xyzw, (q,), 0.0), (R.quat_xyzw_to_wxyz, (q,), 0.0), (R.skew, (a,), 0.0),
         (R.vee, (R.skew(a),), 0.0), (R.quat_wxyz_multiply, (qa, qb), 1e-14), (R.quat_wxyz_to_dcm, (q,), 1e-14),
         (R.so3_right_jacobian, (phi[5],), 1e-14), (R.orthonormalize, (C[:10] + 1e-6,), 1e-12),
-        (lambda x: R.rot_axis(1, x), (0.7,), 1e-14),
+        (lambda x: R.rot_axis(1, x), (0.7,), 1e-14), (R.quat_wxyz_slerp, (qa, qb, np.linspace(0, 1, 20)), 1e-14),
     ]  # fmt: skip
     for f, args, tol in cases:
         out_np = f(*args)
@@ -172,3 +172,20 @@ def test_one_formula_for_both_namespaces():
         np.testing.assert_allclose(R.rot_axis(axis, 0.7), R.so3_exp(e), atol=1e-15)
     Q = R.orthonormalize(np.diag([1.0, 1.0, -1.0]) @ C[7])  # an improper input: the nearest rotation
     assert np.linalg.det(Q) > 0
+
+
+def test_slerp_is_the_geodesic():
+    """``quat_wxyz_slerp(q0, q1, s)`` lies on the geodesic: ``Log(C0ᵀ C(s)) = s Log(C0ᵀ C1)``
+    (for arcs below π), takes the shorter arc when ``q1`` has the other sign, and returns the
+    ends at ``s = 0, 1``."""
+    rng = np.random.default_rng(5)
+    C0 = R.so3_exp(rng.normal(size=(30, 3)))
+    d = rng.normal(size=(30, 3))
+    d *= (rng.uniform(1e-10, 3.0, size=30) / np.linalg.norm(d, axis=1))[:, None]
+    C1 = C0 @ R.so3_exp(d)
+    q0, q1 = R.dcm_to_quat_wxyz(C0), -R.dcm_to_quat_wxyz(C1)  # the other sign: still one rotation
+    s = rng.uniform(0.0, 1.0, size=30)
+    Cs = R.quat_wxyz_to_dcm(R.quat_wxyz_slerp(q0, q1, s))
+    np.testing.assert_allclose(R.so3_log(np.swapaxes(C0, 1, 2) @ Cs), s[:, None] * d, atol=1e-10)
+    np.testing.assert_allclose(R.quat_wxyz_to_dcm(R.quat_wxyz_slerp(q0, q1, np.ones(30))), C1, atol=1e-12)
+    np.testing.assert_allclose(R.quat_wxyz_to_dcm(R.quat_wxyz_slerp(q0, q1, np.zeros(30))), C0, atol=1e-12)

@@ -24,6 +24,8 @@ import pytest
 import jaxnav.vision.features as vfeatures
 from jaxnav.camera import PinholeCamera, undistort_radtan
 from jaxnav.constraints import trifocal_residual
+from jaxnav.datasets import read_euroc_asl
+from jaxnav.run_features import sequence_frames
 from jaxnav.vision import (
     Features,
     Frame,
@@ -36,7 +38,6 @@ from jaxnav.vision import (
     describe_icimgp,
     detect_and_describe,
     downward_R_cn,
-    euroc_frames,
     fit_pure_rotation,
     grace_hopper_texture,
     ground_point_of_pixel,
@@ -92,7 +93,8 @@ def _euroc(fronts: dict) -> tuple[list[Frame], PinholeCamera, dict[str, FrontEnd
     """Frames, calibration and shared front ends.  Called in each test's body, not from a
     fixture, so that under ``CI=true`` missing data FAILS the test (tests/conftest.py)."""
     require_data(EUROC_IMAGES)
-    frames, cam = euroc_frames()
+    seq = read_euroc_asl(require_data("euroc_V1_01_easy_micro/MicroEurocDataset"))
+    frames, cam = sequence_frames(seq), seq.camera
     assert len(frames) == 95
     if not fronts:
         fronts.update({d: FrontEnd(FrontEndConfig(descriptor=d), cam, use_cache=False) for d in ("sift", "icimgp")})

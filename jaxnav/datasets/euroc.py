@@ -24,7 +24,7 @@ from jaxnav.camera import PinholeCamera
 from jaxnav.datasets._table import DataError, read_table
 from jaxnav.datasets._table import ns_to_s as _ns_to_s
 from jaxnav.datasets.paths import data_root
-from jaxnav.ins import normal_gravity
+from jaxnav.gravity import normal_gravity
 from jaxnav.types import GroundTruth, ImuNoise, Sequence
 
 #: Local gravity for the EuRoC sequences (ETH Zurich, about 47.4° N, 430 m), MATH.md O16.

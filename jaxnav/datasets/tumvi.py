@@ -42,7 +42,7 @@ from jaxnav.datasets._table import DataError, read_table
 from jaxnav.datasets._table import ns_to_s as _ns_to_s
 from jaxnav.datasets.euroc import load_calibration_yaml, read_camera_csv, read_imu_csv, unit_quaternions
 from jaxnav.datasets.paths import data_root
-from jaxnav.ins import normal_gravity
+from jaxnav.gravity import normal_gravity
 from jaxnav.types import GroundTruth, ImuNoise, Sequence
 
 #: Local gravity assumed for TUM-VI (TUM Garching, 48.26° N, 480 m), m/s².

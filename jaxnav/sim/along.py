@@ -8,12 +8,8 @@ errors (biases, scale errors, vibration, clock jitter) with vision whose statist
 
 Pipeline (all NumPy, nothing traced):
 
-1. :func:`interpolate_truth`: ground truth at arbitrary times.  Position by a cubic spline
-   through the truth samples (C², so its derivative is a usable velocity where the dataset
-   has none), attitude by slerp between the bracketing samples, velocity and biases linearly
-   where the dataset has them.  A time whose bracketing truth samples are more than
-   ``max_gap`` apart (TUM-VI occlusions) or that lies outside the truth span is flagged
-   invalid.
+1. Ground truth at the keyframes (:func:`jaxnav.truth.interpolate_truth`: spline position,
+   slerp attitude, invalid across long truth gaps).
 2. Landmarks: :func:`ground_landmarks` (a downward camera: points on the floor, like
    :func:`jaxnav.sim.world._landmark_field`) or :func:`room_landmarks` (a forward camera,
    EuRoC/TUM-VI cam0 with the dataset's ``T_BS``: points on the floor, ceiling and four walls
@@ -45,82 +41,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from jaxnav.camera import PinholeCamera
-from jaxnav.rotations import quat_wxyz_to_dcm
 from jaxnav.sim.world import match_slots
+from jaxnav.truth import TruthAt, interpolate_truth
 from jaxnav.types import GroundTruth
 
 if TYPE_CHECKING:
     from jaxnav.types import FilterSchedule
-
-# ---- ground truth at arbitrary times -------------------------------------------------------
-
-
-@dataclass
-class TruthAt:
-    """Ground truth interpolated at times ``t (T,)``.
-
-    Attributes:
-        t: the query times, s (dataset clock).
-        p: ``(T, 3)`` position in n, m.
-        v: ``(T, 3)`` velocity in n, m/s (the dataset's, else the spline derivative).
-        C: ``(T, 3, 3)`` ``C_b^n``.
-        ba, bg: ``(T, 3)`` biases where the dataset has them, else ``None``.
-        valid: ``(T,)`` bool: inside the truth span, bracketing samples at most ``max_gap`` apart.
-    """
-
-    t: np.ndarray
-    p: np.ndarray
-    v: np.ndarray
-    C: np.ndarray
-    ba: np.ndarray | None
-    bg: np.ndarray | None
-    valid: np.ndarray
-
-
-def slerp_wxyz(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Spherical linear interpolation of unit quaternions ``(T, 4)`` (scalar first) at
-    fractions ``s (T,)`` in [0, 1]; the shorter arc is taken (``q`` and ``−q`` are one rotation)."""
-    q0 = np.asarray(q0, dtype=np.float64)
-    q1 = np.asarray(q1, dtype=np.float64).copy()
-    d = np.sum(q0 * q1, axis=1)
-    q1[d < 0] *= -1.0
-    d = np.abs(d)
-    theta = np.arccos(np.clip(d, -1.0, 1.0))
-    small = theta < 1e-8
-    st = np.where(small, 1.0, np.sin(theta))
-    w0 = np.where(small, 1.0 - s, np.sin((1.0 - s) * theta) / st)
-    w1 = np.where(small, s, np.sin(s * theta) / st)
-    q = w0[:, None] * q0 + w1[:, None] * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
-def interpolate_truth(truth: GroundTruth, t: np.ndarray, *, max_gap: float = 0.1) -> TruthAt:
-    """Ground truth at times ``t`` (see the module docstring, step 1)."""
-    from scipy.interpolate import CubicSpline
-
-    t = np.asarray(t, dtype=np.float64)
-    tg = np.asarray(truth.t, dtype=np.float64)
-    if len(tg) < 4:
-        raise ValueError(f"interpolate_truth: need at least 4 ground-truth samples, got {len(tg)}")
-    j = np.clip(np.searchsorted(tg, t, side="right") - 1, 0, len(tg) - 2)
-    inside = (t >= tg[0] - 1e-9) & (t <= tg[-1] + 1e-9)
-    valid = inside & (tg[j + 1] - tg[j] <= max_gap + 1e-9)
-    s = np.clip((t - tg[j]) / (tg[j + 1] - tg[j]), 0.0, 1.0)
-    tq = np.clip(t, tg[0], tg[-1])
-    spline = CubicSpline(tg, truth.p, axis=0)
-    p = spline(tq)
-    if truth.v is not None:
-        v = truth.v[j] + s[:, None] * (truth.v[j + 1] - truth.v[j])
-    else:
-        v = spline(tq, 1)
-    q = slerp_wxyz(truth.q_wxyz[j], truth.q_wxyz[j + 1], s)
-    C = quat_wxyz_to_dcm(q)
-
-    def lin(x: np.ndarray | None) -> np.ndarray | None:
-        return None if x is None else x[j] + s[:, None] * (x[j + 1] - x[j])
-
-    return TruthAt(t, p, v, C, lin(truth.ba), lin(truth.bg), valid)
-
 
 # ---- landmarks ---------------------------------------------------------------------------
 
@@ -483,15 +409,12 @@ def _ground_band(camera: PinholeCamera, track: np.ndarray, ground_z: float) -> f
 __all__ = [
     "AlongTrack",
     "ScheduleInfo",
-    "TruthAt",
     "build_schedule",
     "downward_R_cb",
     "ground_landmarks",
     "id_loop_finder",
-    "interpolate_truth",
     "observe_keyframes",
     "room_landmarks",
-    "slerp_wxyz",
     "synthetic_along",
     "to_filter_schedule",
 ]

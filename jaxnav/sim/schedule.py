@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jaxnav.filter import on_host
+from jaxnav.program_cache import on_host
 from jaxnav.types import FilterSchedule
 
 #: the triplet slot counts are multiples of ``ceil(M / SLOT_STEPS)`` (:func:`slot_width`)

@@ -22,7 +22,7 @@ from jaxnav.vision.features import (
     match_features,
     undistort_pixels,
 )
-from jaxnav.vision.frontend import Frame, FrontEnd, euroc_frames
+from jaxnav.vision.frontend import Frame, FrontEnd
 from jaxnav.vision.icimgp import ICIMGPParams, describe_icimgp, describe_keypoints
 from jaxnav.vision.klt import KLTParams, detect_corners, track_fb
 from jaxnav.vision.render import (
@@ -55,7 +55,6 @@ __all__ = [
     "detect_and_describe",
     "detect_corners",
     "downward_R_cn",
-    "euroc_frames",
     "fit_pure_rotation",
     "grace_hopper_texture",
     "ground_point_of_pixel",

@@ -2,7 +2,9 @@
 
 Example::
 
-    frames, camera = euroc_frames()                       # the shared EuRoC excerpt
+    seq = read_euroc_asl(folder)                          # jaxnav.datasets: a reader
+    frames = sequence_frames(seq)                         # jaxnav.run_features
+    camera = seq.camera
     fe = FrontEnd(FrontEndConfig(), camera, dataset="euroc_V1_01_easy_micro")
     tri = fe.triplets(frames[0], frames[5], frames[10])   # uv (M, 3, 2) undistorted pixels
     uv, mask = tri.padded(100)                            # static shape for the filter
@@ -283,28 +285,3 @@ class FrontEnd:
             size = (int(np.ceil(tri.uv[:, 1, 0].max())) + 1, int(np.ceil(tri.uv[:, 1, 1].max())) + 1)
         uv, mask = tri.padded(m_max, image_size=size, grid=self.config.select_grid)
         return uv, mask, tri.count
-
-
-def euroc_frames(root: str | Path | None = None, camera: str = "cam0") -> tuple[list[Frame], PinholeCamera]:
-    """Frames and calibration of an EuRoC ASL folder (default: the shared
-    ``euroc_V1_01_easy_micro/MicroEurocDataset`` under :func:`jaxnav.datasets.data_root`).
-
-    Frame ids are the ns timestamps of ``<camera>/data.csv``; ``time`` is in s.  Raises
-    :class:`jaxnav.datasets.DataError` when the folder or its files are missing.
-    """
-    from jaxnav.datasets import DataError, data_root, read_camera_times, read_euroc_camera_yaml
-
-    base = Path(root) if root is not None else data_root() / "euroc_V1_01_easy_micro" / "MicroEurocDataset"
-    mav0 = base / "mav0" if (base / "mav0").is_dir() else base
-    cam_dir = mav0 / camera
-    t, names = read_camera_times(cam_dir / "data.csv")
-    if names is None:
-        raise DataError(f"{cam_dir / 'data.csv'}: no file names")
-    cam, _, _ = read_euroc_camera_yaml(cam_dir / "sensor.yaml")
-    frames = [
-        Frame(frame_id=Path(n).stem, path=cam_dir / "data" / n, time=float(ti)) for n, ti in zip(names, t, strict=True)
-    ]
-    missing = [f.path for f in frames if f.path is not None and not f.path.is_file()]
-    if missing:
-        raise DataError(f"{len(missing)} images listed in {cam_dir / 'data.csv'} are missing, e.g. {missing[0]}")
-    return frames, cam
