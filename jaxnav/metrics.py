@@ -1,5 +1,6 @@
 """Error metrics and consistency statistics: RMSE, NEES and χ² bands; trajectory metrics
-(timestamp association, Umeyama alignment, ATE, RPE) and TUM trajectory files."""
+(timestamp association, Umeyama alignment, ATE, RPE) and the TUM trajectory writer (its reader:
+:func:`jaxnav.datasets.read_tum`)."""
 
 from __future__ import annotations
 
@@ -272,7 +273,7 @@ def write_tum(path: str | Path, t: np.ndarray, p: np.ndarray, q_xyzw: np.ndarray
             jaxnav's scalar-first ``q_wxyz`` use ``jaxnav.rotations.quat_wxyz_to_xyzw``; from
             a DCM ``jaxnav.rotations.dcm_to_quat_xyzw``.
 
-    Values are written with 17 significant digits, so :func:`read_tum` returns the same
+    Values are written with 17 significant digits, so :func:`jaxnav.datasets.read_tum` returns the same
     float64 numbers.
     """
     t = np.asarray(t, dtype=np.float64)
@@ -285,25 +286,3 @@ def write_tum(path: str | Path, t: np.ndarray, p: np.ndarray, q_xyzw: np.ndarray
     with open(path, "w", encoding="utf-8") as fh:
         fh.write("# timestamp tx ty tz qx qy qz qw\n")
         np.savetxt(fh, data, fmt="%.17g", delimiter=" ")
-
-
-def read_tum(path: str | Path, *, drop_bad_rows: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Read a TUM trajectory file ``t tx ty tz qx qy qz qw`` (``#`` comments allowed).
-
-    Returns ``(t (N,) s, p (N, 3) m, q_xyzw (N, 4))``, the quaternion **scalar last** as in
-    the file and normalized; ``jaxnav.rotations.quat_xyzw_to_wxyz`` gives jaxnav's order.
-    Malformed input raises :class:`jaxnav.datasets.DataError` naming the file and line
-    (wrong column count, NaN, time not increasing, quaternion norm not 1 within 1e-2).
-    """
-    from jaxnav.datasets import DataError, read_table
-
-    tab = read_table(path, columns=8, time_unit="s", delimiter=None, drop_bad_rows=drop_bad_rows,
-                     what="TUM trajectory")  # fmt: skip
-    q = tab.values[:, 3:7]
-    nrm = np.linalg.norm(q, axis=1)
-    bad = np.nonzero(np.abs(nrm - 1.0) > 1e-2)[0]
-    if len(bad):
-        raise DataError(
-            f"TUM trajectory: {tab.path}:{tab.lines[bad[0]]}: quaternion norm {nrm[bad[0]]:.4f}, expected 1"
-        )
-    return tab.time, tab.values[:, 0:3], q / nrm[:, None]

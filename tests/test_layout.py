@@ -29,6 +29,8 @@ GROUND = {"choices", "types", "rotations", "camera", "truth", "gravity", "error_
           "jax_setup"}  # fmt: skip
 #: the rooms that make data (readers, simulator, image front end): the ground floor and their own package only
 DATA_ROOMS = ("datasets", "sim", "vision")
+#: the results rooms: metrics and reports, which read Episodes and filter outputs, never readers
+RESULTS = ("metrics", "stats", "reports", "plots", "run_outputs")
 
 
 def _modules() -> dict[str, tuple[ast.Module, str]]:
@@ -77,19 +79,20 @@ def _top(module: str) -> str:
 def test_readers_simulator_and_front_end_stand_on_the_ground_floor():
     """No wrong-way arrow (issue 34 item 3): the ground floor imports only itself, and the
     readers, the simulator and the front end import only the ground floor and their own
-    package (not the estimator, the preparation or the results rooms, nor each other)."""
+    package (not the estimator, the preparation or the results rooms, nor each other); the
+    results rooms import no reader, simulator or front end."""
     bad = []
     for name, (tree, _) in _modules().items():
         top = _top(name)
-        if top in GROUND:
-            allowed = GROUND
-        elif top in DATA_ROOMS:
-            allowed = GROUND | {top}
-        else:
-            continue
         for mod, names, line in _imports(tree):
             targets = [mod] if mod != "jaxnav" else [f"jaxnav.{n}" for n in names]
-            bad += [f"{name}:{line} imports {t}" for t in targets if _top(t) not in allowed]
+            for t in targets:
+                if top in GROUND and _top(t) not in GROUND:
+                    bad.append(f"{name}:{line} imports {t}")
+                elif top in DATA_ROOMS and _top(t) not in GROUND | {top}:
+                    bad.append(f"{name}:{line} imports {t}")
+                elif top in RESULTS and _top(t) in DATA_ROOMS:  # results read Episodes, never readers
+                    bad.append(f"{name}:{line} imports {t}")
     assert not bad, bad
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from jaxnav import rotations
-from jaxnav.datasets import DataError
-from jaxnav.metrics import Alignment, associate, ate, read_tum, rpe, umeyama, write_tum
+from jaxnav.datasets import DataError, read_tum
+from jaxnav.metrics import Alignment, associate, ate, rpe, umeyama, write_tum
 from jaxnav.rotations import quat_wxyz_to_dcm, rot_z, so3_exp, so3_log
 
 

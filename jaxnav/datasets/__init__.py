@@ -17,6 +17,7 @@ from jaxnav.datasets.euroc import (
 )
 from jaxnav.datasets.paths import data_root
 from jaxnav.datasets.sfly import SflyAlignment, body_rates_from_attitude, read_sfly, sfly_alignment
+from jaxnav.datasets.tum import read_tum
 from jaxnav.datasets.tumvi import (
     SHARED_TUMVI,
     TUMVI_GRAVITY,
@@ -57,6 +58,7 @@ __all__ = [
     "read_openvins_groundtruth",
     "read_sfly",
     "read_table",
+    "read_tum",
     "read_tumvi",
     "read_tumvi_groundtruth",
     "sfly_alignment",
