@@ -24,7 +24,6 @@ from jaxnav.sim import (
     World,
     WorldArrays,
     cached_world,
-    initial_covariance,
     simulate_run,
 )
 from jaxnav.sim.schedule import make_schedule, with_independent_noise
@@ -38,6 +37,7 @@ from jaxnav.types import (
     FilterReference,
     NavState,
     filter_camera_from,
+    initial_covariance,
 )
 
 # ---- the vision-aided filter ------------------------------------------------------------------
@@ -84,7 +84,7 @@ def filter_inputs(
         kf = np.asarray(world.schedule.kf_imu)
         p_kf, C_kf = on_host(lambda xp, p, C: (p[kf], C[kf]), arrays.p, arrays.C)
         ref = FilterReference(p_kf, C_kf, clean.seq_uv, clean.loop_uv)
-    P0 = jax.device_put(initial_covariance(cfg))
+    P0 = jax.device_put(initial_covariance(cfg.initial_sigmas()))
     dt, gyro, accel = on_host(lambda xp, t, w, f: (xp.diff(t), w[:-1], f[:-1]), arrays.t, run.gyro, run.accel)
     return FilterInputs(run.nav0, P0, dt, gyro, accel, jax.device_put(np.array([0.0, 0.0, -cfg.gravity])),
                         filter_camera(world), sched, ref)  # fmt: skip

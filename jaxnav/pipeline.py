@@ -28,7 +28,7 @@ Choices (documented here because the datasets do not fix them):
 
 * **Initial state**: ground truth at the first keyframe (position, attitude, velocity; biases
   from the ground truth where the dataset has them, EuRoC's ``state_groundtruth_estimate0``,
-  else zero).  **Initial covariance** :func:`initial_covariance`: σ = 0.02 m, 0.05 m/s,
+  else zero).  **Initial covariance** :func:`real_initial_sigmas`: σ = 0.02 m, 0.05 m/s,
   0.5° roll/pitch, 1° yaw; biases 0.05 m/s² and 0.002 rad/s when the ground truth gives them,
   else 0.2 m/s² and 0.02 rad/s (1LoopDown's accelerometer reads 2 % high, about 0.2 m/s², and
   its gyro bias is about 0.014 rad/s, ``jaxnav.datasets.sfly``).
@@ -99,12 +99,12 @@ def _default_imu_noise():  # noqa: ANN202
 # ---- initial state, covariance, noise, camera --------------------------------------------
 
 
-def initial_covariance(*, truth_biases: bool) -> np.ndarray:
-    """``P0 (15, 15)`` of a start from ground truth (see the module docstring)."""
+def real_initial_sigmas(*, truth_biases: bool) -> tuple[float, ...]:
+    """The 15 initial standard deviations (MATH.md §2.2 order) of a start from ground truth
+    (see the module docstring); ``P0`` is :func:`jaxnav.types.initial_covariance` of them."""
     rp, yaw = math.radians(0.5), math.radians(1.0)
     sb = (0.05, 0.002) if truth_biases else (0.2, 0.02)
-    sig = [0.02] * 3 + [0.05] * 3 + [rp, rp, yaw] + [sb[0]] * 3 + [sb[1]] * 3
-    return np.diag(np.square(sig))
+    return (0.02,) * 3 + (0.05,) * 3 + (rp, rp, yaw) + (sb[0],) * 3 + (sb[1],) * 3
 
 
 def initial_state(truth, t0: float):  # noqa: ANN001, ANN201
@@ -153,7 +153,7 @@ def filter_inputs_from_sequence(seq, kf_times: np.ndarray, schedule, camera, P0:
         kf_times: ``(K,)`` keyframe times, s, inside the IMU record.
         schedule: the :class:`~jaxnav.types.FilterSchedule` (``K`` keyframes).
         camera: the filter's :class:`~jaxnav.types.Camera`.
-        P0: ``(15, 15)``; default :func:`initial_covariance` (bias σ by whether the ground
+        P0: ``(15, 15)``; default from :func:`real_initial_sigmas` (bias σ by whether the ground
             truth has biases).
         nav0: initial estimate; default :func:`initial_state` at ``kf_times[0]``.
         pad_to: IMU steps per interval ``L`` (default: the longest interval).
@@ -173,7 +173,9 @@ def filter_inputs_from_sequence(seq, kf_times: np.ndarray, schedule, camera, P0:
             raise PipelineError(f"{seq.name}: no ground truth to start the filter from")
         nav0 = initial_state(seq.truth, float(kf_times[0]))
     if P0 is None:
-        P0 = initial_covariance(truth_biases=seq.truth is not None and seq.truth.ba is not None)
+        from jaxnav.types import initial_covariance
+
+        P0 = initial_covariance(real_initial_sigmas(truth_biases=seq.truth is not None and seq.truth.ba is not None))
     n = iv.dts.size
     host = (np.asarray(P0), iv.dts.reshape(n), iv.gyro.reshape(n, 3), iv.accel.reshape(n, 3),
             np.array([0.0, 0.0, -float(seq.gravity)]))  # fmt: skip
@@ -525,7 +527,7 @@ def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_
 __all__ = [
     "real_episode",
     "filter_inputs_from_sequence",
-    "initial_covariance",
+    "real_initial_sigmas",
     "initial_state",
     "nav_state_at",
     "prepare",

@@ -9,7 +9,7 @@ Each sequence gives up to ``count`` consecutive segments of ``segment_s`` second
 zero-length steps (which change nothing, MATH.md §3.3), so one compiled optimizer step serves
 them all.  A segment where fewer than half of the triplets can be scheduled (the vehicle
 stands still: no baseline) is left out and named.  The filter starts each segment from the
-ground truth with :func:`jaxnav.pipeline.initial_covariance` (the truth is needed for that
+ground truth with :func:`jaxnav.pipeline.real_initial_sigmas` (the truth is needed for that
 start and for the ``position`` and ``nees`` losses; the ``nll`` loss uses only the
 innovations).
 """

@@ -107,6 +107,18 @@ def mg_to_m_per_s2(x: float) -> float:
     return x * 9.80665e-3
 
 
+def initial_covariance(sigmas: tuple[float, ...] | list[float] | np.ndarray) -> np.ndarray:
+    """``P0 = diag(σ²)`` ``(15, 15)`` of an initial error with independent components
+    (MATH.md §12.4), from its 15 standard deviations in the error-state order of MATH.md §2.2
+    (m, m/s, rad, m/s², rad/s).  The simulator's come from
+    :meth:`jaxnav.sim.SimConfig.initial_sigmas`, a real run's from
+    :func:`jaxnav.pipeline.real_initial_sigmas`."""
+    sig = np.asarray(sigmas, dtype=np.float64)
+    if sig.shape != (15,):
+        raise ValueError(f"initial_covariance: expected 15 standard deviations, got shape {sig.shape}")
+    return np.diag(np.square(sig))
+
+
 class InsOutput(NamedTuple):
     """Per-sample output of an INS-only run (``jaxnav.run_ins``).
 

@@ -13,13 +13,12 @@ from jaxnav import discretize, error_state, ins
 from jaxnav.rotations import so3_exp
 from jaxnav.sim import (
     get_preset,
-    initial_covariance,
     simulate_run,
     trajectory_kinematics,
     truth_by_discrete_mechanization,
 )
 from jaxnav.stats import nees_band
-from jaxnav.types import ImuNoise, NavState
+from jaxnav.types import ImuNoise, NavState, initial_covariance
 
 NOISE = ImuNoise(sigma_a=2e-3, sigma_g=1.7e-4, sigma_ba=3e-3, sigma_bg=1.9e-5)
 G_N = jnp.array([0.0, 0.0, -9.81])
@@ -257,7 +256,7 @@ def test_run_ins_equals_integrate_plus_propagate(short_world):
     nav0 = NavState(jnp.asarray(w.p[0]), jnp.asarray(w.v[0]), jnp.asarray(w.C[0]),
                     jnp.array([0.01, -0.02, 0.03]), jnp.array([1e-4, 0.0, -2e-4]))  # fmt: skip
     t, gyro, acc = w.t[:400], w.omega[:400], w.f[:400]
-    P0 = jnp.asarray(initial_covariance(w.cfg))
+    P0 = jnp.asarray(initial_covariance(w.cfg.initial_sigmas()))
     out = ins.run_ins(nav0, P0, t, gyro, acc, NOISE, gravity=(0, 0, -w.cfg.gravity))
     p, v, C = ins.integrate_ins(nav0, t, gyro, acc, gravity=(0, 0, -w.cfg.gravity))
     np.testing.assert_allclose(np.asarray(out.nav.p), np.asarray(p), atol=1e-12)
@@ -311,6 +310,20 @@ def test_inject_and_error_are_inverse_and_indelman_signs():
     np.testing.assert_allclose(np.asarray(error_state.from_indelman_error(ind)), np.asarray(dx))
 
 
+def test_one_initial_covariance_for_simulation_and_real_runs():
+    """``P0 = diag(σ²)`` from 15 σ (MATH.md §12.4), the simulator's and a real run's alike;
+    a wrong number of σ is refused by name."""
+    from jaxnav.pipeline import real_initial_sigmas
+    from jaxnav.sim import get_preset
+
+    sig = np.asarray(get_preset("paper-loop").initial_sigmas())
+    np.testing.assert_array_equal(initial_covariance(sig), np.diag(sig**2))
+    P_real = initial_covariance(real_initial_sigmas(truth_biases=True))
+    assert P_real[0, 0] == pytest.approx(0.02**2) and P_real[14, 14] == pytest.approx(0.002**2)
+    with pytest.raises(ValueError, match="expected 15 standard deviations"):
+        initial_covariance(sig[:9])
+
+
 def test_gravity_helpers():
     from jaxnav import gravity
 
@@ -329,7 +342,7 @@ def test_propagated_covariance_matches_monte_carlo(short_world):
     w, arrays = short_world
     cfg = w.cfg
     n10 = int(round(10.0 * cfg.imu_rate_hz))
-    P0 = jnp.asarray(initial_covariance(cfg))
+    P0 = jnp.asarray(initial_covariance(cfg.initial_sigmas()))
     noise = cfg.imu_noise
     g_n = jnp.array([0.0, 0.0, -cfg.gravity])
     dts = jnp.diff(arrays.t)[:n10]

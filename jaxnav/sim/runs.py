@@ -79,11 +79,6 @@ class SimRun(NamedTuple):
     kf_uv: Array
 
 
-def initial_covariance(cfg: SimConfig) -> np.ndarray:
-    """``P0 = diag(σ²)`` of the initial error (MATH.md §12.4 defaults), ``(15, 15)``."""
-    return np.diag(np.square(np.asarray(cfg.initial_sigmas())))
-
-
 def true_state(arrays: WorldArrays, run: SimRun, j: int | Array) -> NavState:
     """True navigation state at IMU sample ``j`` of a run (biases included)."""
     return NavState(arrays.p[j], arrays.v[j], arrays.C[j], run.ba[j], run.bg[j])
