@@ -48,12 +48,21 @@ A worker is pinned only when the parent's CPU set has a core for every worker;
 every core).
 
 Cache folder: ``$JAXNAV_CACHE_DIR`` if set (``off`` or an empty value disables the cache),
-else ``$XDG_CACHE_HOME/jaxnav/xla`` (default ``~/.cache/jaxnav/xla``).  The folder is shared
-safely by concurrent processes (worker pools, pytest-xdist workers): a size limit is set,
-which makes JAX guard every read and write with a file lock (``filelock``).  Every program is
+else ``$XDG_CACHE_HOME/jaxnav/xla`` (default ``~/.cache/jaxnav/xla``).  Every program is
 cached, however fast it compiled (JAX's default keeps only those over 1 s): a command also
 compiles many small programs (eager ``jnp`` calls, the schedule's helpers), and together they
 cost seconds on every warm run otherwise (README, issue 15's goal table).
+
+Size limit: :func:`trim_cache` keeps the folder under :data:`CACHE_MAX_BYTES`, deleting the
+least recently used programs, at most once per :data:`TRIM_INTERVAL_S` (a stamp file, shared
+by every process).  JAX's own limit (``jax_compilation_cache_max_size``) is left off on
+purpose: with it, JAX lists and stats every file of the folder, and reads each one's access
+stamp, on *every* write, so a cold run that fills the folder with thousands of small programs
+pays a quadratic cost (measured: one rotation test file's first test 7.9 s in an empty folder,
+58.8 s in a folder of 8000 entries).  Without the limit JAX takes no file lock; concurrent
+processes (worker pools, pytest-xdist workers) still share the folder: each entry has its own
+file, and a half-written entry that another process reads is reported by JAX as a warning and
+compiled again.
 """
 
 from __future__ import annotations
@@ -62,8 +71,11 @@ import os
 from pathlib import Path
 from typing import Any
 
-#: the cache's size limit; JAX evicts the least recently used programs beyond it
+#: the cache's size limit (bytes); :func:`trim_cache` deletes the least recently used programs beyond it
 CACHE_MAX_BYTES = 4 * 1024**3
+#: a process trims the cache folder only when no process did in this many seconds
+TRIM_INTERVAL_S = 3600.0
+_TRIM_STAMP = ".jaxnav-trimmed"
 _DISABLED = ("", "off", "0", "none", "false")
 
 
@@ -128,8 +140,55 @@ def configure_jax(*, compile_cache: bool = True) -> str | None:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    jax.config.update("jax_compilation_cache_max_size", -1)  # no per-write scan (module docstring)
+    trim_cache(folder)
     return str(folder)
+
+
+def trim_cache(folder: Path, max_bytes: int = CACHE_MAX_BYTES, *, interval_s: float = TRIM_INTERVAL_S) -> int:
+    """Delete the least recently used entries of the compilation cache ``folder`` until it
+    holds at most ``max_bytes``; returns the bytes deleted.  Skipped (0) when any process
+    trimmed the folder less than ``interval_s`` seconds ago (the stamp file's time).
+
+    "Recently used" is the later of a file's access and modification times (and of JAX's
+    ``-atime`` stamp, written when JAX's own size limit was on); an entry's ``-atime`` stamp
+    goes with it.  Files that vanish meanwhile (another process trimming) are skipped."""
+    import time
+
+    stamp = folder / _TRIM_STAMP
+    now = time.time()
+    try:
+        if now - stamp.stat().st_mtime < interval_s:
+            return 0
+    except FileNotFoundError:
+        pass
+    try:
+        stamp.touch()
+    except OSError:
+        return 0  # a read-only cache: nothing to trim
+    entries = []
+    for p in folder.glob("*-cache"):
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            continue
+        used = max(st.st_atime, st.st_mtime)
+        atime = p.with_name(p.name[: -len("-cache")] + "-atime")
+        try:
+            used = max(used, int.from_bytes(atime.read_bytes(), "little") / 1e9)
+        except (FileNotFoundError, OSError):
+            pass
+        entries.append((used, st.st_size, p, atime))
+    total = sum(size for _, size, _, _ in entries)
+    removed = 0
+    for _, size, p, atime in sorted(entries, key=lambda e: e[0]):
+        if total <= max_bytes:
+            break
+        p.unlink(missing_ok=True)
+        atime.unlink(missing_ok=True)
+        total -= size
+        removed += size
+    return removed
 
 
 #: ``JAXNAV_PIN_WORKERS`` values that turn worker pinning off
@@ -168,10 +227,12 @@ __all__ = [
     "CACHE_MAX_BYTES",
     "CPU_FLAGS",
     "SMALL_LOOP_BYTES",
+    "TRIM_INTERVAL_S",
     "cache_dir_from_env",
     "claim_core",
     "configure_jax",
     "default_cache_dir",
     "set_cpu_flags",
+    "trim_cache",
     "worker_cores",
 ]

@@ -63,3 +63,28 @@ def test_pool_workers_pin_themselves_to_distinct_cores(monkeypatch):
     assert seen == {cores[0]}
     assert counter.value == 1  # the next worker would take the next core
     assert claim_core(counter, None) is None and counter.value == 1  # no cores: no claim
+
+
+def test_trim_cache_keeps_the_most_recently_used_entries_and_runs_once_per_interval(tmp_path):
+    """jaxnav's own size limit on the compilation cache (JAX's is off: it scans the whole
+    folder on every write): the least recently used entries go first, each with its ``-atime``
+    stamp; within the interval a second trim does nothing."""
+    import time
+
+    from jaxnav.jax_setup import trim_cache
+
+    now = time.time()
+    for i in range(5):
+        p = tmp_path / f"jit_f-{i:064x}-cache"
+        p.write_bytes(b"x" * 100)
+        os.utime(p, (now - 1000 + i, now - 1000 + i))
+        (tmp_path / f"jit_f-{i:064x}-atime").write_bytes(int((now - 1000 + i) * 1e9).to_bytes(8, "little"))
+    # entry 0 was read recently (JAX's access stamp, from when its own limit was on): kept
+    (tmp_path / f"jit_f-{0:064x}-atime").write_bytes(int(now * 1e9).to_bytes(8, "little"))
+    assert trim_cache(tmp_path, 250) == 300
+    kept = sorted(int(p.name.split("-")[1], 16) for p in tmp_path.glob("*-cache"))
+    assert kept == [0, 4]
+    assert sorted(int(p.name.split("-")[1], 16) for p in tmp_path.glob("*-atime")) == [0, 4]
+    (tmp_path / f"jit_g-{9:064x}-cache").write_bytes(b"y" * 1000)
+    assert trim_cache(tmp_path, 250) == 0  # trimmed less than an interval ago: skipped
+    assert trim_cache(tmp_path, 250, interval_s=0.0) > 0
