@@ -181,7 +181,21 @@ class _Program:
         self.out_tree = out_tree
 
     def __call__(self, leaves: list[Any]) -> Any:
-        return jax.tree.unflatten(self.out_tree, self.call(*leaves))
+        return jax.tree.unflatten(self.out_tree, self.call(*_commit(leaves)))
+
+
+def _commit(leaves: list[Any]) -> list[Any]:
+    """Every JAX array among ``leaves`` committed to the device(s) it is on (no copy).
+
+    The program's outputs are committed arrays (they carry the exported program's shardings),
+    and ``jax.jit`` lowers a call whose arguments are committed to another module than the
+    same call with uncommitted ones (``SingleDeviceSharding`` in place of an unspecified
+    sharding), which the compilation cache does not match: a loop that feeds a program's
+    outputs back into it (the tuning step's parameters and optimizer state) compiled its
+    program twice, once for the first call and once for the second (measured 48.8 s and
+    37.8 s for a 3 s ``mems-loop`` step).  NumPy leaves stay as they are (committing them
+    to one device could clash with a caller's sharded arrays)."""
+    return [jax.device_put(x, x.sharding) if isinstance(x, jax.Array) and not x.committed else x for x in leaves]
 
 
 def persistent_jit(

@@ -182,3 +182,34 @@ def test_exported_programs_carry_no_file_lines(folder):
     assert texts[0] == texts[1]
     assert "test_program_cache.py" not in texts[0] and "cos" in texts[0]
     assert jax.config.jax_traceback_in_locations_limit == limit
+
+
+def step(x: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return x + 0.1 * v, 0.9 * v + jnp.sin(x)
+
+
+def test_a_loop_that_feeds_outputs_back_compiles_once(folder):
+    """The program's outputs are committed arrays; the first call's arguments (``jnp.asarray``)
+    are not.  ``jax.jit`` lowers the two to different modules, so without committing the
+    arguments a loop like the tuning step's compiled its program a second time at step 2."""
+    compiles: list[str] = []
+
+    def listen(event: str, duration: float, **kw: object) -> None:
+        if "backend_compile" in event:
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    f = pc.persistent_jit(step, name="t.step")
+    x, v = jnp.linspace(0.0, 1.0, 5), jnp.ones(5)
+    assert not x.committed
+    x, v = f(x, v)  # traced, exported and compiled
+    first = len(compiles)
+    assert first >= 1 and x.committed
+    for _ in range(3):
+        x, v = f(x, v)
+    assert len(compiles) == first, compiles
+    ref = jax.jit(step)
+    xr, vr = jnp.linspace(0.0, 1.0, 5), jnp.ones(5)
+    for _ in range(4):
+        xr, vr = ref(xr, vr)
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(xr))
