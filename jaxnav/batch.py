@@ -406,6 +406,12 @@ class WorkerPool:
         pin = (ctx.Value("i", 0), worker_cores(self.workers))  # each worker on its own core
         self._ex = cf.ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_worker_init, initargs=pin)
 
+    def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """``fn(*args)`` in one of the workers (a ``concurrent.futures.Future``); ``fn`` and
+        ``args`` must pickle (a module-level function).  The Monte Carlo
+        (:func:`jaxnav.experiments.monte_carlo_filter`) sends its chunks of seeds this way."""
+        return self._ex.submit(fn, *args)
+
     def run(self, inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -> FilterOutput:
         """Like :func:`run_many` (outputs as NumPy arrays)."""
         B = _batch_size(inputs)

@@ -436,13 +436,6 @@ def fresh_noise_key(seed: int, independent_noise: bool) -> Array | None:
     return jax.random.fold_in(jax.random.key(int(seed)), 1) if independent_noise else None
 
 
-def _pin_worker(counter: object, cores: list[int] | None) -> None:
-    """A worker's pool initializer: pin it to its own core before JAX starts (jax_setup)."""
-    from jaxnav.jax_setup import claim_core
-
-    claim_core(counter, cores)
-
-
 def _worker(args: tuple) -> dict:
     import os
 
@@ -479,9 +472,10 @@ def monte_carlo_filter(
     batching runs gains 2-7 %, ``benchmarks/bench_vmap.py``), or with ``batched=True`` each
     chunk as one batch through :func:`jaxnav.batch.run_many` (sharded over the process's
     devices, vmapped on an accelerator: the way to use a GPU or several host devices).  ``workers=1``
-    runs in this process.  Each worker pins itself to one core of this process's CPU set
-    (:func:`jaxnav.jax_setup.worker_cores`; two unpinned workers on 2 cores each ran 1.5×
-    slower than one alone).
+    runs in this process.  The workers are a :class:`jaxnav.batch.WorkerPool` (the one process
+    pool of the package): spawned, one host device each, each pinned to one core of this
+    process's CPU set (:func:`jaxnav.jax_setup.worker_cores`; two unpinned workers on 2 cores
+    each ran 1.5× slower than one alone).
 
     A chunk runs every configuration in turn; chunk ``i`` starts at configuration
     ``i n / workers`` of the ``n``.  So at first each worker compiles its own share, and later
@@ -512,18 +506,15 @@ def monte_carlo_filter(
                                   smooth=smooth, noise=noise), len(c))  # fmt: skip
         return total
     import concurrent.futures as cf
-    import multiprocessing as mp
 
-    from jaxnav.jax_setup import worker_cores
+    from jaxnav.batch import WorkerPool
 
-    ctx = mp.get_context("spawn")
-    pin = (ctx.Value("i", 0), worker_cores(workers))  # each worker on its own core (jax_setup)
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_pin_worker, initargs=pin) as ex:
+    with WorkerPool(workers) as pool:  # spawned, each worker on its own core (jax_setup)
         # chunk i starts at configuration i * n / workers: at first each worker compiles its own
         # share of the configurations, and it loads the others' from the shared cache later
         n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates
-        futs = {ex.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers, smooth,
-                                    noise)): len(c)
+        futs = {pool.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers, smooth,
+                                      noise)): len(c)
                 for i, c in enumerate(chunks)}  # fmt: skip
         if getattr(jax.config, "jax_compilation_cache_dir", None):  # a persistent cache in this process
             # while the workers start (spawn, imports, the world), this process runs what every

@@ -46,23 +46,20 @@ def test_worker_cores_one_core_each_or_none(monkeypatch):
 
 
 def test_pool_workers_pin_themselves_to_distinct_cores(monkeypatch):
-    """The Monte Carlo pool's initializer pins each spawned worker to its own core, in turn."""
-    import concurrent.futures as cf
-    import multiprocessing as mp
-
-    from jaxnav.experiments import _pin_worker
+    """The one process pool (:class:`jaxnav.batch.WorkerPool`, also the Monte Carlo's) pins
+    each spawned worker to its own core, in turn."""
+    from jaxnav.batch import WorkerPool
 
     monkeypatch.delenv("JAXNAV_PIN_WORKERS", raising=False)
-    cores = worker_cores(1)
+    cores = worker_cores(2)
     if cores is None:
-        return  # a platform that cannot pin: worker_cores says so (tested above)
-    ctx = mp.get_context("spawn")
+        return  # a platform that cannot pin, or fewer than 2 cores: worker_cores says so (tested above)
+    with WorkerPool(2) as pool:
+        seen = [pool.submit(os.sched_getaffinity, 0).result() for _ in range(8)]
+    assert set().union(*seen) <= set(cores) and all(len(s) == 1 for s in seen)
+    ctx = __import__("multiprocessing").get_context("spawn")
     counter = ctx.Value("i", 0)
-    with cf.ProcessPoolExecutor(1, mp_context=ctx, initializer=_pin_worker, initargs=(counter, cores)) as ex:
-        seen = ex.submit(os.sched_getaffinity, 0).result()
-    assert seen == {cores[0]}
-    assert counter.value == 1  # the next worker would take the next core
-    assert claim_core(counter, None) is None and counter.value == 1  # no cores: no claim
+    assert claim_core(counter, None) is None and counter.value == 0  # no cores: no claim
 
 
 def test_trim_cache_keeps_the_most_recently_used_entries_and_runs_once_per_interval(tmp_path):
