@@ -11,7 +11,6 @@ import csv
 import dataclasses
 import hashlib
 import json
-import os
 import re
 import time
 from collections.abc import Callable
@@ -25,6 +24,7 @@ import numpy as np
 
 from jaxnav.batch import WorkerPool, run_many, to_host
 from jaxnav.episode import Episode
+from jaxnav.reports import write_report, write_text_atomic
 from jaxnav.types import FilterConfig, FilterInputs, FilterNoise, FilterOutput
 
 
@@ -240,15 +240,6 @@ def _entry_hash(entry: dict) -> str:
     return hashlib.sha256(json.dumps(entry, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 def report_path(out: Path, name: str) -> Path:
     return Path(out) / "sequences" / f"{name}.json"
 
@@ -337,10 +328,10 @@ def write_summary(out: Path, rows: list[dict]) -> None:
     w = csv.DictWriter(buf, fieldnames=SUMMARY_COLUMNS)
     w.writeheader()
     w.writerows(rows)
-    _write_atomic(Path(out) / "summary.csv", buf.getvalue())
+    write_text_atomic(Path(out) / "summary.csv", buf.getvalue())
     lines = ["| " + " | ".join(SUMMARY_COLUMNS) + " |", "|" + "---|" * len(SUMMARY_COLUMNS)]
     lines += ["| " + " | ".join(str(r[c]) for c in SUMMARY_COLUMNS) + " |" for r in rows]
-    _write_atomic(Path(out) / "summary.md", "\n".join(lines) + "\n")
+    write_text_atomic(Path(out) / "summary.md", "\n".join(lines) + "\n")
 
 
 def run_manifest(
@@ -417,7 +408,7 @@ def _run_manifest(
         dt = (time.perf_counter() - t1) / len(seqs)
         for s, o in zip(seqs, outs, strict=True):
             rep = _sequence_report(s, o, dt, len(seqs))
-            _write_atomic(report_path(out, s.name), json.dumps(rep, indent=1))
+            write_report(report_path(out, s.name), rep)
             reports[s.name] = (rep, "done")
             done += 1
             say(f"[jaxnav] [{done}/{n_total}] {s.name}: ATE {rep['ate_m']:.3f} m, "

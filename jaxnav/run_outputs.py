@@ -3,7 +3,6 @@ method, and the figures of the paper's Figures 5-7 (:func:`plot_figures`)."""
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jaxnav.reports import json_default as _json_default
+from jaxnav.reports import write_report
 
 if TYPE_CHECKING:
     from jaxnav.episode import Episode
@@ -93,8 +92,7 @@ def write_outputs(out: Path, ep: Episode, results: dict[str, MethodResult], extr
     v = np.asarray(ep.truth_valid, dtype=bool)
     write_tum(out / "truth.tum", ep.kf_t[v], ep.truth_p[v], dcm_to_quat_xyzw(ep.truth_C[v]))
     plot_figures(out, ep, results)
-    with open(out / "report.json", "w") as fh:
-        json.dump(rep, fh, indent=2, default=_json_default)
+    write_report(out / "report.json", rep)
     return rep
 
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import time
 from datetime import datetime
 from pathlib import Path
@@ -22,7 +21,7 @@ from jaxnav.cli.common import (
     preset_names,
     print_table,
 )
-from jaxnav.reports import json_default
+from jaxnav.reports import write_report
 
 
 def _out_folder(args: argparse.Namespace, name: str) -> Path:
@@ -157,7 +156,7 @@ def _simulate_filter(  # noqa: ANN001
         "files": files,
         "wall_time_s": round(time.perf_counter() - t0, 3),
     }
-    (out / "report.json").write_text(json.dumps(report, indent=2, default=json_default) + "\n")
+    write_report(out / "report.json", report)
     rows: list[tuple[str, ...]] = [
         ("mode", "method", "runs", "final pos err [m]", "pos RMSE [m]", "NEES (15)", "yaw NEES (1)",
          "att. err [deg]", "NIS/dof")

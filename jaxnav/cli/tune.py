@@ -8,7 +8,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -27,7 +26,7 @@ from jaxnav.cli.common import (
     preset_names,
     print_table,
 )
-from jaxnav.reports import json_default
+from jaxnav.reports import write_report
 
 #: short names of the parameters in the progress lines
 SHORT = {"log_accel_noise": "σa", "log_gyro_noise": "σg", "log_accel_bias_rw": "σba", "log_gyro_bias_rw": "σbg",
@@ -208,7 +207,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
         "files": ["report.json", "noise.json", "loss.csv", "loss.png"],
         "wall_time_s": round(time.perf_counter() - t0, 3),
     }
-    (out / "report.json").write_text(json.dumps(report, indent=2, default=json_default) + "\n")
+    write_report(out / "report.json", report)
     rows: list[tuple[str, ...]] = [("parameter", "initial", "tuned", "true", "tuned/true")]
     for k in PHYSICAL_KEYS.values():
         ratio = report["tuned_over_true"].get(k)  # none for a random walk's tau = inf
@@ -339,7 +338,7 @@ def cmd_tune_real(args: argparse.Namespace) -> int:
         "compile_cache_dir": cache, "files": ["report.json", "noise.json", "loss.csv", "loss.png"],
         "wall_time_s": round(time.perf_counter() - t0, 3),
     }  # fmt: skip
-    (out / "report.json").write_text(json.dumps(report, indent=2, default=json_default) + "\n")
+    write_report(out / "report.json", report)
     table: list[tuple[str, ...]] = [("parameter", "initial", "tuned", "tuned/initial")]
     for k, name in PHYSICAL_KEYS.items():
         if k in fixed:
