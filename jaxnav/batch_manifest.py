@@ -267,9 +267,10 @@ def _default_runner(seqs: list[LoadedSequence]) -> list[FilterOutput]:
 
 
 def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: int) -> dict:
+    from jaxnav.run_outputs import trajectory_accuracy
+
     est = np.asarray(out.nav.p)
     ep = s.episode
-    err = np.linalg.norm(est - ep.truth_p, axis=-1)[np.asarray(ep.truth_valid, dtype=bool)]
     dof = np.asarray(out.dof)
     return {
         "name": s.name,
@@ -278,9 +279,7 @@ def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: 
         "filter_config": dataclasses.asdict(s.config),
         "keyframes": int(est.shape[0]),
         "imu_steps": s.imu_steps,
-        "ate_m": float(np.sqrt(np.mean(err**2))),
-        "final_position_error_m": float(err[-1]),
-        "max_position_error_m": float(err.max()),
+        **trajectory_accuracy(ep, est),
         "updates": int(np.sum(dof > 0)),
         "nis_per_dof": float(np.asarray(out.nis)[dof > 0].sum() / dof.sum()) if dof.sum() else None,
         "all_finite": bool(np.all(np.asarray(out.finite))),
@@ -300,23 +299,35 @@ def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: 
 def _smoothed_report(s: LoadedSequence, out: FilterOutput) -> dict:
     """``smoothed`` of a sequence report: the keyframe smoother's ATE (no alignment, m), final
     error and positions (:func:`jaxnav.smooth.smooth`)."""
+    from jaxnav.run_outputs import trajectory_accuracy
     from jaxnav.smooth import smooth
 
     p = np.asarray(smooth(s.config, out).nav.p)
-    ep = s.episode
-    err = np.linalg.norm(p - ep.truth_p, axis=-1)[np.asarray(ep.truth_valid, dtype=bool)]
-    return {"ate_m": float(np.sqrt(np.mean(err**2))), "final_position_error_m": float(err[-1]),
-            "est_p_m": p.round(6).tolist()}  # fmt: skip
+    return {**trajectory_accuracy(s.episode, p), "est_p_m": p.round(6).tolist()}
 
 
-SUMMARY_COLUMNS = ("name", "source", "keyframes", "imu_steps", "ate_m", "final_position_error_m", "time_s", "status")
+SUMMARY_COLUMNS = (
+    "name",
+    "source",
+    "keyframes",
+    "imu_steps",
+    "ate_rmse_m",
+    "final_position_error_m",
+    "time_s",
+    "status",
+)
+
+
+def _fmt(x: float | None, digits: int = 4) -> str:
+    """A metric for the summary table and the progress line ("n/a" where it is undefined)."""
+    return "n/a" if x is None else f"{x:.{digits}f}"
 
 
 def _summary_row(rep: dict, status: str) -> dict:
     e = rep["entry"]
     src = f"dataset:{e['dataset']}" if "dataset" in e else f"{e.get('preset')}/seed {e.get('seed', 0)}"
     return {"name": rep["name"], "source": src, "keyframes": rep["keyframes"], "imu_steps": rep["imu_steps"],
-            "ate_m": f"{rep['ate_m']:.4f}", "final_position_error_m": f"{rep['final_position_error_m']:.4f}",
+            "ate_rmse_m": _fmt(rep["ate_rmse_m"]), "final_position_error_m": _fmt(rep["final_position_error_m"]),
             "time_s": f"{rep['time_s']:.3f}", "status": status}  # fmt: skip
 
 
@@ -411,7 +422,7 @@ def _run_manifest(
             write_report(report_path(out, s.name), rep)
             reports[s.name] = (rep, "done")
             done += 1
-            say(f"[jaxnav] [{done}/{n_total}] {s.name}: ATE {rep['ate_m']:.3f} m, "
+            say(f"[jaxnav] [{done}/{n_total}] {s.name}: ATE {_fmt(rep['ate_rmse_m'], 3)} m, "
                 f"{rep['keyframes']} keyframes, {dt:.2f} s")  # fmt: skip
 
     # load lazily: a batch runs as soon as `bs` sequences of one kind (config, shapes,

@@ -104,20 +104,40 @@ def plot_figures(out: Path, ep: Episode, results: dict[str, MethodResult]) -> li
     return plot_run_figures(out, ep.name, features, ep.kf_t - ep.kf_t[0], results)
 
 
+#: the keys of :func:`trajectory_accuracy`
+ACCURACY_KEYS = ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "max_position_error_m")
+
+
+def trajectory_accuracy(ep: Episode, p: np.ndarray, *, valid: np.ndarray | None = None) -> dict:
+    """The one accuracy summary of an estimated keyframe track ``p (K, 3)`` m against the
+    episode's truth, over the keyframes with truth and a finite estimate (and ``valid``):
+    ATE RMSE without alignment and SE(3)-aligned (:func:`jaxnav.metrics.ate`), the last and the
+    largest position error, and ``keyframes_with_truth``; ``None`` values below 3 keyframes."""
+    from jaxnav.metrics import ate
+
+    p = np.asarray(p, dtype=np.float64)
+    v = np.asarray(ep.truth_valid, dtype=bool) & np.all(np.isfinite(p), axis=1)
+    if valid is not None:
+        v &= valid
+    out: dict = {"keyframes_with_truth": int(v.sum())}
+    if v.sum() < 3:
+        return {**out, **dict.fromkeys(ACCURACY_KEYS)}
+    err = np.linalg.norm(p[v] - ep.truth_p[v], axis=1)
+    return {
+        **out,
+        "ate_rmse_m": ate(p[v], ep.truth_p[v], align="none").rmse,
+        "ate_rmse_se3_m": ate(p[v], ep.truth_p[v], align="se3").rmse,
+        "final_position_error_m": float(err[-1]),
+        "max_position_error_m": float(err.max()),
+    }
+
+
 def summarize(ep: Episode, r: MethodResult) -> dict:
     """The per-method entry of ``report.json``."""
     from jaxnav.filter import update_checks
-    from jaxnav.metrics import ate
 
-    v = ep.truth_valid & np.all(np.isfinite(r.p), axis=1)
-    entry: dict = {"all_finite": r.finite, "keyframes_with_truth": int(v.sum())}
-    if v.sum() >= 3 and r.finite:
-        entry["ate_rmse_m"] = ate(r.p[v], ep.truth_p[v], align="none").rmse
-        entry["ate_rmse_se3_m"] = ate(r.p[v], ep.truth_p[v], align="se3").rmse
-        last = int(np.nonzero(v)[0][-1])
-        entry["final_position_error_m"] = float(r.pos_err[last])
-    else:
-        entry.update(ate_rmse_m=None, ate_rmse_se3_m=None, final_position_error_m=None)
+    acc = trajectory_accuracy(ep, r.p)
+    entry: dict = {"all_finite": r.finite, **(acc if r.finite else {**acc, **dict.fromkeys(ACCURACY_KEYS)})}
     n_upd = int(r.ran.sum())
     entry["updates"] = n_upd
     ran = np.asarray(r.out.dof) > 0  # (K, 2): the sequential and the loop update of each keyframe
@@ -140,23 +160,18 @@ def smoothed_summary(ep: Episode, r: MethodResult) -> dict:
     """``methods.<m>.smoothed`` of ``report.json``: the smoothed keyframe states' ATE (as the
     filter's: no alignment, and SE(3)-aligned), final error and ratio to the filter's ATE, and
     the same ATE of the fixed-lag estimate the clones give (:class:`jaxnav.smooth.SmoothedOutput`)."""
-    from jaxnav.metrics import ate
-
     assert r.smoothed is not None
     p = np.asarray(r.smoothed.nav.p)
-    lag = np.asarray(r.smoothed.fixed_lag_p)
-    v = ep.truth_valid & np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(r.p), axis=1)
-    if v.sum() < 3:
-        keys = ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "fixed_lag_ate_rmse_m")
-        return dict.fromkeys(keys)
-    last = int(np.nonzero(v)[0][-1])
-    a = ate(p[v], ep.truth_p[v], align="none").rmse
+    both = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(r.p), axis=1)
+    acc = trajectory_accuracy(ep, p, valid=both)
+    if acc["ate_rmse_m"] is None:
+        return {**acc, "ate_ratio_to_filter": None, "fixed_lag_ate_rmse_m": None}
+    filt = trajectory_accuracy(ep, r.p, valid=both)["ate_rmse_m"]
+    lag = trajectory_accuracy(ep, np.asarray(r.smoothed.fixed_lag_p), valid=both)["ate_rmse_m"]
     return {
-        "ate_rmse_m": a,
-        "ate_rmse_se3_m": ate(p[v], ep.truth_p[v], align="se3").rmse,
-        "final_position_error_m": float(np.linalg.norm(p[last] - ep.truth_p[last])),
-        "ate_ratio_to_filter": a / max(ate(r.p[v], ep.truth_p[v], align="none").rmse, 1e-300),
-        "fixed_lag_ate_rmse_m": ate(lag[v], ep.truth_p[v], align="none").rmse,
+        **acc,
+        "ate_ratio_to_filter": acc["ate_rmse_m"] / max(filt, 1e-300),
+        "fixed_lag_ate_rmse_m": lag,
         "definition": "RTS pass over the filter's cloned state (jaxnav.smooth, MATH.md §16); fixed lag: each keyframe "
         "as corrected by the updates up to two keyframes later",
     }

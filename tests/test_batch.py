@@ -273,7 +273,7 @@ def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pyte
         batch_manifest.run_manifest(_entries(3), out, batch_size=1, runner=interrupted, progress=None)
     assert calls == ["pl-0"]
     rep0 = json.loads((out / "sequences" / "pl-0.json").read_text())
-    assert rep0["complete"] and rep0["ate_m"] > 0
+    assert rep0["complete"] and rep0["ate_rmse_m"] > 0
     assert not (out / "sequences" / "pl-1.json").exists()
     assert not list((out / "sequences").glob(".*tmp"))  # atomic writes leave no temporaries
 
@@ -292,9 +292,9 @@ def test_batch_command_resumes_without_redoing(tmp_path: Path, monkeypatch: pyte
     rows = list(__import__("csv").DictReader(open(out / "summary.csv")))
     assert [r["name"] for r in rows] == ["pl-0", "pl-1", "pl-2"]
     assert [r["status"] for r in rows] == ["skipped", "done", "done"]
-    assert all(float(r["ate_m"]) > 0 for r in rows)
+    assert all(float(r["ate_rmse_m"]) > 0 for r in rows)
     md = (out / "summary.md").read_text()
-    assert "| pl-2 |" in md and "ate_m" in md
+    assert "| pl-2 |" in md and "ate_rmse_m" in md
 
     # a third call does nothing; a truncated report is redone
     calls.clear()
@@ -402,10 +402,10 @@ def test_manifest_real_data_entries(tmp_path: Path) -> None:
     assert ep.provenance["source"] == "real" and len(ep.kf_t) == r["keyframes"]
     ins = np.asarray(run_filter(ep.inputs, FilterConfig(method="ins"), ep.noise).nav.p)
     ate_ins = float(np.sqrt(np.mean(np.sum((ins - ep.truth_p) ** 2, axis=1)[ep.truth_valid])))
-    assert r["ate_m"] < ate_ins, (r["ate_m"], ate_ins)
+    assert r["ate_rmse_m"] < ate_ins, (r["ate_rmse_m"], ate_ins)
     sm = r["smoothed"]
     assert sm["final_position_error_m"] == pytest.approx(r["final_position_error_m"], rel=1e-9)
-    assert sm["ate_m"] < ate_ins and len(sm["est_p_m"]) == r["keyframes"]
+    assert sm["ate_rmse_m"] < ate_ins and len(sm["est_p_m"]) == r["keyframes"]
     from jaxnav.batch_manifest import load_sequence
 
     with pytest.raises(ValueError, match="entry 'lp': smooth: .*updates='sequential'"):

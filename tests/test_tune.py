@@ -14,6 +14,7 @@ import pytest
 from jaxnav.experiments import filter_noise, simulated_batch
 from jaxnav.program_cache import _code_digest, persistent_jit
 from jaxnav.sim import get_preset
+from jaxnav.smooth import rts_pass
 from jaxnav.tune import (
     SIGMAS,
     NoiseParams,
@@ -30,7 +31,10 @@ from jaxnav.types import FilterConfig, FilterInputs, FilterOutput, NavState
 from .conftest import compile_bound_env
 
 MEMS = get_preset("mems-loop")
-NO_GATE = FilterConfig(gate_probability=None)
+#: no χ² gate (smooth losses), with the smoother's tape so the gradient checks can go through the RTS pass too
+NO_GATE = FilterConfig(gate_probability=None, smoother_tape=True)
+#: a test-only loss: the mean squared error of the smoothed keyframe positions (m², MATH.md §16)
+SMOOTHED = "smoothed_position"
 RECOVERY = TuneConfig(steps=60, learning_rate=0.15)
 #: this file's code: the key of the derivative programs below, kept on disk across test
 #: processes (jaxnav.program_cache; its own key covers only jaxnav's code)
@@ -38,8 +42,17 @@ _HERE = _code_digest(Path(__file__).read_bytes(), __file__)[:16]
 
 
 def _losses_of(out: FilterOutput, tr: NavState, names: tuple[str, ...]) -> jax.Array:
-    """The losses ``names`` of one filtered sequence ``out``, stacked (one set of compiles)."""
-    return jnp.stack([finish_loss(n, jnp.divide(*loss_terms(n, out, tr))) for n in names])
+    """The losses ``names`` of one filtered sequence ``out``, stacked (one set of compiles);
+    :data:`SMOOTHED` runs the RTS pass (:func:`jaxnav.smooth.rts_pass`) over the filter's tape."""
+
+    def one(n: str) -> jax.Array:
+        if n == SMOOTHED:
+            assert out.tape is not None
+            d = rts_pass(out.nav, out.nav_prior, out.tape).nav.p - tr.p
+            return jnp.mean(jnp.sum(d * d, axis=-1))
+        return finish_loss(n, jnp.divide(*loss_terms(n, out, tr)))
+
+    return jnp.stack([one(n) for n in names])
 
 
 def _losses(q: NoiseParams, inp: FilterInputs, tr: NavState, cfg: FilterConfig, names: tuple[str, ...]) -> jax.Array:

@@ -15,13 +15,15 @@ from jaxnav.experiments import filter_noise, simulated_batch
 from jaxnav.tune import NoiseParams
 from jaxnav.types import FilterConfig
 
-from .test_tune import MEMS, NO_GATE, _fresh_process, fwd_fn, grad_fn, jvp_fn, losses_fn, vjp_fn
+from .test_tune import MEMS, NO_GATE, SMOOTHED, _fresh_process, fwd_fn, grad_fn, jvp_fn, losses_fn, vjp_fn
 
 
 def _gradient_check() -> None:
-    """Forward and reverse mode (first order) of the three losses of one filtered sequence
-    (stacked into one vector: one set of compiles) with respect to all six log parameters, at
-    a point 2x off the truth, checked as ``jax.test_util.check_grads`` does it.
+    """Forward and reverse mode (first order) of the three losses of one filtered sequence,
+    and of the smoothed positions' mean squared error (filter, then the RTS pass over its
+    tape: the gradient through the smoother end to end, issue 33), stacked into one vector
+    (one set of compiles), with respect to all six log parameters, at a point 2x off the
+    truth, checked as ``jax.test_util.check_grads`` does it.
 
     The JVP along random directions is compared with central finite differences (step 1e-4
     in log-sigma).  In float64 the central-difference truncation error is about
@@ -36,7 +38,8 @@ def _gradient_check() -> None:
     _, inputs, truth = simulated_batch(MEMS.replace(duration=3.0, max_features=12), [3])
     inp, tr = jax.tree.map(lambda x: x[0], (inputs, truth))
     p = NoiseParams.from_noise(filter_noise(MEMS)).scaled(2.0)
-    kw = dict(inp=inp, tr=tr, cfg=NO_GATE, names=tuple(LOSSES))
+    names = (*LOSSES, SMOOTHED)
+    kw = dict(inp=inp, tr=tr, cfg=NO_GATE, names=names)
     losses = lambda q: losses_fn(q, **kw)  # noqa: E731
     jvp = lambda q, v: jvp_fn(q, v, **kw)  # noqa: E731
     vjp = lambda q, w: vjp_fn(q, w, **kw)  # noqa: E731
@@ -51,7 +54,7 @@ def _gradient_check() -> None:
         shift = lambda k: jax.tree.map(lambda a, b: a + k * eps * b, p, v)  # noqa: B023, E731
         fd = (np.asarray(losses(shift(1.0))) - np.asarray(losses(shift(-1.0)))) / (2 * eps)
         np.testing.assert_allclose(np.asarray(jvp(p, v)), fd, rtol=1e-5, atol=1e-6)
-        w = jnp.asarray(rng.standard_normal(3))
+        w = jnp.asarray(rng.standard_normal(len(names)))
         lhs = float(jnp.dot(w, jvp(p, v)))
         rhs = float(sum(a * b for a, b in zip(jax.tree.leaves(vjp(p, w)), jax.tree.leaves(v), strict=True)))
         # the two evaluate one derivative through different orders of operations on covariances
