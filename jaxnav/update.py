@@ -132,7 +132,9 @@ class _Loop(NamedTuple):
     correction and posterior, the information sums of the last linear problem
     (:class:`~jaxnav.iekf.Information`, ``k × k`` in the columns of :func:`joint_spans`:
     all the joint test's re-solve needs, and far smaller to carry than the features' ``H``,
-    ``R`` and residuals), the NIS and ``log det S`` at the prior linearization, the iteration
+    ``R`` and residuals), the NIS and ``log det S`` at the prior linearization (the filter's
+    predictive likelihood, :func:`jaxnav.tune.loss_terms`), the NIS of the last linear problem
+    (the joint NIS test's statistic, :func:`jaxnav.consistency.joint_test`), the iteration
     within the current solve, the consensus drops so far, whether the update is finished,
     and whether the per-feature gate is still to be applied at the first iterate
     (``cfg.regate_below``)."""
@@ -144,6 +146,7 @@ class _Loop(NamedTuple):
     info: Information
     nis: Array
     logdet: Array
+    nis_test: Array
     it: Array
     dropped: Array
     done: Array
@@ -471,7 +474,7 @@ def solve(
     zf = jnp.zeros((), P.dtype)
     init = _Loop(
         used=mask, dd=zero_pts, dx=jnp.zeros(n, P.dtype), P=P, info=Information(jnp.zeros((k, k), P.dtype),
-        jnp.zeros(k, P.dtype), zf, zf, zf), nis=zf, logdet=zf, it=jnp.asarray(0), dropped=jnp.asarray(0),
+        jnp.zeros(k, P.dtype), zf, zf, zf), nis=zf, logdet=zf, nis_test=zf, it=jnp.asarray(0), dropped=jnp.asarray(0),
         done=jnp.asarray(False), regate=jnp.asarray(False),
     )  # fmt: skip
 
@@ -524,8 +527,8 @@ def solve(
                 used = used.at[worst].set(used[worst] & ~drop)
             return _Loop(
                 used=used, dd=jnp.where(drop, zero_pts, dd), dx=dx, P=P_post, info=info, nis=nis, logdet=logdet,
-                it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype), done=end & ~drop,
-                regate=regate_next,
+                nis_test=nis_now, it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype),
+                done=end & ~drop, regate=regate_next,
             )  # fmt: skip
 
         if cfg.batch_axis is None:

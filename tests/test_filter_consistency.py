@@ -199,7 +199,11 @@ def test_loop_mode_is_consistent_at_the_whole_horizon():
       per-time 99 % band ``χ²_{15R}/R`` at 95 % of those keyframes or more, the yaw NEES too
       (before: a staircase up to 80-100 at 215 s);
     * every loop update's joint prior positive semi-definite (no negative pivots; the
-      independent pair's prior had them at 20 of 22 loop updates).
+      independent pair's prior had them at 20 of 22 loop updates);
+    * at most 2 joint-test failures over the 24 runs' 5,650 updates: at the test's probability
+      0.9999 the model expects 0.57 (P(≤ 2) = 0.98).  Its statistic is the NIS of the final
+      Gauss-Newton linearization; at the prior's linearization the loop updates' curvature
+      failed it 3 times on these runs (20 times in 200 runs; 2 now).
     """
     cfg = get_preset("paper-loop")
     st = run_filter_seeds(cfg, range(LOOP_RUNS), ("trifocal",), ("loop",))[("loop", "trifocal")]
@@ -218,6 +222,7 @@ def test_loop_mode_is_consistent_at_the_whole_horizon():
     assert lo1 <= yaw.mean() <= hi1, (yaw.mean(), lo1, hi1)
     assert inside >= 0.95 and inside_yaw >= 0.95, (inside, inside_yaw)
     assert st.negative_pivots == 0
+    assert st.responses.get("inflated", 0) + st.responses.get("skipped", 0) <= 2, st.responses
 
 
 def test_loop_update_resets_error_and_epipolar_leaves_along_track():
