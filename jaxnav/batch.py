@@ -405,6 +405,7 @@ class WorkerPool:
         ctx = mp.get_context("spawn")
         pin = (ctx.Value("i", 0), worker_cores(self.workers))  # each worker on its own core
         self._ex = cf.ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_worker_init, initargs=pin)
+        self._ex.submit(os.getpid)  # start the workers now (spawn, imports, JAX): the caller's own set-up overlaps it
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
         """``fn(*args)`` in one of the workers (a ``concurrent.futures.Future``); ``fn`` and

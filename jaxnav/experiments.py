@@ -461,6 +461,7 @@ def monte_carlo_filter(
     batched: bool = False,
     smooth: bool = False,
     noise: FilterNoise | None = None,
+    pool: Any = None,
 ) -> dict[tuple[str, str], FilterStats]:
     """The Monte Carlo of the filter: every ``(mode, method)`` over ``seeds``, in ``workers``
     processes, folded into one :class:`FilterStats` per ``(mode, method)`` (``smooth``: with
@@ -473,8 +474,10 @@ def monte_carlo_filter(
     chunk as one batch through :func:`jaxnav.batch.run_many` (sharded over the process's
     devices, vmapped on an accelerator: the way to use a GPU or several host devices).  ``workers=1``
     runs in this process.  The workers are a :class:`jaxnav.batch.WorkerPool` (the one process
-    pool of the package): spawned, one host device each, each pinned to one core of this
-    process's CPU set (:func:`jaxnav.jax_setup.worker_cores`; two unpinned workers on 2 cores
+    pool of the package; ``pool``: one the caller started, with ``workers`` workers, so that
+    its start-up overlaps the caller's own, e.g. building the world; it stays open): spawned,
+    one host device each, each pinned to one core of this process's CPU set
+    (:func:`jaxnav.jax_setup.worker_cores`; two unpinned workers on 2 cores
     each ran 1.5× slower than one alone).
 
     A chunk runs every configuration in turn; chunk ``i`` starts at configuration
@@ -506,10 +509,11 @@ def monte_carlo_filter(
                                   smooth=smooth, noise=noise), len(c))  # fmt: skip
         return total
     import concurrent.futures as cf
+    from contextlib import nullcontext
 
     from jaxnav.batch import WorkerPool
 
-    with WorkerPool(workers) as pool:  # spawned, each worker on its own core (jax_setup)
+    with nullcontext(pool) if pool is not None else WorkerPool(workers) as pool:  # spawned, one core each
         # chunk i starts at configuration i * n / workers: at first each worker compiles its own
         # share of the configurations, and it loads the others' from the shared cache later
         n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates

@@ -91,6 +91,10 @@ def _simulate_filter(  # noqa: ANN001
         noise_report = model.report()
     out = _out_folder(args, cfg.name)
     t0 = time.perf_counter()
+    from jaxnav.batch import WorkerPool
+
+    # the workers start (spawn, imports, JAX) while this process builds the world
+    pool = WorkerPool(args.workers) if args.workers > 1 else None
     world = build_world(cfg)
     sch = world.schedule
     print(f"[jaxnav] world '{cfg.name}': {cfg.duration:g} s, {len(sch.kf_t)} keyframes, "
@@ -104,8 +108,13 @@ def _simulate_filter(  # noqa: ANN001
 
     seeds = np.arange(args.seed, args.seed + args.runs)
     smooth = bool(getattr(args, "smooth", False))
-    stats = monte_carlo_filter(cfg, seeds, methods, modes, workers=args.workers, progress=progress,
-                               batched=getattr(args, "batched", False), smooth=smooth, noise=noise)  # fmt: skip
+    try:
+        stats = monte_carlo_filter(cfg, seeds, methods, modes, workers=args.workers, progress=progress,
+                                   batched=getattr(args, "batched", False), smooth=smooth, noise=noise,
+                                   pool=pool)  # fmt: skip
+    finally:
+        if pool is not None:
+            pool.close()
     files = ["report.json"]
     results: dict[str, dict[str, dict]] = {}
     t_kf = np.asarray(sch.kf_t)
