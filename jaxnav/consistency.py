@@ -13,6 +13,7 @@ sums, NIS, accepted features), never the features themselves.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple, Protocol
 
 import jax
@@ -58,7 +59,7 @@ class JointTest(NamedTuple):
 
 
 class SolveResult(Protocol):
-    """What the tests read of the iterated solve's final state (:func:`jaxnav.update.solve`):
+    """What the tests read of the iterated solve's final state (:func:`jaxnav.gauss_newton.solve`):
     the correction ``dx (n,)``, the posterior ``P (n, n)``, the information sums of the last
     linear problem, the NIS of that last linear problem (at the final Gauss-Newton
     linearization) and the accepted features ``(M,)``."""
@@ -82,6 +83,22 @@ def any_run(cfg: FilterConfig, pred: Array) -> Array:
     if cfg.batch_axis is None:
         return pred
     return jax.lax.pmax(pred.astype(jnp.int32), cfg.batch_axis) > 0
+
+
+def solve_again_where(
+    cfg: FilterConfig, fails: Array, solve_again: Callable[[], tuple[Array, Array]], kept: tuple[Array, Array]
+) -> tuple[Array, Array]:
+    """A test's response: ``solve_again()`` (the inflated problem's ``(dx, P)``) where the test
+    ``fails``, else ``kept``, under ``lax.cond``; in a vmapped batch (``cfg.batch_axis``) the
+    branch runs when any run fails, and the others keep their solution."""
+    if cfg.batch_axis is None:
+        return jax.lax.cond(fails, solve_again, lambda: kept)
+
+    def where() -> tuple[Array, Array]:
+        dx_i, P_i = solve_again()
+        return jnp.where(fails, dx_i, kept[0]), jnp.where(fails, P_i, kept[1])
+
+    return jax.lax.cond(any_run(cfg, fails), where, lambda: kept)
 
 
 def joint_test(
@@ -125,15 +142,7 @@ def joint_test(
         def inflate() -> tuple[Array, Array]:  # the last linear problem with λ R: A / λ, b / λ
             return information_posterior(P, L.info.scaled(lam), sqrtP, spans)[:2]
 
-        if cfg.batch_axis is None:
-            dx, P_post = jax.lax.cond(fails, inflate, lambda: (dx, P_post))
-        else:  # inflate where any run of the batch fails; the others keep their solution
-
-            def inflate_where() -> tuple[Array, Array]:
-                dx_i, P_i = inflate()
-                return jnp.where(fails, dx_i, dx), jnp.where(fails, P_i, P_post)
-
-            dx, P_post = jax.lax.cond(any_run(cfg, fails), inflate_where, lambda: (dx, P_post))
+        dx, P_post = solve_again_where(cfg, fails, inflate, (dx, P_post))
         response = jnp.where(fails, RESPONSE_INFLATED, RESPONSE_NONE).astype(jnp.int32)
         inflation = lam
         info = L.info.scaled(lam)
@@ -176,17 +185,9 @@ def state_test(cfg: FilterConfig, P: Array, t: JointTest, spans: Spans, sqrtP: A
         D = 1.0 + (jnp.sqrt(lam) - 1.0) * d  # (n,) the diagonal of D
         return information_posterior(D[:, None] * P * D[None, :], t.info, D[:, None] * sqrtP, spans)[:2]
 
-    if cfg.batch_axis is None:
-        dx, P_post = jax.lax.cond(fails, inflate, lambda: (t.dx, t.P))
-    else:
-
-        def inflate_where() -> tuple[Array, Array]:
-            dx_i, P_i = inflate()
-            return jnp.where(fails, dx_i, t.dx), jnp.where(fails, P_i, t.P)
-
-        dx, P_post = jax.lax.cond(any_run(cfg, fails), inflate_where, lambda: (t.dx, t.P))
+    dx, P_post = solve_again_where(cfg, fails, inflate, (t.dx, t.P))
     return t._replace(dx=dx, P=P_post, P_inflation=lam)
 
 
 __all__ = ["RESPONSES", "RESPONSE_INFLATED", "RESPONSE_NONE", "RESPONSE_SKIPPED", "JointTest", "SolveResult",
-           "any_run", "joint_gate_table", "joint_test", "state_test"]  # fmt: skip
+           "any_run", "joint_gate_table", "joint_test", "solve_again_where", "state_test"]  # fmt: skip

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 from jax import Array
 
-from jaxnav.batch import run_many, to_host
+from jaxnav.batch import WorkerPool, run_many, to_host
 from jaxnav.choices import METHODS
 from jaxnav.episode import Episode
 from jaxnav.error_state import nav_error
@@ -461,7 +461,7 @@ def monte_carlo_filter(
     batched: bool = False,
     smooth: bool = False,
     noise: FilterNoise | None = None,
-    pool: Any = None,
+    pool: WorkerPool | None = None,
 ) -> dict[tuple[str, str], FilterStats]:
     """The Monte Carlo of the filter: every ``(mode, method)`` over ``seeds``, in ``workers``
     processes, folded into one :class:`FilterStats` per ``(mode, method)`` (``smooth``: with
@@ -510,8 +510,6 @@ def monte_carlo_filter(
         return total
     import concurrent.futures as cf
     from contextlib import nullcontext
-
-    from jaxnav.batch import WorkerPool
 
     with nullcontext(pool) if pool is not None else WorkerPool(workers) as pool:  # spawned, one core each
         # chunk i starts at configuration i * n / workers: at first each worker compiles its own

@@ -137,7 +137,9 @@ def summarize(ep: Episode, r: MethodResult) -> dict:
     from jaxnav.filter import update_checks
 
     acc = trajectory_accuracy(ep, r.p)
-    entry: dict = {"all_finite": r.finite, **(acc if r.finite else {**acc, **dict.fromkeys(ACCURACY_KEYS)})}
+    if not r.finite:  # a diverged run has no accuracy to report
+        acc.update(dict.fromkeys(ACCURACY_KEYS))
+    entry: dict = {"all_finite": r.finite, **acc}
     n_upd = int(r.ran.sum())
     entry["updates"] = n_upd
     ran = np.asarray(r.out.dof) > 0  # (K, 2): the sequential and the loop update of each keyframe

@@ -226,7 +226,7 @@ class FilterConfig:
         regate_below: the gate's breakdown point: when the gate at the prior keeps fewer than
             this fraction of an update's features (and ``iterations ≥ 2``), the first
             Gauss-Newton step uses all of them and the gate is applied at its iterate instead
-            (:func:`jaxnav.update.solve`).  ``None`` (default): the gate at the prior only.
+            (:func:`jaxnav.gauss_newton.solve`).  ``None`` (default): the gate at the prior only.
             Measured at 0.5 on 200 runs of loop mode: lost runs 3 → 1, final error mean
             0.544 → 0.238 m, but keyframes in the 99 % NEES band after the first loop update
             85 → 56 % (one run finds a self-consistent wrong solution): hence opt-in.

@@ -45,9 +45,19 @@ def test_worker_cores_one_core_each_or_none(monkeypatch):
     assert worker_cores(1) is None
 
 
+def _affinity_after_a_pause() -> set[int]:
+    """A worker's CPU set, after a pause long enough that the other worker takes the next task."""
+    import time
+
+    time.sleep(0.5)
+    return os.sched_getaffinity(0)
+
+
 def test_pool_workers_pin_themselves_to_distinct_cores(monkeypatch):
     """The one process pool (:class:`jaxnav.batch.WorkerPool`, also the Monte Carlo's) pins
-    each spawned worker to its own core, in turn."""
+    each spawned worker to its own core, in turn; with no cores to give, nobody is pinned."""
+    import multiprocessing as mp
+
     from jaxnav.batch import WorkerPool
 
     monkeypatch.delenv("JAXNAV_PIN_WORKERS", raising=False)
@@ -55,10 +65,10 @@ def test_pool_workers_pin_themselves_to_distinct_cores(monkeypatch):
     if cores is None:
         return  # a platform that cannot pin, or fewer than 2 cores: worker_cores says so (tested above)
     with WorkerPool(2) as pool:
-        seen = [pool.submit(os.sched_getaffinity, 0).result() for _ in range(8)]
-    assert set().union(*seen) <= set(cores) and all(len(s) == 1 for s in seen)
-    ctx = __import__("multiprocessing").get_context("spawn")
-    counter = ctx.Value("i", 0)
+        pool.submit(os.getpid).result()  # both workers up
+        seen = [f.result() for f in [pool.submit(_affinity_after_a_pause) for _ in range(2)]]
+    assert all(len(s) == 1 for s in seen) and seen[0] != seen[1] and set().union(*seen) == set(cores), seen
+    counter = mp.get_context("spawn").Value("i", 0)
     assert claim_core(counter, None) is None and counter.value == 0  # no cores: no claim
 
 

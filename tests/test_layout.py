@@ -21,7 +21,7 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "jaxnav"
 ESTIMATOR = {"choices", "types", "ins", "discretize", "error_state", "constraints", "linearize", "update", "anchors",
-             "iekf", "linalg", "filter", "stats", "rotations", "camera", "smallmat", "program_cache",
+             "iekf", "linalg", "filter", "stats", "rotations", "camera", "smallmat", "program_cache", "gauss_newton",
              "smooth", "consistency"}  # fmt: skip
 #: the ground floor (issue 34 item 3): data types, geometry and infrastructure that every room
 #: may stand on; it imports only itself

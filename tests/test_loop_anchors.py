@@ -417,7 +417,7 @@ def test_negative_pivots_are_counted_not_zeroed_silently(loop_triplet):
 
 
 def test_regate_at_the_first_iterate_recovers_a_run_that_lost_track():
-    """``FilterConfig.regate_below`` (the per-feature gate's breakdown point, :func:`jaxnav.update.solve`):
+    """``FilterConfig.regate_below`` (the per-feature gate's breakdown point, :func:`jaxnav.gauss_newton.solve`):
     ``paper-loop`` seed 140 in loop mode loses track in the second pass (every feature of the
     later loop updates rejected at the prior's linearization; final error 22 m, measured); with
     the gate applied again at the first iterate when it keeps fewer than half the features,

@@ -151,11 +151,11 @@ def test_one_formula_for_both_namespaces():
     q = R.dcm_to_quat_wxyz(C)
     qa, qb = q[:20], q[20:40]
     cases = [
-        (R.so3_exp, (phi,), 1e-14), (R.dcm_to_quat_wxyz, (C,), 1e-12), (R.so3_log, (C[4:],), 1e-10),
-        (R.euler_zyx_to_dcm, tuple(rpy.T), 1e-14), (R.dcm_to_euler_zyx, (C[:50],), 1e-12),
+        (R.so3_exp, (phi,), 1e-14), (R.dcm_to_quat_wxyz, (C,), 1e-14), (R.so3_log, (C[4:],), 1e-10),
+        (R.euler_zyx_to_dcm, tuple(rpy.T), 1e-14), (R.dcm_to_euler_zyx, (C[:50],), 1e-14),
         (R.quat_wxyz_to_xyzw, (q,), 0.0), (R.quat_xyzw_to_wxyz, (q,), 0.0), (R.skew, (a,), 0.0),
         (R.vee, (R.skew(a),), 0.0), (R.quat_wxyz_multiply, (qa, qb), 1e-14), (R.quat_wxyz_to_dcm, (q,), 1e-14),
-        (R.so3_right_jacobian, (phi[5],), 1e-14), (R.orthonormalize, (C[:10] + 1e-6,), 1e-12),
+        (R.so3_right_jacobian, (phi[5],), 1e-14), (R.orthonormalize, (C[:10] + 1e-6,), 1e-14),
         (lambda x: R.rot_axis(1, x), (0.7,), 1e-14), (R.quat_wxyz_slerp, (qa, qb, np.linspace(0, 1, 20)), 1e-14),
     ]  # fmt: skip
     for f, args, tol in cases:
