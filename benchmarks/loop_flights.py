@@ -13,9 +13,10 @@ The issue's check: with loops, ATE ≤ sequential-only and never above INS only.
 ``jaxnav tune euroc ...``) instead of each dataset's datasheet figures; a flight the file was
 tuned on is marked ``(trained)``.
 
-Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/loop_flights.py [--only NAME,...] [--noise FILE] [--out DIR]``
-(every flight and configuration compiles once: minutes per flight); prints a Markdown table
-and writes ``DIR/loop_flights.json``.  Nothing is asserted.
+Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/loop_flights.py [--only NAME,...] [--noise FILE]
+[--priors schmidt] [--config JSON] [--out DIR]`` (every flight and configuration compiles
+once: minutes per flight); prints a Markdown table and writes ``DIR/loop_flights.json``.
+Nothing is asserted.
 """
 
 from __future__ import annotations
@@ -57,10 +58,12 @@ def main() -> None:
     ap.add_argument(
         "--config",
         default="{}",
-        help="JSON of FilterConfig fields for every loop run (e.g. '{\"regate_below\": 0.5}')",
+        help="JSON of FilterConfig fields for every trifocal run (e.g. '{\"regate_below\": 0.5}')",
     )
     ap.add_argument("--noise", type=Path, default=None, help="noise file for every flight (default: datasheets)")
+    ap.add_argument("--priors", default="independent,schmidt", help="comma list of loop priors to run")
     a = ap.parse_args()
+    priors = tuple(x.strip() for x in a.priors.split(",") if x.strip())
     model = read_noise_file(a.noise) if a.noise is not None else None
     data = model.provenance.get("data", "") if model is not None else ""
     trained = data if isinstance(data, str) else " ".join(map(str, data))  # the training segments' labels
@@ -83,9 +86,10 @@ def main() -> None:
         row: dict = {"seconds": float(seq_prep.kf_t[-1] - seq_prep.kf_t[0]), "loop_triplets": loops,
                      "trained": bool(trained) and seq.name in trained}  # fmt: skip
         row["ins"] = summarize(seq_prep, pl.run_method(seq_prep, "ins", timing=False))["ate_rmse_m"]
-        row["sequential"] = summarize(seq_prep, pl.run_method(seq_prep, "trifocal", timing=False))["ate_rmse_m"]
+        seq_r = pl.run_method(seq_prep, "trifocal", timing=False, config=json.loads(a.config))
+        row["sequential"] = summarize(seq_prep, seq_r)["ate_rmse_m"]
         for prior in ("independent", "schmidt"):
-            if loops:
+            if loops and prior in priors:
                 r = pl.run_method(both, "trifocal", timing=False, config={**json.loads(a.config), "loop_prior": prior})
                 row[prior] = summarize(both, r)["ate_rmse_m"]
             else:

@@ -71,6 +71,8 @@ class SolveResult(Protocol):
     @property
     def info(self) -> Information: ...
     @property
+    def nis(self) -> Array: ...
+    @property
     def nis_test(self) -> Array: ...
     @property
     def used(self) -> Array: ...
@@ -113,15 +115,16 @@ def joint_test(
     The re-solve needs no features: scaling every used ``Rᵢ`` by ``λ`` divides ``A`` and ``b``
     by ``λ`` (:meth:`~jaxnav.iekf.Information.scaled`).
 
-    The statistic is the NIS of the last linear problem, ``L.nis_test``: the pseudo-measurement
+    The statistic (``cfg.joint_test_statistic``): ``"prior"`` (default), the NIS at the prior's
+    linearization, ``L.nis`` (the predictive likelihood that tuning uses, ``UpdateInfo.nis``);
+    or ``"final"``, the NIS of the last linear problem, ``L.nis_test``: the pseudo-measurement
     ``z = −r(x̂ᵢ) + Hᵢ (x̂ᵢ ⊖ x̂⁻)`` of the final Gauss-Newton linearization against
-    ``Hᵢ P Hᵢᵀ + R`` — the minimized MAP cost of the update, ``χ²(dof)`` under the model to first
-    order about the posterior.  The NIS at the prior's linearization (``UpdateInfo.nis``, the
-    predictive likelihood that tuning uses) carries the residual's curvature over the prior's
-    error as well: on 8 ``paper-loop`` runs in loop mode it failed the test at 3 epipolar loop
-    updates (NIS/dof 2.0-2.6 on 44-51 dof) and 1 trifocal one (1.5), with loop NIS/dof 1.07
-    on average; the last linearization's NIS failed none, loop NIS/dof 1.00.  With one
-    iteration the two are the same (docs/consistency.md, §9.10)."""
+    ``Hᵢ P Hᵢᵀ + R``, the update's minimized MAP cost.  Both are ``χ²(dof)`` to first order;
+    with one iteration they are the same.  ``"final"`` was the default while loop updates were
+    first order (the prior's NIS carried their curvature and failed consistent loop updates);
+    with the second-order term in loop updates the two fail the same loop updates in
+    simulation, and ``"final"`` missed the 5 updates of the real 1LoopDown flight whose
+    inflation halves its error (docs/consistency.md, §9.10)."""
     rows = residual_rows(cfg)
     dx, P_post = L.dx, L.P
     response = jnp.asarray(RESPONSE_NONE, dtype=jnp.int32)
@@ -133,11 +136,12 @@ def joint_test(
     if table is None:
         return JointTest(dx, P_post, response, inflation, apply, L.info, zero, zero, one)
     n_used = jnp.sum(L.used)
-    fails = (n_used > 0) & (L.nis_test > table[n_used])
+    stat = L.nis if cfg.joint_test_statistic == "prior" else L.nis_test
+    fails = (n_used > 0) & (stat > table[n_used])
     if cfg.on_inconsistent == "inflate":
         # covariance matching: the image noise that explains the observed NIS, λ = NIS/dof,
         # applied to the last linear problem
-        lam = jnp.where(fails, L.nis_test / jnp.maximum(rows * n_used, 1), 1.0)
+        lam = jnp.where(fails, stat / jnp.maximum(rows * n_used, 1), 1.0)
 
         def inflate() -> tuple[Array, Array]:  # the last linear problem with λ R: A / λ, b / λ
             return information_posterior(P, L.info.scaled(lam), sqrtP, spans)[:2]

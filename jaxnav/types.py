@@ -258,6 +258,9 @@ class FilterConfig:
             reference of a simulation; needs ``coordinates="standard"``).
         joint_gate_probability: joint NIS test of each update against ``χ²(dof)`` at this
             probability (``None``: off); what fails gets ``on_inconsistent``.
+        joint_test_statistic: the NIS that test reads (MATH.md §9.10): ``"prior"`` (the NIS at
+            the prior's linearization, the filter's predictive likelihood) or ``"final"`` (the
+            NIS of the last Gauss-Newton linearization, the update's minimized cost).
         on_inconsistent: ``"inflate"`` (default: the image noise of that update is scaled
             by ``NIS/dof``) or ``"skip"`` (the update is not applied).  Reported per update
             in ``FilterOutput.response``.
@@ -273,8 +276,14 @@ class FilterConfig:
             form is several times cheaper per feature.  The second-order noise terms
             always differentiate the residual by autodiff (Hessians).
         state_second_order: add the Gaussian second-order filter's state term
-            ``½ tr(A P A P)`` to each feature's noise (:func:`jaxnav.linearize.state_second_order_noise`;
-            off by default: measured to change little, MATH.md §9.8).
+            ``½ tr(A P A P)`` about the prior to each feature's noise, in every Gauss-Newton
+            step (:func:`jaxnav.linearize.state_second_order_noise`; the iterated Gaussian
+            second-order filter).  ``"loop"`` (default): in loop updates only; ``True``: in
+            every update; ``False``: never.  A sequential update's prior is centimetres wide
+            and the term changes little there (MATH.md §9.8); a loop update's prior in the
+            second pass reaches metres against baselines of a few metres, where the
+            first-order update drove 3 of 200 ``paper-loop`` runs away (docs/consistency.md,
+            "Loop updates at a wide prior").
         ring_slots: keyframe records kept for loop triplets (``updates`` ``"loop"`` or
             ``"both"``; sequential triplets keep 3).  ``None`` (default):
             :func:`jaxnav.filter.validate` derives it from the schedule, the longest loop lag
@@ -334,9 +343,10 @@ class FilterConfig:
     coordinates: str = "invariant"
     jacobians_at: str = "estimate"
     joint_gate_probability: float | None = 0.9999
+    joint_test_statistic: str = "prior"
     on_inconsistent: str = "inflate"
     mean_jacobian: str = "leave_one_out"
-    state_second_order: bool = False
+    state_second_order: bool | str = "loop"
     jacobians: str = "analytic"
     ring_slots: int | None = None
     loop_prior: str = "schmidt"
@@ -370,10 +380,13 @@ class FilterConfig:
         _choice("coordinates", self.coordinates, ("invariant", "standard"))
         _choice("jacobians_at", self.jacobians_at, ("estimate", "truth"))
         _choice("on_inconsistent", self.on_inconsistent, ("inflate", "skip"))
+        _choice("joint_test_statistic", self.joint_test_statistic, ("prior", "final"))
         _choice("mean_jacobian", self.mean_jacobian, ("leave_one_out", "iterate"))
         _choice("jacobians", self.jacobians, ("analytic", "autodiff"))
         _choice("loop_prior", self.loop_prior, ("schmidt", "full", "independent"))
         _choice("gn_chart", self.gn_chart, ("global", "local"))
+        if self.state_second_order not in (True, False, "loop"):
+            raise ValueError(f"state_second_order must be True, False or 'loop', got {self.state_second_order!r}")
         if self.smoother_tape and self.mode != "clone":
             raise ValueError("smoother_tape needs mode='clone' (the smoother runs over the cloned state, MATH.md §16)")
         if self.anchor_slots is not None and (not isinstance(self.anchor_slots, int) or self.anchor_slots < 0):

@@ -338,6 +338,16 @@ def triplet_update_carry(
         dp, dphi = view_blocks(d)
         return jax.vmap(partial(retract_pose, invariant=invariant))(p0, C0, dp, dphi)
 
+    # the Gaussian second-order filter's state term ½ tr(A P A P) (cfg.state_second_order):
+    # the Hessians A at the prior's poses and Sampson points, once per update; every
+    # Gauss-Newton step adds the same term (the prior is the same in each)
+    R_state = None
+    if loop if cfg.state_second_order == "loop" else bool(cfg.state_second_order):
+        sel = jnp.concatenate([jnp.arange(o + 6, o + 12), jnp.arange(o, o + 6), jnp.asarray(POSE)])  # views' poses
+        pos0, rot0 = poses(jnp.zeros(n, P.dtype))
+        y_prior = linearize_features(cfg, cam, sig, pos0, rot0, y, mask, truth).y_lin
+        R_state = state_second_order_noise(cfg, cam, pos0, rot0, y_prior, P[sel][:, sel], invariant)
+
     def linearize(dd: Array) -> tuple[Array, Array, Array]:
         """``(r, H, R)`` of every feature at its row of ``dd (M, n)``."""
 
@@ -348,9 +358,6 @@ def triplet_update_carry(
             R = effective_noise(f.D, sig)
             if cfg.uses_second_order_noise:
                 R = R + second_order_noise(cfg, cam, positions, rotations, f, sig)
-            if cfg.state_second_order:
-                sel = jnp.concatenate([jnp.arange(o + 6, o + 12), jnp.arange(o, o + 6), jnp.asarray(POSE)])
-                R = R + state_second_order_noise(cfg, cam, positions, rotations, f.y_lin, P[sel][:, sel], invariant)
             return f, R
 
         if loo_points:  # one linearization point per feature (truth is None here)
@@ -362,6 +369,8 @@ def triplet_update_carry(
             feats, R = jax.vmap(single)(dd, y, mask)
         else:  # every feature at the same point: one set of poses (and tensor) for all
             feats, R = at(dd[0], y, mask, truth)
+        if R_state is not None:
+            R = R + R_state
         R = jnp.where(mask[:, None, None], R, jnp.eye(R.shape[-1], dtype=R.dtype))
         chart = gn_chart(p0, view_blocks(dd)[1]) if global_chart else None
         return feats.r, joint_jacobian(feats, o, invariant, chart), R

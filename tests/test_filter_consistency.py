@@ -186,6 +186,7 @@ def test_gating_removes_20_percent_wrong_matches(consistent_world):
 
 
 LOOP_RUNS = 24
+LOOP_LOST_FIRST_ORDER = (118, 140, 193)  # seeds of paper-loop that the first-order loop update lost
 
 
 def test_loop_mode_is_consistent_at_the_whole_horizon():
@@ -201,9 +202,14 @@ def test_loop_mode_is_consistent_at_the_whole_horizon():
     * every loop update's joint prior positive semi-definite (no negative pivots; the
       independent pair's prior had them at 20 of 22 loop updates);
     * at most 2 joint-test failures over the 24 runs' 5,650 updates: at the test's probability
-      0.9999 the model expects 0.57 (P(≤ 2) = 0.98).  Its statistic is the NIS of the final
-      Gauss-Newton linearization; at the prior's linearization the loop updates' curvature
-      failed it 3 times on these runs (20 times in 200 runs; 2 now).
+      0.9999 the model expects 0.57 (P(≤ 2) = 0.98).  Its statistic is the prior's NIS; with
+      first-order loop updates the loop updates' curvature failed it 3 times on these runs (20
+      times in 200 runs; 2 now, with the second-order term in loop updates);
+    * the three seeds of 200 that the first-order loop update lost (118, 140, 193: final
+      position errors 19.8, 22.3, 21.0 m with ``state_second_order=False``, their second
+      passes pulled away at a prior metres wide) each end below 1 m with the default
+      (loop updates with the Gaussian second-order term, docs/consistency.md, "Loop updates at
+      a wide prior").  The same compiled program: three more runs.
     """
     cfg = get_preset("paper-loop")
     st = run_filter_seeds(cfg, range(LOOP_RUNS), ("trifocal",), ("loop",))[("loop", "trifocal")]
@@ -223,6 +229,8 @@ def test_loop_mode_is_consistent_at_the_whole_horizon():
     assert inside >= 0.95 and inside_yaw >= 0.95, (inside, inside_yaw)
     assert st.negative_pivots == 0
     assert st.responses.get("inflated", 0) + st.responses.get("skipped", 0) <= 2, st.responses
+    hard = run_filter_seeds(cfg, LOOP_LOST_FIRST_ORDER, ("trifocal",), ("loop",))[("loop", "trifocal")]
+    assert hard.runs == 3 and max(hard.final_pos) < 1.0, hard.final_pos
 
 
 def test_loop_update_resets_error_and_epipolar_leaves_along_track():

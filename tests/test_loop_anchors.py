@@ -422,7 +422,9 @@ def test_regate_at_the_first_iterate_recovers_a_run_that_lost_track():
     later loop updates rejected at the prior's linearization; final error 22 m, measured); with
     the gate applied again at the first iterate when it keeps fewer than half the features,
     the run recovers to the loop-mode scale of error (0.12 m measured; the 200-run median is
-    0.21 m), while an update whose gate keeps the majority is unchanged."""
+    0.21 m), while an update whose gate keeps the majority is unchanged.  Both runs with the
+    first-order loop update (``state_second_order=False``): the default's second-order term
+    keeps this run on track by itself (docs/consistency.md, "Loop updates at a wide prior")."""
     from jaxnav.experiments import filter_config, filter_noise, simulated_batch
     from jaxnav.filter import run_filter
 
@@ -431,7 +433,7 @@ def test_regate_at_the_first_iterate_recovers_a_run_that_lost_track():
     inp = jax.tree.map(lambda x: x[0], inputs)
     final = {}
     for kw in ({}, {"regate_below": 0.5}):
-        out = run_filter(inp, filter_config("trifocal", "loop", **kw), filter_noise(cfg))
+        out = run_filter(inp, filter_config("trifocal", "loop", state_second_order=False, **kw), filter_noise(cfg))
         final[bool(kw)] = float(np.linalg.norm(np.asarray(out.nav.p[-1]) - np.asarray(truth.p[0, -1])))
         used = np.asarray(out.feature_used)[:, 1].sum(-1)
         if not kw:

@@ -241,6 +241,19 @@ def test_sfly_1loopdown_synthetic_trifocal_and_threeview_beat_ins(sfly, sfly_ins
     assert e["update_time_ms_median"] is not None and 0 < e["update_time_ms_median"] <= e["update_time_ms_max"]
 
 
+def test_whole_1loopdown_trifocal_below_epipolar(sfly_seq):
+    """The paper's comparison on its own flight, whole (32 s, real IMU and Vicon, synthetic
+    downward camera; the start found by :func:`jaxnav.pipeline.prepare`): the trifocal filter's
+    ATE is below the epipolar one's.  Measured: trifocal 0.822 m, epipolar 1.615 m; with the
+    joint NIS test read at the final Gauss-Newton linearization
+    (``joint_test_statistic="final"``) trifocal was 1.699 m, above epipolar
+    (docs/consistency.md, §9.10)."""
+    ep = pl.prepare("sfly", sfly_seq, features="synthetic", start=None)
+    ate = {m: _ate(ep, pl.run_method(ep, m, timing=False)) for m in ("epipolar", "trifocal")}
+    print(f"\nwhole 1LoopDown ATE: {ate}")
+    assert ate["trifocal"] < ate["epipolar"], ate
+
+
 def test_vanishing_features_are_skipped_without_nan(sfly, sfly_ins, sfly_seq):
     """No features for 3 s (keyframes 8-11 s after the start): every triplet touching those
     keyframes is unscheduled, so the filter skips them (dof 0) and coasts on the INS; the

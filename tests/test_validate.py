@@ -163,3 +163,13 @@ def test_ring_size_is_derived_from_the_schedule():
         validate(loop._replace(schedule=bad), both, noise)
     with pytest.raises(ValueError, match="ring_slots must be None or an int >= 3"):
         FilterConfig(ring_slots=2)
+
+
+def test_state_second_order_choice_is_checked():
+    """``FilterConfig.state_second_order`` takes ``True``, ``False`` or ``"loop"``; anything else
+    is refused by name."""
+    assert FilterConfig().state_second_order == "loop"
+    for ok in (True, False, "loop"):
+        assert FilterConfig(state_second_order=ok).state_second_order == ok
+    with pytest.raises(ValueError, match="state_second_order"):
+        FilterConfig(state_second_order="sequential")
