@@ -89,7 +89,7 @@ def registered_datasets() -> tuple[str, ...]:
 
 
 _SIM_KEYS = {"name", "preset", "seed", "duration", "method", "updates", "sim", "filter", "independent_noise", "noise",
-             "smooth"}  # fmt: skip
+             "smooth", "smooth_passes"}  # fmt: skip
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -122,7 +122,11 @@ def _sim_sequence(entry: dict) -> LoadedSequence:
 
 def _with_smoother(entry: dict, cfg: FilterConfig) -> FilterConfig:
     """``"smooth": true``: the filter also keeps the smoother's tape (:mod:`jaxnav.smooth`),
-    refused for a configuration the smoother cannot use, naming the entry."""
+    refused for a configuration the smoother cannot use, naming the entry; ``"smooth_passes"``:
+    the iterated smoother's passes (an integer ≥ 1)."""
+    passes = entry.get("smooth_passes")
+    if passes is not None and (not isinstance(passes, int) or isinstance(passes, bool) or passes < 1):
+        raise ValueError(f"entry {entry['name']!r}: smooth_passes must be an integer >= 1, got {passes!r}")
     if not entry.get("smooth", False):
         return cfg
     from jaxnav.smooth import SmoothingError, check_smoothable
@@ -148,7 +152,7 @@ def _noise_model(entry: dict):  # noqa: ANN202
 #: ``filter`` (the :class:`FilterConfig`), the rest :func:`jaxnav.pipeline.prepare`'s arguments
 _REAL_KEYS = {"name", "dataset", "path", "method", "filter", "features", "duration", "start", "updates", "seed",
               "imu_noise_scale", "max_features", "pixel_sigma", "keyframe_every", "frontend", "noise",
-              "smooth"}  # fmt: skip
+              "smooth", "smooth_passes"}  # fmt: skip
 
 
 def _real_sequence(entry: dict) -> LoadedSequence:
@@ -165,7 +169,7 @@ def _real_sequence(entry: dict) -> LoadedSequence:
         raise ValueError(f"entry {entry['name']!r}: a real-data entry needs a 'path' (a folder, file or 'shared')")
     kw = {
         k: entry[k]
-        for k in _REAL_KEYS - {"name", "dataset", "path", "method", "filter", "noise", "smooth"}
+        for k in _REAL_KEYS - {"name", "dataset", "path", "method", "filter", "noise", "smooth", "smooth_passes"}
         if k in entry
     }
     if "noise" in entry:
@@ -298,12 +302,16 @@ def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: 
 
 def _smoothed_report(s: LoadedSequence, out: FilterOutput) -> dict:
     """``smoothed`` of a sequence report: the keyframe smoother's ATE (no alignment, m), final
-    error and positions (:func:`jaxnav.smooth.smooth`)."""
-    from jaxnav.run_outputs import trajectory_accuracy
-    from jaxnav.smooth import smooth
+    error and positions, and its passes (:func:`jaxnav.smooth.smooth_iterated`, the entry's
+    ``smooth_passes``, default :data:`jaxnav.smooth.SMOOTH_PASSES`)."""
+    from jaxnav.run_outputs import smoother_passes, trajectory_accuracy
+    from jaxnav.smooth import SMOOTH_PASSES, smooth_iterated
 
-    p = np.asarray(smooth(s.config, out).nav.p)
-    return {**trajectory_accuracy(s.episode, p), "est_p_m": p.round(6).tolist()}
+    n_passes = int(s.entry.get("smooth_passes", SMOOTH_PASSES))
+    sm, _, history = smooth_iterated(s.episode.inputs, s.config, s.episode.noise, n_passes, out=out)
+    p = np.asarray(sm.nav.p)
+    return {**trajectory_accuracy(s.episode, p), "est_p_m": p.round(6).tolist(),
+            "passes": smoother_passes(s.episode, history)}  # fmt: skip
 
 
 SUMMARY_COLUMNS = (

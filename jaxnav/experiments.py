@@ -322,6 +322,7 @@ def run_filter_seeds(
     batched: bool = False,
     start: int = 0,
     smooth: bool = False,
+    smooth_passes: int | None = None,
 ) -> dict[tuple[str, str], FilterStats]:
     """Run every ``(mode, method)`` on every seed of one world in this process.
 
@@ -337,7 +338,8 @@ def run_filter_seeds(
     (methods outer, INS only left out: it runs first, once) and wrap around; workers that start
     at different configurations compile different programs first and later load each other's
     from the shared cache.  ``smooth``: also smooth every sequential run that has updates
-    (:func:`jaxnav.smooth.smooth`) into ``FilterStats.smoothed``.
+    (:func:`jaxnav.smooth.smooth_iterated`, ``smooth_passes`` passes, ``None``:
+    :data:`jaxnav.smooth.SMOOTH_PASSES`) into ``FilterStats.smoothed``.
     """
     check_methods(tuple(methods))
     filter_kw = filter_kw or {}
@@ -351,7 +353,7 @@ def run_filter_seeds(
     truths = [keyframe_truth(world, arrays, run) for run in runs]
     keys = [fresh_noise_key(s, independent_noise) for s in seeds]
 
-    def add(mode: str, meth: str, seed: int, truth: NavState, out: FilterOutput) -> None:
+    def add(mode: str, meth: str, seed: int, truth: NavState, out: FilterOutput, inputs: FilterInputs) -> None:
         err = np.asarray(_NAV_ERROR(truth, out.nav))
         st = stats[(mode, meth)]
         st.add(err, np.asarray(out.P), out)
@@ -362,9 +364,10 @@ def run_filter_seeds(
         if mode != "sequential" and meth != "ins":
             st.loop += _loop_rows(np.asarray(_NAV_ERROR(truth, out.nav_prior)), err, out, kf_t)
         if out.tape is not None and mode == "sequential":
-            from jaxnav.smooth import smooth as smooth_run
+            from jaxnav.smooth import SMOOTH_PASSES, smooth_iterated
 
-            sm = smooth_run(filter_config(meth, mode, **filter_kw, smoother_tape=True), out)
+            passes = SMOOTH_PASSES if smooth_passes is None else smooth_passes
+            sm = smooth_iterated(inputs, filter_config(meth, mode, **filter_kw), noise, passes, out=out)[0]
             if st.smoothed is None:
                 st.smoothed = FilterStats()
             st.smoothed.add(np.asarray(_NAV_ERROR(truth, sm.nav)), np.asarray(sm.P), out)
@@ -390,8 +393,8 @@ def run_filter_seeds(
         else:
             outs = [run_filter(inp, filter_config(meth, mode, **kw), noise) for inp in inputs]
         for m in modes if meth == "ins" else (mode,):
-            for seed, truth, out in zip(seeds, truths, outs, strict=True):
-                add(m, meth, seed, truth, out)
+            for seed, truth, out, inp in zip(seeds, truths, outs, inputs, strict=True):
+                add(m, meth, seed, truth, out, inp)
     return stats
 
 
@@ -443,9 +446,9 @@ def _worker(args: tuple) -> dict:
     from jaxnav.jax_setup import configure_jax
 
     configure_jax()  # float64 and the parent's compilation cache (JAXNAV_CACHE_DIR is inherited)
-    cfg, seeds, methods, modes, indep, batched, start, smooth, noise = args
+    cfg, seeds, methods, modes, indep, batched, start, smooth, passes, noise = args
     return run_filter_seeds(cfg, seeds, methods, modes, independent_noise=indep, batched=batched, start=start,
-                            smooth=smooth, noise=noise)  # fmt: skip
+                            smooth=smooth, smooth_passes=passes, noise=noise)  # fmt: skip
 
 
 def monte_carlo_filter(
@@ -460,12 +463,14 @@ def monte_carlo_filter(
     progress: Callable[[int, int], None] | None = None,
     batched: bool = False,
     smooth: bool = False,
+    smooth_passes: int | None = None,
     noise: FilterNoise | None = None,
     pool: WorkerPool | None = None,
 ) -> dict[tuple[str, str], FilterStats]:
     """The Monte Carlo of the filter: every ``(mode, method)`` over ``seeds``, in ``workers``
     processes, folded into one :class:`FilterStats` per ``(mode, method)`` (``smooth``: with
-    the smoothed statistics of the sequential runs; ``noise``: the filter's noise model,
+    the smoothed statistics of the sequential runs, ``smooth_passes`` as in
+    :func:`run_filter_seeds`; ``noise``: the filter's noise model,
     default the simulation's own: :func:`run_filter_seeds`).
 
     Each worker process filters its chunks of ``chunk`` seeds (:func:`run_filter_seeds`): one
@@ -506,7 +511,7 @@ def monte_carlo_filter(
     if workers <= 1:
         for c in chunks:
             fold(run_filter_seeds(cfg, c, methods, modes, independent_noise=independent_noise, batched=batched,
-                                  smooth=smooth, noise=noise), len(c))  # fmt: skip
+                                  smooth=smooth, smooth_passes=smooth_passes, noise=noise), len(c))  # fmt: skip
         return total
     import concurrent.futures as cf
     from contextlib import nullcontext
@@ -516,7 +521,7 @@ def monte_carlo_filter(
         # share of the configurations, and it loads the others' from the shared cache later
         n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates
         futs = {pool.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers, smooth,
-                                      noise)): len(c)
+                                      smooth_passes, noise)): len(c)
                 for i, c in enumerate(chunks)}  # fmt: skip
         if getattr(jax.config, "jax_compilation_cache_dir", None):  # a persistent cache in this process
             # while the workers start (spawn, imports, the world), this process runs what every

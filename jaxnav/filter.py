@@ -295,7 +295,7 @@ def _check_sequential_triplets(do: np.ndarray, idx: np.ndarray, seq: int | None)
 
 
 def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise) -> FilterOutput:
-    nav0, P0, dts, gyro, accel, g_n, cam, sched, ref = inputs
+    nav0, P0, dts, gyro, accel, g_n, cam, sched, ref, lin_at = inputs
     P0 = P0 * jnp.square(jnp.asarray(noise.P0_scale, dtype=P0.dtype))  # exact for the default 1
     K = sched.do_seq.shape[0]
     L = dts.shape[0] // (K - 1)
@@ -346,13 +346,16 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
                 ref_uv = None if ref is None else (ref.loop_uv if loop else ref.seq_uv)
 
                 def do(cc: Carry, idx=idx, uvs=uvs, mask=mask, loop=loop, ref_uv=ref_uv) -> tuple:
-                    truth = None
+                    truth = lin = None
+                    views = jnp.stack([idx[k, 0], idx[k, 1], k])
                     if ref is not None and ref_uv is not None:
-                        views = jnp.stack([idx[k, 0], idx[k, 1], k])
                         truth = TruthPoints(ref.p[views], ref.C[views], ref_uv[k])
+                    if lin_at is not None and not loop:  # the iterated smoother's later passes
+                        lin = (lin_at.p[views], lin_at.C[views])
                     sig = noise.pixel_sigma
                     anchors = None if slot_of is None or not loop else slot_of[idx[k, ::-1]]  # (t2, t1)
-                    return triplet_update_carry(cfg, cam, sig, cc, idx[k], uvs[k], mask[k], loop, k, truth, anchors)
+                    return triplet_update_carry(cfg, cam, sig, cc, idx[k], uvs[k], mask[k], loop, k, truth, anchors,
+                                                lin)  # fmt: skip
 
                 def skip(cc: Carry) -> tuple:
                     return cc, none

@@ -72,6 +72,7 @@ def solve(
     loo_points: bool,
     spans: Spans = None,
     sqrtP: Array | None = None,
+    start: Array | None = None,
 ) -> SolveState:
     """Steps 4-5a: the iterated solve and the consensus rounds, one ``fori_loop`` around one
     traced linearization (issue 15: program size).
@@ -79,7 +80,10 @@ def solve(
     ``P (n, n)`` is the joint prior; ``linearize(dd)`` gives ``(r (M, rows), H (M, rows, k),
     R (M, rows, rows))`` of every feature at its row of the joint corrections ``dd (M, n)``,
     ``H`` in the ``k`` state columns ``spans`` (all ``n`` for ``None``; :func:`jaxnav.update.joint_spans`);
-    ``sqrtP``: :func:`~jaxnav.iekf.prior_sqrt` of ``P`` (computed when ``None``).
+    ``sqrtP``: :func:`~jaxnav.iekf.prior_sqrt` of ``P`` (computed when ``None``); ``start (n,)``:
+    the joint correction of the first linearization point (``None``: the prior, 0; the iterated
+    smoother's later passes start at the previous pass's smoothed poses, where the gate is
+    also applied, and so does a restart after a consensus drop).
     A solve is ``cfg.iterations`` linearizations from the prior with a fixed feature set: the
     first at the prior (its per-feature NIS gates, its NIS and log det S are reported), every
     later one at the points that ``mean_jacobian`` chooses (MATH.md §9.8, docs/consistency.md):
@@ -117,10 +121,10 @@ def solve(
     M, n = mask.shape[0], P.shape[0]
     k = n if spans is None else sum(b - a for a, b in spans)
     P_kk = select(select(P, spans, 0), spans, 1)  # the prior in the columns H holds
-    zero_pts = jnp.zeros((M, n), P.dtype)
+    start_pts = jnp.zeros((M, n), P.dtype) if start is None else jnp.broadcast_to(start.astype(P.dtype), (M, n))
     zf = jnp.zeros((), P.dtype)
     init = SolveState(
-        used=mask, dd=zero_pts, dx=jnp.zeros(n, P.dtype), P=P, info=Information(jnp.zeros((k, k), P.dtype),
+        used=mask, dd=start_pts, dx=jnp.zeros(n, P.dtype), P=P, info=Information(jnp.zeros((k, k), P.dtype),
         jnp.zeros(k, P.dtype), zf, zf, zf), nis=zf, logdet=zf, nis_test=zf, it=jnp.asarray(0), dropped=jnp.asarray(0),
         done=jnp.asarray(False), regate=jnp.asarray(False),
     )  # fmt: skip
@@ -130,7 +134,7 @@ def solve(
 
     def step(s: Array, L: SolveState) -> SolveState:
         def work() -> SolveState:
-            # a restart after a consensus drop linearizes at the prior again (dd = 0): the same
+            # a restart after a consensus drop linearizes at the start again (the prior, dd = 0): the same
             # values as the first step's, recomputed rather than carried through every step
             r, H, R = linearize(L.dd)
             z = -r + jnp.einsum("frk,fk->fr", H, select(L.dd, spans))
@@ -173,7 +177,7 @@ def solve(
                 drop = end & (loo[worst] > gate) & (L.dropped < rounds)
                 used = used.at[worst].set(used[worst] & ~drop)
             return SolveState(
-                used=used, dd=jnp.where(drop, zero_pts, dd), dx=dx, P=P_post, info=info, nis=nis, logdet=logdet,
+                used=used, dd=jnp.where(drop, start_pts, dd), dx=dx, P=P_post, info=info, nis=nis, logdet=logdet,
                 nis_test=nis_now, it=jnp.where(drop, 0, it), dropped=L.dropped + drop.astype(L.dropped.dtype),
                 done=end & ~drop, regate=regate_next,
             )  # fmt: skip

@@ -28,7 +28,7 @@ from jaxnav.constraints.autodiff import residual_and_point_jacobian
 from jaxnav.constraints.common import scale_normalized
 from jaxnav.constraints.trifocal import row_basis
 from jaxnav.iekf import lower_solve, small_cholesky
-from jaxnav.rotations import so3_exp
+from jaxnav.rotations import so3_exp, so3_log
 from jaxnav.smallmat import mm, mv, tmm
 from jaxnav.types import Camera, FilterConfig
 
@@ -48,6 +48,13 @@ def retract_pose(p: Array, C: Array, dp: Array, dphi: Array, invariant: bool) ->
     or ``p ← p + δp`` (MATH.md §2.3)."""
     R = so3_exp(dphi)
     return (R @ p if invariant else p) + dp, R @ C
+
+
+def pose_offset(p: Array, C: Array, p_to: Array, C_to: Array, invariant: bool) -> tuple[Array, Array]:
+    """The ``(δp, φ)`` with ``retract_pose(p, C, δp, φ) = (p_to, C_to)`` (its inverse, ``⊖``):
+    ``φ = Log(C_to Cᵀ)``; ``δp = p_to − Exp(φ) p`` (invariant) or ``p_to − p``."""
+    dphi = so3_log(C_to @ C.T)
+    return p_to - (so3_exp(dphi) @ p if invariant else p), dphi
 
 
 # ---- residuals ---------------------------------------------------------------------------------
@@ -261,6 +268,7 @@ __all__ = [
     "TruthPoints",
     "Features",
     "linearize_features",
+    "pose_offset",
     "raw_residual_fn",
     "residual_rows",
     "retract_pose",

@@ -444,11 +444,14 @@ def run_method(
     max_timed: int | None = None,
     config: dict | None = None,
     smooth: bool = False,
+    smooth_passes: int | None = None,
+    progress=None,  # noqa: ANN001
 ) -> MethodResult:
     """Run one method on prepared inputs (and time its updates, see :func:`time_updates`);
     ``config``: further :class:`~jaxnav.types.FilterConfig` fields (e.g. the linearization);
-    ``smooth``: also smooth the keyframe states (:func:`jaxnav.smooth.smooth`, sequential
-    updates only)."""
+    ``smooth``: also smooth the keyframe states (:func:`jaxnav.smooth.smooth_iterated`,
+    sequential updates only) in ``smooth_passes`` passes (``None``:
+    :data:`jaxnav.smooth.SMOOTH_PASSES`); ``progress``: called with the smoother's lines."""
     import jax
 
     from jaxnav.filter import run_filter
@@ -461,11 +464,12 @@ def run_method(
     t0 = time.perf_counter()
     out = jax.block_until_ready(run_filter(ep.inputs, cfg, ep.noise))
     run_s = time.perf_counter() - t0
-    smoothed = None
+    smoothed = history = None
     if smooth:
-        from jaxnav.smooth import smooth as smooth_run
+        from jaxnav.smooth import SMOOTH_PASSES, smooth_iterated
 
-        smoothed = jax.block_until_ready(smooth_run(cfg, out))
+        passes = SMOOTH_PASSES if smooth_passes is None else smooth_passes
+        smoothed, _, history = smooth_iterated(ep.inputs, cfg, ep.noise, passes, out=out, progress=progress)
     p = np.asarray(out.nav.p)
     C = np.asarray(out.nav.C)
     err = np.linalg.norm(p - ep.truth_p, axis=1)
@@ -483,19 +487,21 @@ def run_method(
     err_s = None
     if smoothed is not None:
         err_s = np.where(ep.truth_valid, np.linalg.norm(np.asarray(smoothed.nav.p) - ep.truth_p, axis=1), np.nan)
-    return MethodResult(method, out, p, C, err, feats, used, ran, ms, ks, run_s, finite, smoothed, err_s)
+    return MethodResult(method, out, p, C, err, feats, used, ran, ms, ks, run_s, finite, smoothed, err_s, history)
 
 
 def run_pipeline(ep: Episode, methods: tuple[str, ...] = METHODS, *, timing: bool = True,
-                 progress=None, smooth: bool = False) -> dict[str, MethodResult]:  # noqa: ANN001  # fmt: skip
-    """Every method on the same inputs (``smooth``: and the keyframe smoother after each)."""
+                 progress=None, smooth: bool = False, smooth_passes: int | None = None,
+                 ) -> dict[str, MethodResult]:  # noqa: ANN001  # fmt: skip
+    """Every method on the same inputs (``smooth``: and the keyframe smoother after each, in
+    ``smooth_passes`` passes, :func:`run_method`)."""
     say = progress or (lambda msg: None)
     res = {}
     for m in methods:
         if m not in METHODS:
             raise PipelineError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
         t0 = time.perf_counter()
-        res[m] = run_method(ep, m, timing=timing, smooth=smooth)
+        res[m] = run_method(ep, m, timing=timing, smooth=smooth, smooth_passes=smooth_passes, progress=progress)
         e = summarize(ep, res[m])
         ate_s = "n/a" if e["ate_rmse_m"] is None else f"{e['ate_rmse_m']:.3f} m"
         sm = e.get("smoothed", {}).get("ate_rmse_m")

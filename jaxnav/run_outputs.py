@@ -36,6 +36,7 @@ class MethodResult:
     finite: bool
     smoothed: SmoothedOutput | None = None  # the keyframe smoother's output (``--smooth``, MATH.md §16)
     pos_err_smoothed: np.ndarray | None = None  # (K,) m, its position error, NaN where no truth
+    smooth_history: list | None = None  # one dict per smoother pass (:func:`jaxnav.smooth.smooth_iterated`)
 
 
 def report_dict(ep: Episode, results: dict[str, MethodResult], extra: dict | None = None) -> dict:
@@ -158,10 +159,20 @@ def summarize(ep: Episode, r: MethodResult) -> dict:
     return entry
 
 
+def smoother_passes(ep: Episode, history: list[dict], valid: np.ndarray | None = None) -> list[dict]:
+    """The iterated smoother's passes for a report (:func:`jaxnav.smooth.smooth_iterated`'s
+    history): each pass's NIS/dof, largest position step (m), seconds and ATE (no alignment,
+    m, over ``valid`` keyframes), without its positions."""
+    return [{**{k: v for k, v in h.items() if k != "positions"},
+             "ate_rmse_m": trajectory_accuracy(ep, h["positions"], valid=valid)["ate_rmse_m"]}
+            for h in history]  # fmt: skip
+
+
 def smoothed_summary(ep: Episode, r: MethodResult) -> dict:
     """``methods.<m>.smoothed`` of ``report.json``: the smoothed keyframe states' ATE (as the
     filter's: no alignment, and SE(3)-aligned), final error and ratio to the filter's ATE, and
-    the same ATE of the fixed-lag estimate the clones give (:class:`jaxnav.smooth.SmoothedOutput`)."""
+    the same ATE of the fixed-lag estimate the clones give (:class:`jaxnav.smooth.SmoothedOutput`),
+    and ``passes``: one entry per smoother pass (NIS/dof, largest position step in m, seconds)."""
     assert r.smoothed is not None
     p = np.asarray(r.smoothed.nav.p)
     both = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(r.p), axis=1)
@@ -174,6 +185,8 @@ def smoothed_summary(ep: Episode, r: MethodResult) -> dict:
         **acc,
         "ate_ratio_to_filter": acc["ate_rmse_m"] / max(filt, 1e-300),
         "fixed_lag_ate_rmse_m": lag,
-        "definition": "RTS pass over the filter's cloned state (jaxnav.smooth, MATH.md §16); fixed lag: each keyframe "
-        "as corrected by the updates up to two keyframes later",
+        "passes": smoother_passes(ep, r.smooth_history or [], valid=both),
+        "definition": "iterated smoother: an RTS pass over the filter's cloned state, then filter-and-RTS passes with "
+        "the triplet factors linearized at the previous pass's smoothed poses (jaxnav.smooth.smooth_iterated, "
+        "MATH.md §16); fixed lag: each keyframe as corrected by the updates up to two keyframes later",
     }

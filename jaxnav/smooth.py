@@ -31,14 +31,16 @@ and on each clone pose.  One pass is exact for a linear-Gaussian chain (tests:
 (the extended RTS smoother of dynamax's ``extended_kalman_smoother``), and the whole pass is a
 ``lax.scan`` of 27 × 27 algebra, differentiable with ``jax.grad``.
 
-What it does not do (MATH.md §16's other route): re-linearize the triplet factors about the
-smoothed trajectory (iterated Gauss-Newton on the block-tridiagonal normal matrix), and loop
-triplets, whose Schmidt anchors (§9.9) are never corrected by the filter, so its posterior is
-not the conditional Gaussian an RTS pass needs: :func:`smooth` refuses loop updates.
+:func:`smooth_iterated` re-linearizes: later passes run the filter again with the triplet
+factors linearized at the previous pass's smoothed poses, then this RTS pass (Gauss-Newton
+steps, MATH.md §16's first route in recursive form).  What neither does: loop triplets,
+whose Schmidt anchors (§9.9) are never corrected by the filter, so its posterior is not the
+conditional Gaussian an RTS pass needs: :func:`smooth` refuses loop updates.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -48,7 +50,15 @@ from jax import Array
 from jaxnav.error_state import inject, nav_error
 from jaxnav.ins import mechanize_step
 from jaxnav.rotations import so3_exp, so3_log
-from jaxnav.types import FilterConfig, FilterOutput, NavState, SmootherTape
+from jaxnav.types import (
+    FilterConfig,
+    FilterInputs,
+    FilterNoise,
+    FilterOutput,
+    LinearizationPoses,
+    NavState,
+    SmootherTape,
+)
 from jaxnav.update import POSE
 
 
@@ -171,6 +181,87 @@ def smooth(cfg: FilterConfig, out: FilterOutput) -> SmoothedOutput:
     if out.tape.P_post.shape[0] < 2:
         raise SmoothingError("smoothing needs at least 2 keyframes")
     return _rts(out.nav, out.nav_prior, out.tape)
+
+
+#: the iterated smoother's default number of passes (:func:`smooth_iterated`): on the real
+#: MH_05 part-1 images the third pass moved no keyframe more than 0.3 mm
+SMOOTH_PASSES = 3
+
+
+def smooth_iterated(
+    inputs: FilterInputs,
+    cfg: FilterConfig,
+    noise: FilterNoise,
+    passes: int = SMOOTH_PASSES,
+    *,
+    out: FilterOutput | None = None,
+    tol_m: float = 1e-4,
+    relinearized_iterations: int | None = 1,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[SmoothedOutput, FilterOutput, list[dict]]:
+    """The iterated smoother (MATH.md §16's first route, in its recursive form: the iterated
+    extended Kalman smoother of Bell 1994).  Pass 1 is the filter and :func:`smooth`; every
+    later pass runs the filter again with each sequential triplet factor linearized (and
+    gated) at the previous pass's smoothed poses of its three keyframes
+    (:class:`~jaxnav.types.LinearizationPoses`, ``z = −r(x̄) + H(x̄)(x̄ ⊖ x̂⁻)``), then the RTS
+    pass.  A filter-and-RTS pass solves the linearized batch problem exactly (the chain of
+    :func:`rts_pass`), so each pass is one Gauss-Newton step on the triplet factors; the INS
+    process factors keep the filter's own nominal trajectory (``Φ`` depends on the attitude,
+    the specific force and the biases, not on the position, and the smoother moves the
+    attitude by a fraction of a degree).  Measured (docs/consistency.md, "§16 The iterated
+    smoother"): 24 runs × 100 s of ``paper-loop``, SE(3)-aligned ATE 0.310 m after one pass,
+    0.288 m after three, 0.291 m for the same smoother linearized at the true poses; the
+    real MH_05 part-1 images 0.0415 → 0.0389 m (IMU densities ×4).
+
+    ``passes``: at most this many passes (1: :func:`smooth`); stops early when no keyframe
+    position moves more than ``tol_m`` (m) between passes.  ``relinearized_iterations``:
+    ``FilterConfig.iterations`` of the later passes (default 1: the factor is linearized at
+    the smoothed point only; ``None`` keeps ``cfg.iterations``, whose later steps move the
+    point back towards the filter's iterate).  ``out``: pass 1's filter run, when it has
+    been run already (with ``smoother_tape=True``).  ``progress``: called with one line per
+    pass (pass, NIS/dof of its updates, the largest position step, seconds).
+
+    Returns the last pass's smoothed states, its filter run, and one dict per pass
+    (``pass``, ``nis_per_dof``, ``step_m`` (``None`` for the first), ``seconds``, and
+    ``positions (K, 3)`` its smoothed keyframe positions, m, frame n)."""
+    import time
+
+    import numpy as np
+
+    from jaxnav.filter import run_filter
+
+    if passes < 1:
+        raise SmoothingError(f"passes must be >= 1, got {passes!r}")
+    cfg = cfg.replace(smoother_tape=True)
+    check_smoothable(cfg, None)
+    t0 = time.perf_counter()
+    if out is None:
+        out = run_filter(inputs, cfg, noise)
+    sm = jax.block_until_ready(smooth(cfg, out))
+    history: list[dict] = []
+
+    def record(j: int, o: FilterOutput, s: SmoothedOutput, step: float | None, t: float) -> None:
+        dof = float(np.asarray(o.dof).sum())
+        entry = {"pass": j, "nis_per_dof": float(np.asarray(o.nis).sum()) / dof if dof else None,
+                 "step_m": step, "seconds": t, "positions": np.asarray(s.nav.p)}  # fmt: skip
+        history.append(entry)
+        if progress is not None:
+            nis = "n/a" if entry["nis_per_dof"] is None else f"{entry['nis_per_dof']:.3f}"
+            moved = "" if step is None else f", largest position step {step:.2e} m"
+            progress(f"smoother pass {j}: NIS/dof {nis}{moved}, {t:.1f} s")
+
+    record(1, out, sm, None, time.perf_counter() - t0)
+    later = cfg if relinearized_iterations is None else cfg.replace(iterations=relinearized_iterations)
+    for j in range(2, passes + 1):
+        t0 = time.perf_counter()
+        out = run_filter(inputs._replace(linearize_at=LinearizationPoses(sm.nav.p, sm.nav.C)), later, noise)
+        new = jax.block_until_ready(smooth(later, out))
+        step = float(np.max(np.linalg.norm(np.asarray(new.nav.p) - np.asarray(sm.nav.p), axis=1)))
+        sm = new
+        record(j, out, sm, step, time.perf_counter() - t0)
+        if step < tol_m:
+            break
+    return sm, out, history
 
 
 @jax.jit

@@ -480,6 +480,17 @@ class FilterReference(NamedTuple):
     loop_uv: Array
 
 
+class LinearizationPoses(NamedTuple):
+    """Where the triplet factors are linearized instead of the prior (MATH.md §16, the
+    iterated smoother: :func:`jaxnav.smooth.smooth_iterated`): IMU positions ``p (K, 3)`` (m,
+    frame n) and attitudes ``C_b^n`` ``C (K, 3, 3)`` of every keyframe, e.g. the smoothed
+    trajectory of the previous pass.  An update at keyframe ``k`` with views ``(i1, i2, k)``
+    takes its first Gauss-Newton step at these three poses."""
+
+    p: Array
+    C: Array
+
+
 class FilterInputs(NamedTuple):
     """One sequence for :func:`jaxnav.filter.run_filter` (``K`` keyframes, ``L`` IMU steps
     between them).
@@ -494,6 +505,8 @@ class FilterInputs(NamedTuple):
         camera: :class:`Camera`.
         schedule: :class:`FilterSchedule`.
         reference: :class:`FilterReference` (simulation only; needed by ``jacobians_at="truth"``).
+        linearize_at: :class:`LinearizationPoses`: linearize sequential triplet updates at
+            these poses, not at the prior (the iterated smoother's later passes).
     """
 
     nav0: NavState
@@ -505,6 +518,7 @@ class FilterInputs(NamedTuple):
     camera: Camera
     schedule: FilterSchedule
     reference: FilterReference | None = None
+    linearize_at: LinearizationPoses | None = None
 
 
 class SmootherTape(NamedTuple):

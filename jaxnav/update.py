@@ -60,6 +60,7 @@ from jaxnav.linearize import (
     Features,
     TruthPoints,
     linearize_features,
+    pose_offset,
     residual_rows,
     retract_pose,
     second_order_noise,
@@ -262,12 +263,15 @@ def triplet_update_carry(
     k: Array | int = 2,
     truth: TruthPoints | None = None,
     anchors: Array | None = None,
+    lin: tuple[Array, Array] | None = None,
 ) -> tuple[Carry, UpdateInfo]:
     """One triplet update of the current state (keyframe ``k``) with past keyframes
     ``idx = (i1, i2)``; ``uv (M, 3, 2)`` the triplet's pixels, ``mask (M,)`` the valid features;
     ``anchors = (a2, a1)``: the anchor slots of ``(t2, t1)`` for a loop update with anchors
     (``cfg.anchored``, MATH.md §9.9; their estimates and covariances come from the anchor
-    records, not the ring).
+    records, not the ring); ``lin = (p (3, 3), C (3, 3, 3))``: the IMU poses of views
+    ``(t1, t2, t3)`` at which the first Gauss-Newton step linearizes (and gates) instead of
+    the prior (:class:`jaxnav.types.LinearizationPoses`, the iterated smoother).
 
     The steps of the module docstring in order: :func:`joint_prior` (and :func:`invariant_map`),
     the linearization (:func:`jaxnav.linearize.linearize_features`), :func:`solve`,
@@ -376,8 +380,14 @@ def triplet_update_carry(
         return feats.r, joint_jacobian(feats, o, invariant, chart), R
 
     # 4-5a. the iterated solve and the consensus rounds; 5b. the joint test; 5c. the state test
+    start = None
+    if lin is not None:  # the joint correction that moves the views' poses to the given ones
+        dp, dphi = jax.vmap(partial(pose_offset, invariant=invariant))(p0, C0, lin[0], lin[1])
+        start = jnp.zeros(n, P.dtype)
+        for (a, b), view in (((o + 6, o + 9), 0), ((o, o + 3), 1), ((0, 6), 2)):  # (δp, φ) columns, view_blocks
+            start = start.at[a : a + 3].set(dp[view]).at[b : b + 3].set(dphi[view])
     sqrtP, neg = prior_sqrt_checked(P)  # every solve and re-solve updates from this prior: one square root
-    L = solve(cfg, P, linearize, mask, loo_points, joint_spans(o), sqrtP)
+    L = solve(cfg, P, linearize, mask, loo_points, joint_spans(o), sqrtP, start)
     test = joint_test(cfg, P, L, mask, joint_spans(o), sqrtP)
     x_dim = 27 if cfg.mode == "clone" else 15
     test = state_test(cfg, P, test, joint_spans(o), sqrtP, x_dim)

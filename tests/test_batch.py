@@ -382,16 +382,16 @@ def test_manifest_real_data_entries(tmp_path: Path) -> None:
     """Real-data manifest entries go through :func:`jaxnav.pipeline.real_episode` (issue 16):
     6 s of the shared EuRoC V1_01 (real IMU and ground truth, synthetic features along it),
     trifocal, with ``"smooth": true``; the report holds the real keyframes, updates ran, and
-    the filter ends below the ATE of INS only on the same episode; the smoother's entry ends
-    on the filter's own last estimate (an RTS pass does); an entry the smoother cannot use
-    (loop updates) is refused naming it."""
+    the filter ends below the ATE of INS only on the same episode; with ``"smooth_passes": 1``
+    the smoother's entry ends on the filter's own last estimate (an RTS pass does); an entry
+    the smoother cannot use (loop updates) or with a bad number of passes is refused naming it."""
     from jaxnav.pipeline import real_episode
 
     from .conftest import require_data
 
     require_data()
     m = tmp_path / "real.json"
-    entry = {"name": "v101", "dataset": "euroc", "path": "V1_01", "duration": 6, "smooth": True}
+    entry = {"name": "v101", "dataset": "euroc", "path": "V1_01", "duration": 6, "smooth": True, "smooth_passes": 1}
     m.write_text(json.dumps([entry]))
     args = argparse.Namespace(manifest=str(m), out=str(tmp_path / "o"), batch_size=None, devices=None, workers=0)
     assert cli_batch.cmd_batch(args) == 0
@@ -406,7 +406,11 @@ def test_manifest_real_data_entries(tmp_path: Path) -> None:
     sm = r["smoothed"]
     assert sm["final_position_error_m"] == pytest.approx(r["final_position_error_m"], rel=1e-9)
     assert sm["ate_rmse_m"] < ate_ins and len(sm["est_p_m"]) == r["keyframes"]
+    assert [q["pass"] for q in sm["passes"]] == [1] and sm["passes"][0]["ate_rmse_m"] == pytest.approx(sm["ate_rmse_m"])
     from jaxnav.batch_manifest import load_sequence
 
     with pytest.raises(ValueError, match="entry 'lp': smooth: .*updates='sequential'"):
         load_sequence({"name": "lp", "preset": "paper-loop", "updates": "both", "smooth": True})
+    for bad in (0, True, "3"):
+        with pytest.raises(ValueError, match="entry 'sp': smooth_passes must be an integer >= 1"):
+            load_sequence({"name": "sp", "preset": "paper-loop", "smooth": True, "smooth_passes": bad})

@@ -59,8 +59,9 @@ def test_simulate_filter_monte_carlo(tmp_path):
     report fields, trajectory CSV and the Figure-3 style PNG; the trifocal filter beats INS
     only.  The noise file doubles the true pixel σ (1 px): the innovations then fall to about
     a quarter of their predicted variance in the pixel part, so NIS/dof < 0.5 (near 1 with the
-    true noise) shows the file reached the filter.  The smoother's entry is there, and its
-    final error is the filter's own (an RTS pass ends on the filter's last posterior)."""
+    true noise) shows the file reached the filter.  The smoother's entry is there, and with
+    ``--smooth-passes 1`` its final error is the filter's own (an RTS pass ends on the
+    filter's last posterior; later passes re-run the filter)."""
     from jaxnav.experiments import filter_noise
     from jaxnav.noise_file import from_physical, write_noise_file
     from jaxnav.sim import get_preset
@@ -71,7 +72,8 @@ def test_simulate_filter_monte_carlo(tmp_path):
                                                                      rate_hz=200.0))  # fmt: skip
     out = tmp_path / "mc"
     r = _run(["simulate", "--method", "ins,trifocal", "--mode", "sequential", "--duration", "6", "--runs", "2",
-              "--workers", "2", "--smooth", "--noise", str(noise), "--out", str(out)], tmp_path)  # fmt: skip
+              "--workers", "2", "--smooth", "--smooth-passes", "1", "--noise", str(noise), "--out", str(out)],
+             tmp_path)  # fmt: skip
     assert r.returncode == 0, r.stderr
     rep = json.loads((out / "report.json").read_text())
     res = rep["modes"]["sequential"]
@@ -98,6 +100,8 @@ def test_simulate_filter_monte_carlo(tmp_path):
 def test_simulate_bad_arguments(tmp_path):
     r = _run(["simulate", "--preset", "nope", "--out", str(tmp_path / "x")], tmp_path)
     assert r.returncode != 0 and "unknown preset" in r.stderr
+    r = _run(["simulate", "--smooth", "--smooth-passes", "0", "--out", str(tmp_path / "y")], tmp_path)
+    assert r.returncode != 0 and "--smooth-passes" in r.stderr and "integer >= 1" in r.stderr
     r = _run(["simulate", "--runs", "0", "--out", str(tmp_path / "y")], tmp_path)
     assert r.returncode != 0 and "--runs must be at least 1" in r.stderr
     r = _run(["simulate", "--method", "kalman", "--out", str(tmp_path / "z")], tmp_path)

@@ -91,9 +91,10 @@ def test_run_smooth_on_real_mh05_images(tmp_path):
     smoothed entry, its trajectory and figure curves are written; with the IMU densities ×4
     (the datasheet's make this filter over-confident: state statistic 8.8 per informed dof,
     ``FilterConfig.state_gate_probability``), the smoothed ATE is below the filter's, with and
-    without SE(3) alignment, and its final keyframe is the filter's own (an RTS pass ends on
-    the filter's last posterior).  Measured 2026-12-22: filter 0.057 / 0.053 m, smoothed
-    0.041 / 0.032 m (GTSAM's full batch on these images: 0.033 / 0.026 m)."""
+    without SE(3) alignment.  The iterated smoother's passes (default 3) are reported,
+    each with its ATE, and relinearizing lowers it below the first pass's (one RTS pass at the
+    filter's linearization points).  Measured: filter 0.057 m, smoothed 0.0415 m after one
+    pass, 0.0389 m after three (GTSAM's full batch on these images: 0.033 / 0.026 m)."""
     root = require_data(MH05)
     args = ["euroc", str(root), "--features", "images", "--method", "trifocal", "--no-timing", "--smooth",
             "--imu-noise-scale", "4"]  # fmt: skip
@@ -106,7 +107,11 @@ def test_run_smooth_on_real_mh05_images(tmp_path):
         f"smoothed {sm['ate_rmse_m']:.3f} / {sm['ate_rmse_se3_m']:.3f} m, fixed lag {sm['fixed_lag_ate_rmse_m']:.3f}"
     )
     assert sm["ate_rmse_m"] < tri["ate_rmse_m"] and sm["ate_rmse_se3_m"] < tri["ate_rmse_se3_m"]
-    assert abs(sm["final_position_error_m"] - tri["final_position_error_m"]) < 1e-9
+    passes = sm["passes"]
+    assert [q["pass"] for q in passes] == [1, 2, 3], passes
+    assert passes[-1]["ate_rmse_m"] < passes[0]["ate_rmse_m"], passes
+    assert abs(passes[-1]["ate_rmse_m"] - sm["ate_rmse_m"]) < 1e-12
+    assert "smoother pass 3" in r.stdout
     assert (out / "trajectory_trifocal_smoothed.tum").exists()
     assert "trifocal smoothed" in r.stdout
     cmd = [sys.executable, "-m", "jaxnav.cli", "run", "euroc", str(root), "--smooth", "--updates", "both"]

@@ -13,11 +13,13 @@ from jax.test_util import check_grads
 from jaxnav.error_state import nav_error
 from jaxnav.experiments import filter_inputs, filter_noise, fresh_noise_key, keyframe_truth, simulate_once
 from jaxnav.filter import run_filter
+from jaxnav.linearize import pose_offset, retract_pose
+from jaxnav.metrics import ate
 from jaxnav.rotations import so3_exp
 from jaxnav.sim import cached_world, get_preset
-from jaxnav.smooth import SmoothingError, imu_rate_trajectory, rts_pass, smooth, transition_augmented
+from jaxnav.smooth import SmoothingError, imu_rate_trajectory, rts_pass, smooth, smooth_iterated, transition_augmented
 from jaxnav.stats import nees_band
-from jaxnav.types import FilterConfig, NavState, SmootherTape
+from jaxnav.types import FilterConfig, LinearizationPoses, NavState, SmootherTape
 from jaxnav.update import POSE
 
 #: the means of the linear chain are scaled by this, so that Exp/Log (MATH.md §2.2) are linear:
@@ -152,12 +154,16 @@ def test_rts_gradient_matches_finite_differences():
     check_grads(jax.jit(loss), args, order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
 
 
+#: the world of ``test_filter_consistency``'s ``own-models``, 100 s
+OWN_MODELS = get_preset("paper-loop").replace(duration=100.0, accel_bias_mg=3.0, init_vel_sigma=0.015)
+
+
 @pytest.fixture(scope="module")
 def smoothed_runs():
     """24 runs of 100 s of ``paper-loop`` with the filter's own noise model and independent
     image noise per update (the world of ``test_filter_consistency``'s ``own-models``),
     trifocal (defaults) with the smoother tape: truth, filter output, smoothed output."""
-    cfg = get_preset("paper-loop").replace(duration=100.0, accel_bias_mg=3.0, init_vel_sigma=0.015)
+    cfg = OWN_MODELS
     world, arrays = cached_world(cfg)
     fc = FilterConfig(method="trifocal", smoother_tape=True)
     noise = filter_noise(cfg)
@@ -168,6 +174,69 @@ def smoothed_runs():
         out = run_filter(inputs, fc, noise)
         runs.append((keyframe_truth(world, arrays, run), out, smooth(fc, out), inputs))
     return fc, runs
+
+
+def test_pose_offset_inverts_the_retraction():
+    """``pose_offset`` (the ``⊖`` that gives the iterated smoother's first linearization point
+    in an update's coordinates) inverts ``retract_pose`` in both error coordinates, to rounding."""
+    rng = np.random.default_rng(3)
+    for invariant in (False, True):
+        p, dp, dphi = (jnp.asarray(rng.normal(size=3) * s) for s in (20.0, 0.5, 0.3))
+        C = so3_exp(jnp.asarray(rng.normal(size=3)))
+        p2, C2 = retract_pose(p, C, dp, dphi, invariant)
+        dp_back, dphi_back = pose_offset(p, C, p2, C2, invariant)
+        np.testing.assert_allclose(np.asarray(dphi_back), np.asarray(dphi), atol=1e-13)
+        np.testing.assert_allclose(np.asarray(dp_back), np.asarray(dp), atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def iterated_runs(smoothed_runs):
+    """The same 24 runs through the iterated smoother (:func:`jaxnav.smooth.smooth_iterated`,
+    its default passes) and through the reference that knows the truth: one relinearized pass
+    with every triplet factor linearized at the true poses (``LinearizationPoses`` of the
+    truth, one Gauss-Newton step), the smoother's ideal linearization."""
+    fc, runs = smoothed_runs
+    noise = filter_noise(OWN_MODELS)
+    iterated, ideal, history = [], [], []
+    for truth, out, _, inputs in runs:
+        sm, _, hist = smooth_iterated(inputs, fc, noise, out=out)
+        iterated.append(sm)
+        history.append(hist)
+        ref = run_filter(inputs._replace(linearize_at=LinearizationPoses(truth.p, truth.C)),
+                         fc.replace(iterations=1), noise)  # fmt: skip
+        ideal.append(smooth(fc, ref))
+    return iterated, ideal, history
+
+
+def test_iterated_smoother_reaches_the_truth_linearized_reference(smoothed_runs, iterated_runs):
+    """MATH.md §16's iterated Gauss-Newton (issue 33): over the 24 runs, the iterated
+    smoother's SE(3)-aligned ATE (the trajectory's shape; the raw ATE is held by the drift of
+    position and yaw, which no image observes) is below the single RTS pass's and within 5 %
+    of the reference linearized at the true poses; its 15-state NEES stays in the 99 % band;
+    and its passes converge: on run 0, six passes end with a step 1e-4 of the first one's.
+    Measured: one pass 0.310 m, three passes 0.288 m, the reference 0.291 m (NEES 15.9)."""
+    _, runs = smoothed_runs
+    iterated, ideal, _ = iterated_runs
+
+    def aligned(sm, truth) -> float:  # noqa: ANN001
+        return ate(np.asarray(sm.nav.p), np.asarray(truth.p), align="se3").rmse
+
+    one = np.mean([aligned(sm, truth) for truth, _, sm, _ in runs])
+    it = np.mean([aligned(sm, truth) for (truth, *_), sm in zip(runs, iterated, strict=True)])
+    ref = np.mean([aligned(sm, truth) for (truth, *_), sm in zip(runs, ideal, strict=True)])
+    nees_t = np.mean([np.einsum("ki,kij,kj->k", e, np.linalg.inv(np.asarray(sm.P)), e)
+                      for (truth, *_), sm in zip(runs, iterated, strict=True)
+                      for e in [np.asarray(nav_error(truth, sm.nav))]], axis=0)  # fmt: skip
+    lo, hi = nees_band(15, len(runs), confidence=0.99)
+    print(f"SE(3)-aligned ATE: one pass {one:.3f}, iterated {it:.3f}, truth-linearized {ref:.3f} m; "
+          f"iterated NEES {np.mean(nees_t[1:]):.2f} in [{lo:.2f}, {hi:.2f}]")  # fmt: skip
+    assert it < one
+    assert it <= 1.05 * ref
+    assert lo <= float(np.mean(nees_t[1:])) <= hi
+    fc, (_, out, _, inputs) = smoothed_runs[0], runs[0]
+    _, _, hist = smooth_iterated(inputs, fc, filter_noise(OWN_MODELS), 6, out=out, tol_m=0.0)
+    steps = [h["step_m"] for h in hist[1:]]
+    assert len(hist) == 6 and steps[-1] < 1e-4 * steps[0], steps
 
 
 def test_tape_follows_the_augmented_transition(smoothed_runs):

@@ -25,6 +25,19 @@ def add_cache_argument(parser) -> None:  # noqa: ANN001
     )
 
 
+def smooth_passes_arg(text: str) -> int:
+    """``--smooth-passes N``: an integer ≥ 1, else argparse's usage error naming the option."""
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 (passes of the smoother), got {text!r}")
+    return n
+
+
 def prepare_out(out: Path, force: bool) -> None:
     """Create ``out``; refuse (``SystemExit`` with a message) a file, or a non-empty folder
     unless ``force``: nothing a user has is overwritten without asking."""

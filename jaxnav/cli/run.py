@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from jaxnav.choices import DATASETS, FEATURES, FRONTENDS, METHODS
-from jaxnav.cli.common import add_cache_argument, configure_jax, prepare_out, print_table
+from jaxnav.cli.common import add_cache_argument, configure_jax, prepare_out, print_table, smooth_passes_arg
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -72,9 +72,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     r.add_argument("--no-timing", action="store_true", help="skip the per-update timing")
     r.add_argument(
         "--smooth", action="store_true",
-        help="also smooth the keyframe states over the whole flight (RTS pass over the cloned state, MATH.md §16; "
+        help="also smooth the keyframe states over the whole flight (the iterated smoother: an RTS pass over the "
+        "cloned state, then passes with the triplet factors relinearized at the smoothed poses, MATH.md §16; "
         "--updates sequential): report.json methods.<m>.smoothed, trajectory_<m>_smoothed.tum",
     )  # fmt: skip
+    r.add_argument(
+        "--smooth-passes",
+        type=smooth_passes_arg,
+        default=None,
+        metavar="N",
+        help="the smoother's passes (default 3; 1: one RTS pass at the filter's linearization points)",
+    )
     r.add_argument("--seed", type=int, default=0, help="seed of the synthetic landmarks and pixel noise")
     r.add_argument("--out", default=None, help="output folder (default runs/run-<dataset>-<time>)")
     r.add_argument("--force", action="store_true", help="write into a non-empty output folder")
@@ -150,7 +158,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     sk = ep.provenance.get("skipped_triplets", {})
     if sk:
         print(f"[jaxnav] triplets not scheduled: {sk}", flush=True)
-    results = run_pipeline(ep, methods, timing=not args.no_timing, progress=say, smooth=args.smooth)
+    results = run_pipeline(ep, methods, timing=not args.no_timing, progress=say, smooth=args.smooth,
+                           smooth_passes=args.smooth_passes)  # fmt: skip
     bad = [m for m, r in results.items() if not r.finite]
     rep = write_outputs(out, ep, results, {"path": str(args.path), "compile_cache_dir": cache})
     for m, entry in rep["methods"].items():

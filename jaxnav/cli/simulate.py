@@ -20,6 +20,7 @@ from jaxnav.cli.common import (
     preset,
     preset_names,
     print_table,
+    smooth_passes_arg,
 )
 from jaxnav.reports import write_report
 
@@ -111,6 +112,7 @@ def _simulate_filter(  # noqa: ANN001
     try:
         stats = monte_carlo_filter(cfg, seeds, methods, modes, workers=args.workers, progress=progress,
                                    batched=getattr(args, "batched", False), smooth=smooth, noise=noise,
+                                   smooth_passes=getattr(args, "smooth_passes", None),
                                    pool=pool)  # fmt: skip
     finally:
         if pool is not None:
@@ -212,8 +214,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="the filter's noise from a noise file (jaxnav.noise_file; pixel sigma 'synthetic') instead "
                    "of the simulation's true noise")  # fmt: skip
     s.add_argument("--smooth", action="store_true",
-                   help="also smooth the sequential-mode runs (RTS over the cloned state, MATH.md §16): "
-                   "modes.sequential.<m>.smoothed in report.json, '<m> smoothed' curves in the figures")  # fmt: skip
+                   help="also smooth the sequential-mode runs (the iterated smoother: RTS over the cloned state, "
+                   "then passes relinearized at the smoothed poses, MATH.md §16): modes.sequential.<m>.smoothed in "
+                   "report.json, '<m> smoothed' curves in the figures")  # fmt: skip
+    s.add_argument(
+        "--smooth-passes",
+        type=smooth_passes_arg,
+        default=None,
+        metavar="N",
+        help="the smoother's passes (default 3; 1: one RTS pass at the filter's linearization points)",
+    )
     s.add_argument("--batched", action="store_true",
                    help="filter each worker's chunk of runs as one batch (jaxnav.batch.run_many: all of a "
                         "process's devices, e.g. a GPU) instead of one run at a time")  # fmt: skip
