@@ -61,8 +61,8 @@ class JointTest(NamedTuple):
 class SolveResult(Protocol):
     """What the tests read of the iterated solve's final state (:func:`jaxnav.gauss_newton.solve`):
     the correction ``dx (n,)``, the posterior ``P (n, n)``, the information sums of the last
-    linear problem, the NIS of that last linear problem (at the final Gauss-Newton
-    linearization) and the accepted features ``(M,)``."""
+    linear problem, the NIS at the prior's linearization and that of the last linear problem
+    (at the final Gauss-Newton linearization), and the accepted features ``(M,)``."""
 
     @property
     def dx(self) -> Array: ...

@@ -44,8 +44,9 @@ class SolveState(NamedTuple):
     (:class:`~jaxnav.iekf.Information`, ``k × k`` in the columns of :func:`jaxnav.update.joint_spans`:
     all the joint test's re-solve needs, and far smaller to carry than the features' ``H``,
     ``R`` and residuals), the NIS and ``log det S`` at the prior linearization (the filter's
-    predictive likelihood, :func:`jaxnav.tune.loss_terms`), the NIS of the last linear problem
-    (the joint NIS test's statistic, :func:`jaxnav.consistency.joint_test`), the iteration
+    predictive likelihood, :func:`jaxnav.tune.loss_terms`, and the joint NIS test's default
+    statistic), the NIS of the last linear problem (the joint test's statistic with
+    ``joint_test_statistic="final"``, :func:`jaxnav.consistency.joint_test`), the iteration
     within the current solve, the consensus drops so far, whether the update is finished,
     and whether the per-feature gate is still to be applied at the first iterate
     (``cfg.regate_below``)."""
@@ -108,8 +109,8 @@ def solve(
     rejects most of the data contradicts the premise that outliers are a minority).  The first
     step then uses every feature, and the gate is applied again at its iterate (the same NIS,
     ``z_j`` against ``H P Hᵀ + R`` of the re-linearized problem); that step's NIS and
-    ``log det S`` are the ones reported (the joint test reads the last linear problem's NIS,
-    ``nis_test``, as always).  Off by default: on 200 loop-mode runs it
+    ``log det S`` are the ones reported.  Off by default: on 200 loop-mode runs (first-order
+    loop updates) it
     recovers the 3 lost ones but leads one other to a self-consistent wrong solution
     (``docs/consistency.md``, "The gate's breakdown").
     """
