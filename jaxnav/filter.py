@@ -159,7 +159,8 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
     batch (``batched=True``: a leading axis ``B`` on every input leaf, each sequence checked),
     since under their ``vmap``/``lax.map``/``jit`` the values are tracers.  Checked: the
     shapes, that sequential triplets are ``(k-2, k-1, k)``, that loop triplets come with
-    ``updates="loop"``/``"both"``, that ``jacobians_at="truth"`` has a reference, that the
+    ``updates="loop"``/``"both"``, that ``jacobians_at="truth"`` has a reference, that
+    ``linearize_at`` holds one finite pose per keyframe, that the
     noise densities are positive and finite (the correlation times positive, ``inf`` for a
     random walk) — each only where the values are concrete.
 
@@ -196,6 +197,14 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
             "FilterConfig.jacobians_at='truth' needs FilterInputs.reference (true keyframe poses and noise-free "
             "pixels); jaxnav.experiments.filter_inputs(..., reference=True) builds it for a simulation"
         )
+    lin = inputs.linearize_at
+    if lin is not None:
+        p_shape, C_shape = tuple(lin.p.shape[b:]), tuple(lin.C.shape[b:])
+        if p_shape != (K, 3) or C_shape != (K, 3, 3):
+            raise ValueError(f"FilterInputs.linearize_at must hold p {lead}{K}, 3) and C {lead}{K}, 3, 3) (one pose "
+                             f"per keyframe), got p {tuple(lin.p.shape)} and C {tuple(lin.C.shape)}")  # fmt: skip
+        if is_concrete(lin.p, lin.C) and not (np.all(np.isfinite(lin.p)) and np.all(np.isfinite(lin.C))):
+            raise ValueError("FilterInputs.linearize_at holds a non-finite pose")
     _check_noise(noise)
     return config.replace(ring_slots=ring_slots(sched, config, batched=batched),
                           anchor_slots=anchor_slots(sched, config, batched=batched),

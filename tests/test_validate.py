@@ -173,3 +173,20 @@ def test_state_second_order_choice_is_checked():
         assert FilterConfig(state_second_order=ok).state_second_order == ok
     with pytest.raises(ValueError, match="state_second_order"):
         FilterConfig(state_second_order="sequential")
+
+
+def test_linearization_poses_are_checked(small):
+    """``FilterInputs.linearize_at`` (the iterated smoother's linearization poses) must hold one
+    finite pose per keyframe; otherwise ``run_filter`` says so by field, before tracing."""
+    import jax.numpy as jnp
+
+    from jaxnav.types import LinearizationPoses
+
+    inputs, noise = small
+    K = inputs.schedule.do_seq.shape[0]
+    good = LinearizationPoses(jnp.zeros((K, 3)), jnp.broadcast_to(jnp.eye(3), (K, 3, 3)))
+    validate(inputs._replace(linearize_at=good), FilterConfig(), noise)
+    with pytest.raises(ValueError, match=r"linearize_at must hold p \(\d+, 3\)"):
+        validate(inputs._replace(linearize_at=LinearizationPoses(good.p[:-1], good.C[:-1])), FilterConfig(), noise)
+    with pytest.raises(ValueError, match="non-finite pose"):
+        validate(inputs._replace(linearize_at=good._replace(p=good.p.at[3, 0].set(jnp.nan))), FilterConfig(), noise)
