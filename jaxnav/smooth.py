@@ -49,6 +49,7 @@ from jax import Array
 
 from jaxnav.error_state import inject, nav_error
 from jaxnav.ins import mechanize_step
+from jaxnav.linearize import pose_offset, retract_pose
 from jaxnav.rotations import so3_exp, so3_log
 from jaxnav.types import (
     FilterConfig,
@@ -96,12 +97,8 @@ def check_smoothable(cfg: FilterConfig, out: FilterOutput | None) -> None:
 
 
 def _pose_error(p: Array, C: Array, p0: Array, C0: Array) -> Array:
-    """``(δp, φ)`` with ``p = p0 + δp``, ``C = Exp(φ) C0`` (MATH.md §2.2)."""
-    return jnp.concatenate([p - p0, so3_log(C @ C0.T)])
-
-
-def _retract(p: Array, C: Array, d: Array) -> tuple[Array, Array]:
-    return p + d[:3], so3_exp(d[3:]) @ C
+    """``(δp, φ)`` with ``p = p0 + δp``, ``C = Exp(φ) C0`` (MATH.md §2.2): :func:`pose_offset`."""
+    return jnp.concatenate(pose_offset(p0, C0, p, C, invariant=False))
 
 
 def transition_augmented(Phi: Array) -> Array:
@@ -153,8 +150,8 @@ def rts_pass(nav: NavState, nav_prior: NavState, tape: SmootherTape) -> Smoothed
         G = jax.scipy.linalg.cho_solve(cf, Ck.T).T  # C_k P⁻⁻¹ (27, 27)
         dz = G @ e
         live = inject(nav_k, dz[:15])
-        ca = _retract(tape.clone_p[k, 0], clone_C[k, 0], dz[15:21])
-        cb = _retract(tape.clone_p[k, 1], clone_C[k, 1], dz[21:27])
+        ca = retract_pose(tape.clone_p[k, 0], clone_C[k, 0], dz[15:18], dz[18:21], invariant=False)
+        cb = retract_pose(tape.clone_p[k, 1], clone_C[k, 1], dz[21:24], dz[24:27], invariant=False)
         Pk = tape.P_post[k] + G @ (P_s - tape.P_prior[k + 1]) @ G.T
         Pk = 0.5 * (Pk + Pk.T)
         z = (live, jnp.stack([ca[0], cb[0]]), jnp.stack([ca[1], cb[1]]))
