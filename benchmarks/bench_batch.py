@@ -50,7 +50,7 @@ def _child(args: argparse.Namespace) -> None:
 
     configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
     from jaxnav.batch import run_many
-    from jaxnav.experiments import filter_noise, simulated_batch
+    from jaxnav.episodes.simulated import filter_noise, simulated_batch
     from jaxnav.sim import get_preset
     from jaxnav.types import FilterConfig
 

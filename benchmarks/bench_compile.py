@@ -25,7 +25,7 @@ configure_jax()
 
 import jax
 
-from jaxnav.experiments import filter_inputs, filter_noise
+from jaxnav.episodes.simulated import filter_inputs, filter_noise
 from jaxnav.filter import _run_filter, validate
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
 from jaxnav.types import FilterConfig

@@ -60,7 +60,7 @@ def _child(duration: float, repeats: int, numpy: bool, grad_duration: float) -> 
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
-    from jaxnav.experiments import filter_inputs, filter_noise, simulate_once
+    from jaxnav.episodes.simulated import filter_inputs, filter_noise, simulate_once
     from jaxnav.filter import run_filter, validate
     from jaxnav.sim import cached_world, get_preset
     from jaxnav.tune import NoiseParams, nll_loss, stack_inputs

@@ -46,9 +46,11 @@ configure_jax(compile_cache=False)  # float64; no persistent cache: compile time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from jaxnav.episodes.simulated import filter_inputs, filter_noise
 from jaxnav.error_state import nav_error
-from jaxnav.experiments import filter_config, filter_inputs, filter_noise, monte_carlo_filter
+from jaxnav.evaluate import filter_config
 from jaxnav.filter import run_filter, triplet_update
+from jaxnav.monte_carlo import monte_carlo_filter
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
 from jaxnav.types import (
     FilterConfig,

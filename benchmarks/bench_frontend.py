@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from jaxnav.camera import PinholeCamera
 from jaxnav.datasets import DataError, data_root, read_euroc_asl
-from jaxnav.run_features import sequence_frames
+from jaxnav.episodes.features import sequence_frames
 from jaxnav.vision import (
     Frame,
     FrontEnd,

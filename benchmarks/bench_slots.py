@@ -25,9 +25,10 @@ from jaxnav.jax_setup import configure_jax
 configure_jax()
 
 from jaxnav.datasets import data_root
-from jaxnav.pipeline import prepare, run_method
-from jaxnav.run_data import load_dataset
-from jaxnav.run_outputs import summarize
+from jaxnav.episodes.load import load_dataset
+from jaxnav.episodes.real import prepare
+from jaxnav.evaluate import run_method
+from jaxnav.results import summarize
 
 METHODS = ("epipolar", "threeview", "trifocal")
 
@@ -63,7 +64,7 @@ def main() -> None:
     for r in rows:
         cells = " ".join(f"{r[m][0]:>14.3f} {r[m][1]:>6.2f}" for m in METHODS)
         print(f"{r['M']:>5d} {r['features']:>8.1f} {cells}")
-    print("ms: median wall time of one jitted update after compile (jaxnav.pipeline.time_updates).")
+    print("ms: median wall time of one jitted update after compile (jaxnav.evaluate.time_updates).")
 
 
 if __name__ == "__main__":

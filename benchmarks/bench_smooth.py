@@ -36,7 +36,7 @@ configure_jax(compile_cache=False)  # float64; no persistent cache: compile time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from jaxnav.experiments import filter_inputs, filter_noise
+from jaxnav.episodes.simulated import filter_inputs, filter_noise
 from jaxnav.filter import run_filter
 from jaxnav.rotations import so3_exp, so3_log
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays

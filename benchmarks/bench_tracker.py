@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from jaxnav.datasets import data_root, read_euroc_asl
-from jaxnav.run_features import frontend_config
+from jaxnav.episodes.features import frontend_config
 from jaxnav.truth import interpolate_truth
 from jaxnav.vision import Frame, FrontEnd
 

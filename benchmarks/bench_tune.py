@@ -40,7 +40,7 @@ def _variant(which: str, duration: float) -> dict:
     from jaxnav.jax_setup import configure_jax
 
     configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
-    from jaxnav.experiments import filter_noise, simulated_batch
+    from jaxnav.episodes.simulated import filter_noise, simulated_batch
     from jaxnav.sim import get_preset
     from jaxnav.tune import NoiseParams, nll_loss
     from jaxnav.types import FilterConfig
@@ -90,7 +90,7 @@ def _crb() -> None:
     from jaxnav.jax_setup import configure_jax
 
     configure_jax(compile_cache=False)  # float64; no persistent cache: compile times are measured
-    from jaxnav.experiments import filter_noise, simulated_batch
+    from jaxnav.episodes.simulated import filter_noise, simulated_batch
     from jaxnav.filter import run_filter
     from jaxnav.sim import get_preset
     from jaxnav.tune import PHYSICAL_KEYS, NoiseParams, nll_loss

@@ -37,7 +37,7 @@ from jaxnav.jax_setup import configure_jax
 
 configure_jax()
 
-from jaxnav.experiments import filter_config
+from jaxnav.evaluate import filter_config
 from jaxnav.tune import TuneConfig, trainable_mask, tune
 from jaxnav.tune_real import default_trainable, intervals, pad_segments, real_segments, stack_segments, start_params
 

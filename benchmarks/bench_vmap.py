@@ -46,7 +46,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks.bench_filter import _time_jax
 from jaxnav.batch import run_many
-from jaxnav.experiments import filter_noise, simulated_batch
+from jaxnav.episodes.simulated import filter_noise, simulated_batch
 from jaxnav.filter import run_filter, validate
 from jaxnav.sim import get_preset
 from jaxnav.types import FilterConfig

@@ -29,7 +29,8 @@ configure_jax()
 import numpy as np
 
 from jaxnav.datasets import load_shared_euroc
-from jaxnav.pipeline import prepare, run_method
+from jaxnav.episodes.real import prepare
+from jaxnav.evaluate import run_method
 
 FACTORS = (1.0, 2.0, 3.0, 5.0, 10.0)
 

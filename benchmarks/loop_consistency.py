@@ -24,7 +24,7 @@ import time
 import jax
 import numpy as np
 
-from jaxnav.experiments import run_filter_seeds
+from jaxnav.monte_carlo import run_filter_seeds
 from jaxnav.sim import cached_world, get_preset
 from jaxnav.stats import nees_band
 

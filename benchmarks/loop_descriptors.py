@@ -37,9 +37,10 @@ from jaxnav.jax_setup import configure_jax
 
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
-from jaxnav import pipeline as pl
-from jaxnav.run_data import load_dataset
-from jaxnav.run_outputs import summarize
+from jaxnav.episodes.load import load_dataset
+from jaxnav.episodes.real import prepare
+from jaxnav.evaluate import run_method
+from jaxnav.results import summarize
 
 
 def main() -> None:
@@ -52,18 +53,18 @@ def main() -> None:
     rows, curves = {}, {}
     for desc in ("sift", "icimgp"):
         t0 = time.perf_counter()
-        prep = pl.prepare("sfly", seq, features="rendered", updates="both", frontend=desc, cache_dir=a.cache,
+        prep = prepare("sfly", seq, features="rendered", updates="both", frontend=desc, cache_dir=a.cache,
                           loop_min_age=a.loop_min_age)  # fmt: skip
         t_prep = time.perf_counter() - t0
         sch = prep.inputs.schedule
         do_loop = np.asarray(sch.do_loop)
         loop_n = np.asarray(sch.loop_mask).sum(1)[do_loop]
         seq_n = np.asarray(sch.seq_mask).sum(1)[np.asarray(sch.do_seq)]
-        both = pl.run_method(prep, "trifocal", timing=False)
+        both = run_method(prep, "trifocal", timing=False)
         no_loops = sch._replace(do_loop=jax.numpy.zeros_like(sch.do_loop))
         prep_seq = dataclasses.replace(prep, inputs=prep.inputs._replace(schedule=no_loops),
                                        provenance={**prep.provenance, "updates": "sequential"})  # fmt: skip
-        seq_only = pl.run_method(prep_seq, "trifocal", timing=False)
+        seq_only = run_method(prep_seq, "trifocal", timing=False)
         loop_used = np.asarray(both.out.feature_used[:, 1]).sum(1)[do_loop]
         row = {
             "sequential_triplets": int(np.asarray(sch.do_seq).sum()),

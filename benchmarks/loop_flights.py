@@ -37,10 +37,11 @@ from jaxnav.jax_setup import configure_jax
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds
-from jaxnav import pipeline as pl
+from jaxnav.episodes.load import load_dataset
+from jaxnav.episodes.real import prepare
+from jaxnav.evaluate import run_method
 from jaxnav.noise_file import read_noise_file
-from jaxnav.run_data import load_dataset
-from jaxnav.run_outputs import summarize
+from jaxnav.results import summarize
 
 
 def cases() -> list[tuple[str, str]]:
@@ -77,20 +78,20 @@ def main() -> None:
         name = f"{dataset} {seq.name}"
         try:
             kw = {"features": "synthetic", "tracks": tracks, "start": None, "noise_model": model}
-            seq_prep = pl.prepare(dataset, seq, **kw)
-            both = pl.prepare(dataset, seq, updates="both", **kw)
+            seq_prep = prepare(dataset, seq, **kw)
+            both = prepare(dataset, seq, updates="both", **kw)
         except (ValueError, OSError) as e:
             print(f"{name}: skipped ({e})", flush=True)
             continue
         loops = int(both.inputs.schedule.do_loop.sum())
         row: dict = {"seconds": float(seq_prep.kf_t[-1] - seq_prep.kf_t[0]), "loop_triplets": loops,
                      "trained": bool(trained) and seq.name in trained}  # fmt: skip
-        row["ins"] = summarize(seq_prep, pl.run_method(seq_prep, "ins", timing=False))["ate_rmse_m"]
-        seq_r = pl.run_method(seq_prep, "trifocal", timing=False, config=json.loads(a.config))
+        row["ins"] = summarize(seq_prep, run_method(seq_prep, "ins", timing=False))["ate_rmse_m"]
+        seq_r = run_method(seq_prep, "trifocal", timing=False, config=json.loads(a.config))
         row["sequential"] = summarize(seq_prep, seq_r)["ate_rmse_m"]
         for prior in ("independent", "schmidt"):
             if loops and prior in priors:
-                r = pl.run_method(both, "trifocal", timing=False, config={**json.loads(a.config), "loop_prior": prior})
+                r = run_method(both, "trifocal", timing=False, config={**json.loads(a.config), "loop_prior": prior})
                 row[prior] = summarize(both, r)["ate_rmse_m"]
             else:
                 row[prior] = None

@@ -4,7 +4,7 @@ the very triplets jaxnav's filter and smoother use, with the same prior and the 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/peer_gtsam_batch.py [--noise noise.json]
 [--pixel-sigma PX] [--imu-noise-scale S]`` (about a minute here).
 
-Same data for both (:func:`jaxnav.pipeline.prepare`, ``--features images``, the KLT front end,
+Same data for both (:func:`jaxnav.episodes.real.prepare`, ``--features images``, the KLT front end,
 keyframes every second image): the keyframe IMU intervals, the scheduled sequential triplets
 (each matched point of a triplet, undistorted pixels), the IMU densities and pixel σ of the
 run (datasheet, or ``--noise``), the first state and its covariance from the ground truth.
@@ -40,12 +40,13 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from jaxnav import pipeline as pl
 from jaxnav.datasets.paths import data_root
-from jaxnav.episode import Episode
+from jaxnav.episodes.episode import Episode
+from jaxnav.episodes.load import load_dataset
+from jaxnav.episodes.real import prepare
+from jaxnav.evaluate import run_method
 from jaxnav.metrics import ate
 from jaxnav.noise_file import read_noise_file
-from jaxnav.run_data import load_dataset
 from jaxnav.types import ImuNoise, NavState
 
 
@@ -134,9 +135,9 @@ def main() -> None:
     path = data_root() / "euroc_MH05_images_part1"
     seq, tracks = load_dataset("euroc", str(path))
     model = read_noise_file(a.noise) if a.noise else None
-    ep = pl.prepare("euroc", seq, features="images", tracks=tracks, keyframe_every=2, noise_model=model,
+    ep = prepare("euroc", seq, features="images", tracks=tracks, keyframe_every=2, noise_model=model,
                     pixel_sigma=a.pixel_sigma, imu_noise_scale=a.imu_noise_scale)  # fmt: skip
-    res = pl.run_method(ep, "trifocal", timing=False, smooth=True)
+    res = run_method(ep, "trifocal", timing=False, smooth=True)
     assert res.smoothed is not None
     ok = ep.truth_valid
     rows = {"jaxnav filter": res.p, "jaxnav RTS smoother": np.asarray(res.smoothed.nav.p)}

@@ -6,7 +6,7 @@ replay of V1_01 (real IMU and real feature tracks), every shared EuRoC sequence 
 room (real IMU and truth, synthetic cam0 along the truth).  Each runs ``--duration`` s
 (default 20) from 0.25 s before its motion onset, 0.2 s keyframes, 48 feature slots; all
 inputs are padded to the same shapes so that each method compiles once.  The update time is
-that of one jitted trifocal triplet update (``jaxnav.pipeline.time_updates``, after compile).
+that of one jitted trifocal triplet update (``jaxnav.evaluate.time_updates``, after compile).
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/real_data_table.py [--out DIR]`` (about 5 min
 here); prints a Markdown table and writes ``DIR/real_data_table.json``.
@@ -29,10 +29,11 @@ from jaxnav.jax_setup import configure_jax
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds
-from jaxnav import pipeline as pl
 from jaxnav.choices import METHODS
-from jaxnav.run_data import load_dataset
-from jaxnav.run_outputs import summarize
+from jaxnav.episodes.load import load_dataset
+from jaxnav.episodes.real import prepare
+from jaxnav.evaluate import run_method
+from jaxnav.results import summarize
 
 
 def main() -> None:
@@ -50,13 +51,13 @@ def main() -> None:
         seq, tracks = load_dataset(dataset, path)
         start = 5.0 if dataset == "eqvio" else None
         try:
-            prep = pl.prepare(dataset, seq, features=features, tracks=tracks, start=start, num_keyframes=K, pad_to=44,
+            prep = prepare(dataset, seq, features=features, tracks=tracks, start=start, num_keyframes=K, pad_to=44,
                               max_features=48, keyframe_every=10 if dataset == "sfly" else 4)  # fmt: skip
         except (ValueError, OSError) as e:
             print(f"{dataset} {path}: skipped ({e})")
             continue
         name = f"{dataset} {seq.name}" + (f" ({features})" if features != "synthetic" else "")
-        res = {m: pl.run_method(prep, m, timing=(m == "trifocal"), max_timed=40) for m in METHODS}
+        res = {m: run_method(prep, m, timing=(m == "trifocal"), max_timed=40) for m in METHODS}
         summ = {m: summarize(prep, r) for m, r in res.items()}
         rows[name] = {
             "seconds": float(prep.kf_t[-1] - prep.kf_t[0]),

@@ -25,8 +25,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import jax
 import numpy as np
 
+from jaxnav.episodes.simulated import filter_inputs, filter_noise, fresh_noise_key, keyframe_truth, simulate_once
 from jaxnav.error_state import nav_error
-from jaxnav.experiments import filter_inputs, filter_noise, fresh_noise_key, keyframe_truth, simulate_once
 from jaxnav.filter import run_filter
 from jaxnav.metrics import ate
 from jaxnav.sim import cached_world, get_preset

@@ -32,9 +32,10 @@ from jaxnav.jax_setup import configure_jax
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds
-from jaxnav import pipeline as pl
-from jaxnav.run_data import load_dataset
-from jaxnav.run_outputs import summarize
+from jaxnav.episodes.load import load_dataset
+from jaxnav.episodes.real import prepare
+from jaxnav.evaluate import run_method
+from jaxnav.results import summarize
 
 
 def cases() -> list[tuple[str, str, str]]:
@@ -61,8 +62,8 @@ def main() -> None:
         if only and seq.name not in only:
             continue
         name = f"{dataset} {seq.name}" + (" (images)" if features == "images" else "")
-        ep = pl.prepare(dataset, seq, features=features, tracks=tracks, start=None)
-        e = summarize(ep, pl.run_method(ep, "trifocal", timing=False, smooth=True, smooth_passes=a.passes))
+        ep = prepare(dataset, seq, features=features, tracks=tracks, start=None)
+        e = summarize(ep, run_method(ep, "trifocal", timing=False, smooth=True, smooth_passes=a.passes))
         sm = e["smoothed"]
         rows[name] = {"seconds": float(ep.kf_t[-1] - ep.kf_t[0]), "filter": e["ate_rmse_m"],
                       "filter_se3": e["ate_rmse_se3_m"], "passes": [q["ate_rmse_m"] for q in sm["passes"]],

@@ -93,10 +93,10 @@ def main(argv: list[str] | None = None) -> None:
     images = {}
     if a.images:
         from jaxnav.datasets import data_root
+        from jaxnav.episodes.load import load_dataset
+        from jaxnav.episodes.real import prepare
         from jaxnav.filter import run_filter
         from jaxnav.metrics import ate
-        from jaxnav.pipeline import prepare
-        from jaxnav.run_data import load_dataset
 
         seq, _ = load_dataset("euroc", str(data_root() / a.images))
         ep = prepare("euroc", seq, features="images", start=None)

@@ -37,9 +37,10 @@ from jaxnav.jax_setup import configure_jax
 configure_jax()  # float64 and the compilation cache (a study, not a timing)
 
 from jaxnav import datasets as ds
-from jaxnav import pipeline as pl
-from jaxnav.run_data import load_dataset
-from jaxnav.run_outputs import summarize
+from jaxnav.episodes.load import load_dataset
+from jaxnav.episodes.real import prepare
+from jaxnav.evaluate import run_method
+from jaxnav.results import summarize
 
 BEFORE = {"image_points": "measured", "coordinates": "standard", "mean_jacobian": "iterate",
           "joint_gate_probability": None}  # fmt: skip
@@ -75,17 +76,17 @@ def main() -> None:
         if only and seq.name not in only:
             continue
         try:
-            prep = pl.prepare(dataset, seq, features=features, tracks=tracks, start=kw.pop("start", None), **kw)
+            prep = prepare(dataset, seq, features=features, tracks=tracks, start=kw.pop("start", None), **kw)
         except (ValueError, OSError) as e:
             print(f"{dataset} {path}: skipped ({e})", flush=True)
             continue
         name = f"{dataset} {seq.name}" + (f" ({features})" if features != "synthetic" else "")
         row: dict = {"seconds": float(prep.kf_t[-1] - prep.kf_t[0]), "keyframes": len(prep.kf_t)}
-        ins = summarize(prep, pl.run_method(prep, "ins", timing=False))
+        ins = summarize(prep, run_method(prep, "ins", timing=False))
         row["ins"] = ins["ate_rmse_m"]
         for m in methods:
             for label, cfg in (("before", before), ("after", {})):
-                s = summarize(prep, pl.run_method(prep, m, timing=False, config=cfg))
+                s = summarize(prep, run_method(prep, m, timing=False, config=cfg))
                 row[f"{m}_{label}"] = s["ate_rmse_m"]
                 row[f"{m}_{label}_responses"] = s["joint_test_responses"]
         t, e = row.get("trifocal_after"), row.get("epipolar_after")

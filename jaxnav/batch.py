@@ -58,7 +58,7 @@ process's rows only.  Two processes on one machine::
     pid = int(sys.argv[1])
     jax.distributed.initialize("localhost:12355", num_processes=2, process_id=pid)
     from jaxnav.batch import run_many, to_host
-    from jaxnav.experiments import filter_noise, simulated_batch
+    from jaxnav.episodes.simulated import filter_noise, simulated_batch
     from jaxnav.filter import FilterConfig
     from jaxnav.sim import get_preset
 
@@ -96,7 +96,7 @@ fields), ``"independent_noise"`` (bool, default false).  A real-data entry, e.g.
 
     {"name": "v101", "dataset": "euroc", "path": "V1_01", "duration": 30, "method": "trifocal"}
 
-goes through :func:`jaxnav.pipeline.real_episode` (``jaxnav run``'s readers and defaults; the
+goes through :func:`jaxnav.episodes.real.real_episode` (``jaxnav run``'s readers and defaults; the
 keys ``features``, ``start``, ``updates``, ``seed``, ``imu_noise_scale``, ``max_features``,
 ``pixel_sigma``, ``keyframe_every``, ``frontend`` and ``filter`` as there; ``noise``: a noise
 file, :mod:`jaxnav.noise_file`, also on simulated entries, where it replaces the filter's noise;
@@ -410,7 +410,7 @@ class WorkerPool:
     def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
         """``fn(*args)`` in one of the workers (a ``concurrent.futures.Future``); ``fn`` and
         ``args`` must pickle (a module-level function).  The Monte Carlo
-        (:func:`jaxnav.experiments.monte_carlo_filter`) sends its chunks of seeds this way."""
+        (:func:`jaxnav.monte_carlo.monte_carlo_filter`) sends its chunks of seeds this way."""
         return self._ex.submit(fn, *args)
 
     def run(self, inputs: FilterInputs, config: FilterConfig, noise: FilterNoise) -> FilterOutput:

@@ -1,7 +1,7 @@
 """``jaxnav batch MANIFEST --out DIR``: every sequence of a manifest through
 :func:`jaxnav.batch.run_many` (or a :class:`jaxnav.batch.WorkerPool`), one report per
 sequence written atomically, resumable (the manifest format and the outputs are described in
-:mod:`jaxnav.batch`).  Every entry becomes an :class:`~jaxnav.episode.Episode`: simulated
+:mod:`jaxnav.batch`).  Every entry becomes an :class:`~jaxnav.episodes.episode.Episode`: simulated
 (``"preset"``) or real (``"dataset"``: ``jaxnav run``'s readers); other datasets are added
 with :func:`register_dataset`."""
 
@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 from jaxnav.batch import WorkerPool, run_many, to_host
-from jaxnav.episode import Episode
+from jaxnav.episodes.episode import Episode
 from jaxnav.reports import write_report, write_text_atomic
 from jaxnav.types import FilterConfig, FilterInputs, FilterNoise, FilterOutput
 
@@ -34,7 +34,7 @@ class NotSupportedError(ValueError):
 
 @dataclass(frozen=True)
 class LoadedSequence:
-    """One manifest entry made ready to filter: the entry, its :class:`~jaxnav.episode.Episode`
+    """One manifest entry made ready to filter: the entry, its :class:`~jaxnav.episodes.episode.Episode`
     (inputs, noise, keyframe times and truth) and the filter ``config`` to run it with."""
 
     entry: dict
@@ -94,7 +94,8 @@ _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
 def _sim_sequence(entry: dict) -> LoadedSequence:
-    from jaxnav.experiments import filter_config, simulated_episode
+    from jaxnav.episodes.simulated import simulated_episode
+    from jaxnav.evaluate import filter_config
     from jaxnav.sim import get_preset
 
     extra = set(entry) - _SIM_KEYS
@@ -149,7 +150,7 @@ def _noise_model(entry: dict):  # noqa: ANN202
 
 
 #: what a real-data entry may hold besides ``name``, ``dataset`` and ``path``: ``method`` and
-#: ``filter`` (the :class:`FilterConfig`), the rest :func:`jaxnav.pipeline.prepare`'s arguments
+#: ``filter`` (the :class:`FilterConfig`), the rest :func:`jaxnav.episodes.real.prepare`'s arguments
 _REAL_KEYS = {"name", "dataset", "path", "method", "filter", "features", "duration", "start", "updates", "seed",
               "imu_noise_scale", "max_features", "pixel_sigma", "keyframe_every", "frontend", "noise",
               "smooth", "smooth_passes"}  # fmt: skip
@@ -157,9 +158,9 @@ _REAL_KEYS = {"name", "dataset", "path", "method", "filter", "features", "durati
 
 def _real_sequence(entry: dict) -> LoadedSequence:
     """A real-data entry ``{"dataset": "euroc", "path": "MH_05", ...}`` through
-    :func:`jaxnav.pipeline.real_episode`."""
-    from jaxnav.experiments import filter_config
-    from jaxnav.pipeline import real_episode
+    :func:`jaxnav.episodes.real.real_episode`."""
+    from jaxnav.episodes.real import real_episode
+    from jaxnav.evaluate import filter_config
 
     extra = set(entry) - _REAL_KEYS
     if extra:
@@ -271,7 +272,7 @@ def _default_runner(seqs: list[LoadedSequence]) -> list[FilterOutput]:
 
 
 def _sequence_report(s: LoadedSequence, out: FilterOutput, run_s: float, batch: int) -> dict:
-    from jaxnav.run_outputs import trajectory_accuracy
+    from jaxnav.results import trajectory_accuracy
 
     est = np.asarray(out.nav.p)
     ep = s.episode
@@ -304,7 +305,7 @@ def _smoothed_report(s: LoadedSequence, out: FilterOutput) -> dict:
     """``smoothed`` of a sequence report: the keyframe smoother's ATE (no alignment, m), final
     error and positions, and its passes (:func:`jaxnav.smooth.smooth_iterated`, the entry's
     ``smooth_passes``, default :data:`jaxnav.smooth.SMOOTH_PASSES`)."""
-    from jaxnav.run_outputs import smoother_passes, trajectory_accuracy
+    from jaxnav.results import smoother_passes, trajectory_accuracy
     from jaxnav.smooth import SMOOTH_PASSES, smooth_iterated
 
     n_passes = int(s.entry.get("smooth_passes", SMOOTH_PASSES))

@@ -195,7 +195,7 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
     if config.jacobians_at == "truth" and inputs.reference is None:
         raise ValueError(
             "FilterConfig.jacobians_at='truth' needs FilterInputs.reference (true keyframe poses and noise-free "
-            "pixels); jaxnav.experiments.filter_inputs(..., reference=True) builds it for a simulation"
+            "pixels); jaxnav.episodes.simulated.filter_inputs(..., reference=True) builds it for a simulation"
         )
     lin = inputs.linearize_at
     if lin is not None:
@@ -279,7 +279,7 @@ def _check_loop_triplets(sched: FilterSchedule, cfg: FilterConfig) -> None:
         where = f"schedule.loop_idx[{j}]" if bad.shape[0] == 1 else f"sequence {s}: schedule.loop_idx[{j}]"
         raise ValueError(f"{where} = {idx[s, j].tolist()}: a loop triplet ending at keyframe {j} must use two "
                          f"earlier keyframes (0 <= index < {j})")  # fmt: skip
-    if cfg.updates != "sequential":
+    if cfg.updates != "sequential" or cfg.method == "ins":  # INS only makes no update, whatever the schedule
         return
     if np.any(do):
         first = int(np.flatnonzero(do.reshape(-1))[0])

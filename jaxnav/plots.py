@@ -192,7 +192,7 @@ def plot_run_figures(out: Path, name: str, features: str, t: np.ndarray, results
     position error against time (``position_error.png``) for each method.
 
     ``t (K,)`` keyframe times from the first, s; ``results`` by method name, each with the
-    ``jaxnav.run_outputs.MethodResult`` fields ``ran``, ``features``, ``used``, ``update_k``,
+    ``jaxnav.results.MethodResult`` fields ``ran``, ``features``, ``used``, ``update_k``,
     ``update_ms``, ``pos_err`` (m) and ``finite`` (and ``pos_err_smoothed``, dashed, where the
     smoother ran); ``features`` names the feature source.
     """

@@ -9,7 +9,7 @@ biases linearly where the dataset has them.  A time whose bracketing truth sampl
 than ``max_gap`` apart (TUM-VI occlusions) or that lies outside the truth span is flagged
 invalid.  All NumPy float64; frames as in MATH.md §1 (n: navigation, b: body).
 
-Used by real-data preparation (:mod:`jaxnav.pipeline`, :mod:`jaxnav.run_features`) and the
+Used by real-data preparation (:mod:`jaxnav.episodes.real`, :mod:`jaxnav.episodes.features`) and the
 synthetic observations along a real trajectory (:mod:`jaxnav.sim.along`); it imports only
 types and rotations, so readers, the simulator and the results can all stand on it.
 """

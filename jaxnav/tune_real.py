@@ -3,13 +3,13 @@ segments of equal shapes from several sequences, the optimizer of :func:`jaxnav.
 and the before/after error of every training and held-out sequence.
 
 Each sequence gives up to ``count`` consecutive segments of ``segment_s`` seconds
-(:func:`real_segments`), each an :class:`~jaxnav.episode.Episode` prepared by
-:func:`jaxnav.pipeline.prepare` with a fixed keyframe count, so that every segment has the same
+(:func:`real_segments`), each an :class:`~jaxnav.episodes.episode.Episode` prepared by
+:func:`jaxnav.episodes.real.prepare` with a fixed keyframe count, so that every segment has the same
 ``K`` keyframes and ``M`` feature slots; the IMU intervals are padded to the longest one with
 zero-length steps (which change nothing, MATH.md §3.3), so one compiled optimizer step serves
 them all.  A segment where fewer than half of the triplets can be scheduled (the vehicle
 stands still: no baseline) is left out and named.  The filter starts each segment from the
-ground truth with :func:`jaxnav.pipeline.real_initial_sigmas` (the truth is needed for that
+ground truth with :func:`jaxnav.episodes.real.real_initial_sigmas` (the truth is needed for that
 start and for the ``position`` and ``nees`` losses; the ``nll`` loss uses only the
 innovations).
 """
@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from jaxnav.episode import Episode
+    from jaxnav.episodes.episode import Episode
     from jaxnav.noise_file import NoiseModel
     from jaxnav.tune import NoiseParams
     from jaxnav.types import FilterConfig, FilterInputs, NavState
@@ -58,10 +58,10 @@ def real_segments(
     """Up to ``count`` consecutive segments of ``segment_s`` s of one sequence, the first at
     ``start`` s after the beginning (``None``: 0.25 s before the motion onset); each with the
     same keyframe count (``segment_s`` over the keyframe spacing).  ``prepare_kw`` go to
-    :func:`jaxnav.pipeline.prepare` (``features``, ``max_features``, ``noise_model``, ...)."""
-    from jaxnav.pipeline import prepare
-    from jaxnav.run_data import PipelineError, load_dataset
-    from jaxnav.run_keyframes import camera_times, default_keyframe_every, motion_onset
+    :func:`jaxnav.episodes.real.prepare` (``features``, ``max_features``, ``noise_model``, ...)."""
+    from jaxnav.episodes.keyframes import camera_times, default_keyframe_every, motion_onset
+    from jaxnav.episodes.load import PipelineError, load_dataset
+    from jaxnav.episodes.real import prepare
 
     say = progress or (lambda msg: None)
     seq, tracks = load_dataset(dataset, path)

@@ -112,7 +112,7 @@ def initial_covariance(sigmas: tuple[float, ...] | list[float] | np.ndarray) -> 
     (MATH.md §12.4), from its 15 standard deviations in the error-state order of MATH.md §2.2
     (m, m/s, rad, m/s², rad/s).  The simulator's come from
     :meth:`jaxnav.sim.SimConfig.initial_sigmas`, a real run's from
-    :func:`jaxnav.pipeline.real_initial_sigmas`."""
+    :func:`jaxnav.episodes.real.real_initial_sigmas`."""
     sig = np.asarray(sigmas, dtype=np.float64)
     if sig.shape != (15,):
         raise ValueError(f"initial_covariance: expected 15 standard deviations, got shape {sig.shape}")

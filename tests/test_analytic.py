@@ -12,7 +12,7 @@ import pytest
 
 from jaxnav.constraints.analytic import full_jacobians, pose_jacobians, residual_and_pose_jacobians
 from jaxnav.constraints.autodiff import residual_and_jacobians
-from jaxnav.experiments import filter_inputs, filter_noise, simulate_once
+from jaxnav.episodes.simulated import filter_inputs, filter_noise, simulate_once
 from jaxnav.filter import run_filter
 from jaxnav.linearize import raw_residual_fn
 from jaxnav.sim import cached_world, get_preset

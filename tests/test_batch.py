@@ -18,9 +18,9 @@ import pytest
 
 from jaxnav import batch, batch_manifest
 from jaxnav.cli import batch as cli_batch
-from jaxnav.experiments import filter_noise, simulated_batch
+from jaxnav.episodes.load import PipelineError
+from jaxnav.episodes.simulated import filter_noise, simulated_batch
 from jaxnav.filter import run_filter
-from jaxnav.run_data import PipelineError
 from jaxnav.sim import get_preset
 from jaxnav.types import FilterConfig
 
@@ -337,7 +337,7 @@ def test_batched_monte_carlo_matches_one_run_at_a_time() -> None:
     """The one Monte Carlo (issue 16): ``batched=True`` filters each chunk of seeds as one
     batch through ``run_many``; every statistic equals the one-run-at-a-time path's to
     rounding (the same programs per run, so differences are reassociation only)."""
-    from jaxnav.experiments import monte_carlo_filter
+    from jaxnav.monte_carlo import monte_carlo_filter
 
     kw = dict(methods=("ins", "epipolar"), modes=("sequential",), workers=1, chunk=2, independent_noise=True)
     one = monte_carlo_filter(CFG, [0, 1, 2], **kw)  # type: ignore[arg-type]
@@ -356,7 +356,7 @@ def test_monte_carlo_configuration_order_changes_nothing() -> None:
     """Workers start at different configurations (``run_filter_seeds(start=...)``, so that
     each compiles its own share first): the statistics of every ``(mode, method)`` are the
     same whatever the order, INS only run once per seed and counted in every mode."""
-    from jaxnav.experiments import run_filter_seeds
+    from jaxnav.monte_carlo import run_filter_seeds
 
     kw = dict(methods=("ins", "epipolar"), modes=("sequential", "loop"), independent_noise=True)
     first = run_filter_seeds(CFG, [0, 1], start=0, **kw)  # type: ignore[arg-type]
@@ -379,13 +379,13 @@ def test_worker_pool_matches_single_runs(reference) -> None:  # noqa: ANN001
 
 
 def test_manifest_real_data_entries(tmp_path: Path) -> None:
-    """Real-data manifest entries go through :func:`jaxnav.pipeline.real_episode` (issue 16):
+    """Real-data manifest entries go through :func:`jaxnav.episodes.real.real_episode` (issue 16):
     6 s of the shared EuRoC V1_01 (real IMU and ground truth, synthetic features along it),
     trifocal, with ``"smooth": true``; the report holds the real keyframes, updates ran, and
     the filter ends below the ATE of INS only on the same episode; with ``"smooth_passes": 1``
     the smoother's entry ends on the filter's own last estimate (an RTS pass does); an entry
     the smoother cannot use (loop updates) or with a bad number of passes is refused naming it."""
-    from jaxnav.pipeline import real_episode
+    from jaxnav.episodes.real import real_episode
 
     from .conftest import require_data
 

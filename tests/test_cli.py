@@ -62,7 +62,7 @@ def test_simulate_filter_monte_carlo(tmp_path):
     true noise) shows the file reached the filter.  The smoother's entry is there, and with
     ``--smooth-passes 1`` its final error is the filter's own (an RTS pass ends on the
     filter's last posterior; later passes re-run the filter)."""
-    from jaxnav.experiments import filter_noise
+    from jaxnav.episodes.simulated import filter_noise
     from jaxnav.noise_file import from_physical, write_noise_file
     from jaxnav.sim import get_preset
     from jaxnav.tune import NoiseParams

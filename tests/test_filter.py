@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxnav.episodes.simulated import filter_inputs, filter_noise, keyframe_truth
 from jaxnav.error_state import nav_error
-from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth
 from jaxnav.filter import run_filter
 from jaxnav.ins import run_ins
 from jaxnav.sim import simulate_run

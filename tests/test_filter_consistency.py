@@ -14,9 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxnav.episodes.simulated import filter_inputs, filter_noise, keyframe_truth
 from jaxnav.error_state import nav_error
-from jaxnav.experiments import filter_inputs, filter_noise, keyframe_truth, run_filter_seeds
 from jaxnav.filter import run_filter
+from jaxnav.monte_carlo import run_filter_seeds
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
 from jaxnav.stats import chi2_quantile, nees_band
 from jaxnav.types import FilterConfig

@@ -313,7 +313,7 @@ def test_inject_and_error_are_inverse_and_indelman_signs():
 def test_one_initial_covariance_for_simulation_and_real_runs():
     """``P0 = diag(σ²)`` from 15 σ (MATH.md §12.4), the simulator's and a real run's alike;
     a wrong number of σ is refused by name."""
-    from jaxnav.pipeline import real_initial_sigmas
+    from jaxnav.episodes.real import real_initial_sigmas
     from jaxnav.sim import get_preset
 
     sig = np.asarray(get_preset("paper-loop").initial_sigmas())

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from jaxnav.experiments import run_filter_seeds
+from jaxnav.monte_carlo import run_filter_seeds
 from jaxnav.sim import get_preset
 from jaxnav.stats import nees_band
 

@@ -30,7 +30,7 @@ GROUND = {"choices", "types", "rotations", "camera", "truth", "gravity", "error_
 #: the rooms that make data (readers, simulator, image front end): the ground floor and their own package only
 DATA_ROOMS = ("datasets", "sim", "vision")
 #: the results rooms: metrics and reports, which read Episodes and filter outputs, never readers
-RESULTS = ("metrics", "stats", "reports", "plots", "run_outputs")
+RESULTS = ("metrics", "stats", "reports", "plots", "results", "evaluate")
 
 
 def _modules() -> dict[str, tuple[ast.Module, str]]:
@@ -260,3 +260,15 @@ def test_benchmarks_and_notebooks_name_only_what_exists():
             if not hasattr(importlib.import_module(module), attr):
                 missing.append(f"{name}:{line}: {module}.{attr}")
     assert not missing, missing
+
+
+def test_the_episode_type_stands_above_no_builder():
+    """Issue 34 item 1: :class:`jaxnav.episodes.episode.Episode` is in a module that imports only
+    the ground floor, so that the builders (``episodes.simulated``, ``episodes.real``) and the
+    results that read an episode all import it, and it imports none of them."""
+    tree, _ = _modules()["jaxnav.episodes.episode"]
+    bad = [f"{mod}:{line}" for mod, _, line in _imports(tree) if _top(mod) not in GROUND]
+    assert not bad, bad
+    # and the builders of the wing are where the README's layout table says
+    assert {"jaxnav.episodes.simulated", "jaxnav.episodes.real", "jaxnav.episodes.load",
+            "jaxnav.episodes.keyframes", "jaxnav.episodes.features"} <= set(_modules())  # fmt: skip

@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxnav.episodes.simulated import filter_camera, filter_inputs, filter_noise, keyframe_truth
 from jaxnav.error_state import nav_error
-from jaxnav.experiments import filter_camera, filter_inputs, filter_noise, keyframe_truth
 from jaxnav.filter import run_filter, triplet_update
 from jaxnav.iekf import select
 from jaxnav.linearize import linearize_features

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxnav.anchors import anchor_slots, cross_update, keyframe_anchor_slots, no_anchors
-from jaxnav.experiments import filter_camera, keyframe_truth
+from jaxnav.episodes.simulated import filter_camera, keyframe_truth
 from jaxnav.filter import end_keyframe, propagate_anchors
 from jaxnav.iekf import Information, information_posterior, information_sums, prior_sqrt, whiten
 from jaxnav.linalg import psd_sqrt_checked
@@ -204,7 +204,7 @@ def loop_triplet():
     sch = w.schedule
     k = int(np.flatnonzero(np.asarray(sch.loop_valid) & (np.asarray(sch.kf_pass) > 0))[0])
     i1, i2 = (int(i) for i in np.asarray(sch.loop_idx)[k])
-    from jaxnav.experiments import filter_inputs
+    from jaxnav.episodes.simulated import filter_inputs
 
     fs = filter_inputs(w, arrays, run, "loop").schedule
     uv, mask = np.asarray(fs.loop_uv)[k], np.asarray(fs.loop_mask)[k]
@@ -425,7 +425,8 @@ def test_regate_at_the_first_iterate_recovers_a_run_that_lost_track():
     0.21 m), while an update whose gate keeps the majority is unchanged.  Both runs with the
     first-order loop update (``state_second_order=False``): the default's second-order term
     keeps this run on track by itself (docs/consistency.md, "Loop updates at a wide prior")."""
-    from jaxnav.experiments import filter_config, filter_noise, simulated_batch
+    from jaxnav.episodes.simulated import filter_noise, simulated_batch
+    from jaxnav.evaluate import filter_config
     from jaxnav.filter import run_filter
 
     cfg = get_preset("paper-loop")

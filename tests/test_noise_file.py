@@ -123,8 +123,8 @@ def test_a_noise_file_of_another_imu_is_named_in_the_notes(tmp_path):
     """A noise file tuned on one dataset's IMU, applied to another dataset's flight, runs but
     says so (a warning and a note in the run's provenance): the EuRoC-tuned densities are
     12× below the sFly IMU's, and that filter diverges (issue 35 note)."""
-    from jaxnav.pipeline import prepare
-    from jaxnav.run_data import load_dataset
+    from jaxnav.episodes.load import load_dataset
+    from jaxnav.episodes.real import prepare
 
     from .conftest import require_data
 

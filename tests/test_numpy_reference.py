@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from jaxnav.experiments import filter_inputs, filter_noise
+from jaxnav.episodes.simulated import filter_inputs, filter_noise
 from jaxnav.filter import run_filter
 from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
 from jaxnav.types import FilterConfig

@@ -16,10 +16,13 @@ import math
 import numpy as np
 import pytest
 
-from jaxnav import pipeline as pl
-from jaxnav import run_data, run_features, run_keyframes, run_outputs
 from jaxnav.cli import run as run_cli
-from jaxnav.run_outputs import summarize
+from jaxnav.episodes.features import centre_loop_finder
+from jaxnav.episodes.keyframes import default_keyframe_every
+from jaxnav.episodes.load import clean_imu, load_dataset
+from jaxnav.episodes.real import filter_inputs_from_sequence, prepare
+from jaxnav.evaluate import run_method
+from jaxnav.results import summarize, write_outputs
 from jaxnav.sim import along
 from jaxnav.truth import interpolate_truth
 from jaxnav.types import filter_camera_from
@@ -31,16 +34,16 @@ K, L, M = 96, 42, 48
 
 def _prep(dataset: str, path: str, seq=None, **kw):  # noqa: ANN001
     require_data()
-    seq, tracks = run_data.load_dataset(dataset, path) if seq is None else (seq, None)
+    seq, tracks = load_dataset(dataset, path) if seq is None else (seq, None)
     kw.setdefault("keyframe_every", 10 if dataset == "sfly" else 4)
-    return pl.prepare(dataset, seq, tracks=tracks, num_keyframes=K, pad_to=L, max_features=M, **kw)
+    return prepare(dataset, seq, tracks=tracks, num_keyframes=K, pad_to=L, max_features=M, **kw)
 
 
 @pytest.fixture(scope="module")
 def sfly_seq():
     """The shared 1LoopDown sequence (read once)."""
     require_data()
-    return run_data.load_dataset("sfly", "shared")[0]
+    return load_dataset("sfly", "shared")[0]
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +53,7 @@ def sfly(sfly_seq):
 
 @pytest.fixture(scope="module")
 def sfly_ins(sfly):
-    return pl.run_method(sfly, "ins", timing=False)
+    return run_method(sfly, "ins", timing=False)
 
 
 def _ate(prep, r) -> float:
@@ -169,7 +172,7 @@ def _ins_vs_run_ins(t, gyro, accel, kf_t, ref_t, ref_gyro, ref_accel, pad_to):
                     jnp.array([0.01, 0.02, -0.03]), jnp.array([1e-3, -2e-3, 5e-4]))  # fmt: skip
     noise = ImuNoise(0.01, 1e-3, 1e-3, 1e-5)
     cam = filter_camera_from(PinholeCamera(1.0, 1.0, 0.0, 0.0, 2, 2), np.eye(3), np.zeros(3))
-    inputs, iv, _ = pl.filter_inputs_from_sequence(seq, kf_t, sched, cam, np.eye(15) * 1e-4, nav0=nav0, pad_to=pad_to)
+    inputs, iv, _ = filter_inputs_from_sequence(seq, kf_t, sched, cam, np.eye(15) * 1e-4, nav0=nav0, pad_to=pad_to)
     assert len(set(iv.counts.tolist())) > 1 and (iv.dts == 0).any()  # really unequal, really padded
     out = run_filter(inputs, FilterConfig(method="ins"), FilterNoise(noise, jnp.asarray(1.0)))
     i0 = int(np.searchsorted(ref_t, kf_t[0]))
@@ -212,7 +215,7 @@ def test_clean_imu_drops_nan_and_duplicates_and_reports_gaps():
     g2 = np.insert(gyro, 100, gyro[99], axis=0)
     a2 = np.insert(accel, 100, accel[99], axis=0)
     g2[7, 1] = np.nan
-    tc, gc, ac, notes = run_data.clean_imu(t2, g2, a2, gap_factor=2.0)
+    tc, gc, ac, notes = clean_imu(t2, g2, a2, gap_factor=2.0)
     assert len(tc) == len(t) - 1 and np.all(np.diff(tc) > 0) and np.isfinite(gc).all()
     text = " ".join(notes)
     assert "NaN" in text and "duplicates" in text and "gaps" in text
@@ -229,7 +232,7 @@ def test_sfly_1loopdown_synthetic_trifocal_and_threeview_beat_ins(sfly, sfly_ins
     a filter that is lost (gate rejecting every feature after the 2 s hover near t = 10 s, as
     with a 5x smaller accelerometer noise: 6.3 m) fails, with margin for the realization."""
     ins = _ate(sfly, sfly_ins)
-    res = {m: pl.run_method(sfly, m, timing=(m == "trifocal"), max_timed=6) for m in ("threeview", "trifocal")}
+    res = {m: run_method(sfly, m, timing=(m == "trifocal"), max_timed=6) for m in ("threeview", "trifocal")}
     tri, tv = _ate(sfly, res["trifocal"]), _ate(sfly, res["threeview"])
     print(f"\n1LoopDown ATE: ins {ins:.3f} m, threeview {tv:.3f} m ({ins / tv:.1f}x), trifocal {tri:.3f} m "
           f"({ins / tri:.1f}x)")  # fmt: skip
@@ -243,13 +246,13 @@ def test_sfly_1loopdown_synthetic_trifocal_and_threeview_beat_ins(sfly, sfly_ins
 
 def test_whole_1loopdown_trifocal_below_epipolar(sfly_seq):
     """The paper's comparison on its own flight, whole (32 s, real IMU and Vicon, synthetic
-    downward camera; the start found by :func:`jaxnav.pipeline.prepare`): the trifocal filter's
+    downward camera; the start found by :func:`jaxnav.episodes.real.prepare`): the trifocal filter's
     ATE is below the epipolar one's.  Measured: trifocal 0.822 m, epipolar 1.615 m; with the
     joint NIS test read at the final Gauss-Newton linearization
     (``joint_test_statistic="final"``) trifocal was 1.699 m, above epipolar
     (docs/consistency.md, §9.10)."""
-    ep = pl.prepare("sfly", sfly_seq, features="synthetic", start=None)
-    ate = {m: _ate(ep, pl.run_method(ep, m, timing=False)) for m in ("epipolar", "trifocal")}
+    ep = prepare("sfly", sfly_seq, features="synthetic", start=None)
+    ate = {m: _ate(ep, run_method(ep, m, timing=False)) for m in ("epipolar", "trifocal")}
     print(f"\nwhole 1LoopDown ATE: {ate}")
     assert ate["trifocal"] < ate["epipolar"], ate
 
@@ -258,12 +261,12 @@ def test_vanishing_features_are_skipped_without_nan(sfly, sfly_ins, sfly_seq):
     """No features for 3 s (keyframes 8-11 s after the start): every triplet touching those
     keyframes is unscheduled, so the filter skips them (dof 0) and coasts on the INS; the
     output stays finite and, with updates before and after, far below INS only."""
-    prep = pl.prepare("sfly", sfly_seq, keyframe_every=10, num_keyframes=K, pad_to=L, max_features=M,
+    prep = prepare("sfly", sfly_seq, keyframe_every=10, num_keyframes=K, pad_to=L, max_features=M,
                       blackout=[(8.0, 11.0)])  # fmt: skip
     rel = prep.kf_t - prep.kf_t[0]
     dark = (rel >= 8.0) & (rel <= 11.0)
     assert prep.provenance["zero_feature_keyframes"] == dark.sum() > 10
-    r = pl.run_method(prep, "trifocal", timing=False)
+    r = run_method(prep, "trifocal", timing=False)
     hit = np.zeros(K, bool)
     for k in range(2, K):
         hit[k] = dark[k - 2 : k + 1].any()
@@ -282,11 +285,11 @@ def test_euroc_v101_synthetic_runs_finite_beats_ins_and_writes_outputs(tmp_path)
     measured; asserted 3x.  The outputs (report.json, TUM trajectories, figures) are written and hold
     no NaN."""
     prep = _prep("euroc", "V1_01", start=6.0)
-    res = {m: pl.run_method(prep, m, timing=(m == "trifocal"), max_timed=4) for m in ("ins", "trifocal")}
+    res = {m: run_method(prep, m, timing=(m == "trifocal"), max_timed=4) for m in ("ins", "trifocal")}
     ins, tri = _ate(prep, res["ins"]), _ate(prep, res["trifocal"])
     print(f"\nEuRoC V1_01 ATE: ins {ins:.3f} m, trifocal {tri:.3f} m ({ins / tri:.1f}x)")
     assert res["trifocal"].finite and tri < ins / 3
-    rep = run_outputs.write_outputs(tmp_path, prep, res)
+    rep = write_outputs(tmp_path, prep, res)
     on_disk = json.loads((tmp_path / "report.json").read_text())
     assert on_disk["methods"]["trifocal"]["ate_rmse_m"] == pytest.approx(tri)
     for key in ("ate_rmse_m", "ate_rmse_se3_m", "final_position_error_m", "update_time_ms_median",
@@ -306,7 +309,7 @@ def test_eqvio_real_tracks_run_finite_and_beat_ins():
     4x (the tracks carry real outliers and real pixel errors, hence the margin)."""
     prep = _prep("eqvio", "shared", features="tracks", start=5.0)
     assert prep.provenance["scheduled_sequential"] > K / 2
-    res = {m: pl.run_method(prep, m, timing=False) for m in ("ins", "trifocal")}
+    res = {m: run_method(prep, m, timing=False) for m in ("ins", "trifocal")}
     ins, tri = _ate(prep, res["ins"]), _ate(prep, res["trifocal"])
     print(f"\nEqVIO tracks ATE: ins {ins:.3f} m, trifocal {tri:.3f} m ({ins / tri:.1f}x)")
     assert res["trifocal"].finite and tri < ins / 4
@@ -389,7 +392,7 @@ def test_sfly_rendered_images_end_to_end_beat_ins(sfly, sfly_ins, sfly_seq, tmp_
     sch = prep.inputs.schedule
     do = np.asarray(sch.do_seq)
     n = np.asarray(sch.seq_mask).sum(axis=1)
-    r = pl.run_method(prep, "trifocal", timing=False)
+    r = run_method(prep, "trifocal", timing=False)
     ins, tri = _ate(sfly, sfly_ins), _ate(prep, r)
     print(f"\n1LoopDown rendered: {int(do.sum())}/{K - 2} triplets scheduled, matches per triplet "
           f"min {int(n[do].min()) if do.any() else 0} mean {n[do].mean():.1f}, updates ran {int(r.ran.sum())}, "
@@ -450,7 +453,7 @@ def eqvio_wrong_matches():
         uv, bad, dist = _wrong_matches(sch, 0.3, seed)
         out, a = run(sch._replace(seq_uv=jnp.asarray(uv)))
         runs.append((seed, out, a, bad, dist))
-    return prep, clean, _ate(prep, pl.run_method(prep, "ins", timing=False)), runs
+    return prep, clean, _ate(prep, run_method(prep, "ins", timing=False)), runs
 
 
 def test_eqvio_30pct_wrong_matches_are_gated_without_nan(eqvio_wrong_matches):
@@ -529,7 +532,7 @@ def test_centre_loop_finder_picks_overlapping_older_pairs():
     centres = np.stack([2 * np.cos(a), 2 * np.sin(a), np.full_like(a, 1.5)], axis=1)
     down = np.diag([1.0, -1.0, -1.0])  # camera z along n's -z
     R_nc = np.repeat(down[None], len(kf_t), axis=0)
-    find = run_features.centre_loop_finder(centres, R_nc, kf_t, min_age=10.0, interval=2.0, max_offset=0.35)
+    find = centre_loop_finder(centres, R_nc, kf_t, min_age=10.0, interval=2.0, max_offset=0.35)
     pairs = {k: find(k) for k in range(2, len(kf_t))}
     loops = {k: p for k, p in pairs.items() if p is not None}
     assert all(kf_t[k] >= 20.0 for k in loops)  # first-pass places are revisited after 20 s
@@ -549,7 +552,7 @@ def test_centre_loop_finder_picks_overlapping_older_pairs():
     side = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
     R_mixed = R_nc.copy()
     R_mixed[kf_t >= 20.0] = side
-    find = run_features.centre_loop_finder(centres, R_mixed, kf_t, min_age=10.0)
+    find = centre_loop_finder(centres, R_mixed, kf_t, min_age=10.0)
     assert all(find(k) is None for k in range(2, len(kf_t)))
 
 
@@ -559,7 +562,7 @@ def test_loop_triplets_need_a_config_that_keeps_keyframes():
     import jax
     import jax.numpy as jnp
 
-    from jaxnav.experiments import filter_inputs, filter_noise
+    from jaxnav.episodes.simulated import filter_inputs, filter_noise
     from jaxnav.filter import run_filter
     from jaxnav.sim import build_world, get_preset, simulate_run, world_arrays
     from jaxnav.types import FilterConfig
@@ -573,6 +576,10 @@ def test_loop_triplets_need_a_config_that_keeps_keyframes():
     bad = inputs._replace(schedule=sch._replace(do_loop=jnp.asarray(np.arange(sch.do_loop.shape[0]) == 3)))
     with pytest.raises(ValueError, match="do_loop.*updates = 'sequential'"):
         run_filter(bad, FilterConfig(), filter_noise(cfg))
+    # INS only makes no update: it runs on a loop schedule under any update mode (``jaxnav
+    # simulate --mode loop`` runs INS once, with the sequential configuration, on the loop inputs)
+    out = run_filter(bad, FilterConfig(method="ins"), filter_noise(cfg))
+    assert np.all(np.asarray(out.dof) == 0) and bool(np.all(np.asarray(out.finite)))
 
 
 def test_default_keyframe_spacing_follows_the_frame_times():
@@ -580,9 +587,9 @@ def test_default_keyframe_spacing_follows_the_frame_times():
     20 Hz, 2 at 10 Hz (a folder holding every second 20 Hz frame), and dropped frames do not
     move the median interval."""
     t = np.arange(0.0, 10.0, 0.05)
-    assert run_keyframes.default_keyframe_every(np.arange(0.0, 10.0, 0.02)) == 10
-    assert run_keyframes.default_keyframe_every(t) == 4
-    assert run_keyframes.default_keyframe_every(t[::2]) == 2
+    assert default_keyframe_every(np.arange(0.0, 10.0, 0.02)) == 10
+    assert default_keyframe_every(t) == 4
+    assert default_keyframe_every(t[::2]) == 2
     dropped = np.delete(t, np.arange(5, 200, 17))  # 6 % of the frames missing
-    assert run_keyframes.default_keyframe_every(dropped) == 4
-    assert run_keyframes.default_keyframe_every(np.array([1.0])) == 1
+    assert default_keyframe_every(dropped) == 4
+    assert default_keyframe_every(np.array([1.0])) == 1

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
+from jaxnav.episodes.simulated import filter_inputs, filter_noise, fresh_noise_key, keyframe_truth, simulate_once
 from jaxnav.error_state import nav_error
-from jaxnav.experiments import filter_inputs, filter_noise, fresh_noise_key, keyframe_truth, simulate_once
 from jaxnav.filter import run_filter
 from jaxnav.linearize import pose_offset, retract_pose
 from jaxnav.metrics import ate

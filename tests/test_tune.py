@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxnav.experiments import filter_noise, simulated_batch
+from jaxnav.episodes.simulated import filter_noise, simulated_batch
 from jaxnav.program_cache import _code_digest, persistent_jit
 from jaxnav.sim import get_preset
 from jaxnav.smooth import rts_pass

@@ -122,7 +122,7 @@ def test_tune_real_euroc_position_beats_the_datasheet_on_held_out_sequences(tmp_
     every training and held-out segment (V1_01, V2_02, MH_01) filtered with both.  Asserted:
     the tuned values give a lower ATE than the datasheet on the held-out segments in aggregate
     (geometric mean of the paired ratios < 1) and on most of them; ``noise.json`` is a valid
-    noise file that ``jaxnav.pipeline.prepare`` applies (its densities reach the filter) and
+    noise file that ``jaxnav.episodes.real.prepare`` applies (its densities reach the filter) and
     ``jaxnav run --noise`` refuses a broken one naming the field.  Measured 2026-12-15 with the
     benchmark script this replaces (same shapes): ratio 0.827, 5 of 5 held-out runs better."""
     require_data("euroc_imu_groundtruth")
@@ -147,7 +147,7 @@ def test_tune_real_euroc_position_beats_the_datasheet_on_held_out_sequences(tmp_
     model = read_noise_file(out / "noise.json")
     assert model.provenance["loss"] == "position" and model.provenance["data"][0] == "V1_02[0]"
     assert abs(model.rate_hz - 200.0) < 1.0 and model.pixel_sigma("synthetic") == 1.0
-    from jaxnav.pipeline import real_episode
+    from jaxnav.episodes.real import real_episode
 
     ep = real_episode("euroc", "V1_01", duration=2.0, noise_model=model)
     tuned = rep["tuned_noise"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxnav.choices import LOSSES
-from jaxnav.experiments import filter_noise, simulated_batch
+from jaxnav.episodes.simulated import filter_noise, simulated_batch
 from jaxnav.tune import NoiseParams
 from jaxnav.types import FilterConfig
 

@@ -14,7 +14,7 @@ import pytest
 
 from jaxnav.batch import run_many
 from jaxnav.discretize import TracedCorrelationTimeWarning
-from jaxnav.experiments import filter_inputs, filter_noise
+from jaxnav.episodes.simulated import filter_inputs, filter_noise
 from jaxnav.filter import run_filter, validate
 from jaxnav.sim import cached_world, get_preset, simulate_run
 from jaxnav.tune import NoiseParams, TuneConfig, filter_with, stack_inputs, tune

@@ -25,7 +25,7 @@ import jaxnav.vision.features as vfeatures
 from jaxnav.camera import PinholeCamera, undistort_radtan
 from jaxnav.constraints import trifocal_residual
 from jaxnav.datasets import read_euroc_asl
-from jaxnav.run_features import sequence_frames
+from jaxnav.episodes.features import sequence_frames
 from jaxnav.vision import (
     Features,
     Frame,

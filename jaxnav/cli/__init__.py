@@ -2,7 +2,7 @@
 
 * ``jaxnav simulate`` (:mod:`jaxnav.cli.simulate`): Monte Carlo studies of simulated presets;
 * ``jaxnav tune`` (:mod:`jaxnav.cli.tune`): gradient-based noise tuning through the whole filter;
-* ``jaxnav run`` (:mod:`jaxnav.cli.run`): real data (:mod:`jaxnav.pipeline`);
+* ``jaxnav run`` (:mod:`jaxnav.cli.run`): real data (:mod:`jaxnav.episodes.real`, :mod:`jaxnav.evaluate`);
 * ``jaxnav batch`` (:mod:`jaxnav.cli.batch`): many sequences of a manifest (:mod:`jaxnav.batch_manifest`).
 
 The CLI turns on float64 (the library itself never does).

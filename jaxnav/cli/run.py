@@ -95,9 +95,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``jaxnav run``: load, prepare, run every method, write report, trajectories, figures."""
     from datetime import datetime
 
-    from jaxnav.pipeline import prepare, run_pipeline
-    from jaxnav.run_data import load_dataset
-    from jaxnav.run_outputs import write_outputs
+    from jaxnav.episodes.load import load_dataset
+    from jaxnav.episodes.real import prepare
+    from jaxnav.evaluate import run_pipeline
+    from jaxnav.results import write_outputs
 
     cache = configure_jax(args)
     methods = METHODS if args.method == "all" else tuple(m.strip() for m in args.method.split(","))

@@ -50,7 +50,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     CSV and figures: one report schema, ``modes.<mode>.<method>``, whatever the methods."""
     cache = configure_jax(args)
     from jaxnav.choices import METHODS
-    from jaxnav.experiments import IDEAL, check_methods
+    from jaxnav.evaluate import IDEAL, check_methods
 
     cfg = preset(args.preset, args.duration)
     if args.runs < 1:
@@ -77,7 +77,7 @@ def _simulate_filter(  # noqa: ANN001
 ) -> int:
     """The Monte Carlo of ``jaxnav simulate``: report, CSV and figures."""
     from jaxnav import plots
-    from jaxnav.experiments import monte_carlo_filter
+    from jaxnav.monte_carlo import monte_carlo_filter
 
     noise, noise_report = None, {"source": "the simulation's own (the true noise of the preset)"}
     if getattr(args, "noise", None):

@@ -113,7 +113,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if args.paths:
         raise SystemExit(f"jaxnav: tune {args.target}: a preset takes no paths (datasets: {', '.join(DATASETS)})")
     cache = configure_jax(args)
-    from jaxnav.experiments import filter_config, filter_noise, run_filter_seeds, simulated_batch
+    from jaxnav.episodes.simulated import filter_noise, simulated_batch
+    from jaxnav.evaluate import filter_config
+    from jaxnav.monte_carlo import run_filter_seeds
     from jaxnav.tune import PHYSICAL_KEYS, NoiseParams, tune
 
     cfg = preset(args.target, args.duration if args.duration is not None else 20.0)
@@ -247,9 +249,9 @@ def cmd_tune_real(args: argparse.Namespace) -> int:
         start = None
     init = _read_init(args.init)
     cache = configure_jax(args)
-    from jaxnav.experiments import filter_config
+    from jaxnav.episodes.load import PipelineError
+    from jaxnav.evaluate import filter_config
     from jaxnav.noise_file import NoiseFileError, git_revision, write_noise_file
-    from jaxnav.run_data import PipelineError
     from jaxnav.tune import PHYSICAL_KEYS, tune
     from jaxnav.tune_real import (
         default_trainable,

@@ -3,7 +3,7 @@
 Example::
 
     seq = read_euroc_asl(folder)                          # jaxnav.datasets: a reader
-    frames = sequence_frames(seq)                         # jaxnav.run_features
+    frames = sequence_frames(seq)                         # jaxnav.episodes.features
     camera = seq.camera
     fe = FrontEnd(FrontEndConfig(), camera, dataset="euroc_V1_01_easy_micro")
     tri = fe.triplets(frames[0], frames[5], frames[10])   # uv (M, 3, 2) undistorted pixels

@@ -1,6 +1,6 @@
 """Image features for ``jaxnav run``: EuRoC cam0 images and rendered sFly views through the
 front end (:class:`jaxnav.vision.FrontEnd`), and the loop-pair oracle by revisit of the true
-camera pose (:func:`centre_loop_finder`).  Used by :func:`jaxnav.pipeline.prepare`."""
+camera pose (:func:`centre_loop_finder`).  Used by :func:`jaxnav.episodes.real.prepare`."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxnav.choices import FRONTENDS
-from jaxnav.run_data import PipelineError, no_calibration_message
+from jaxnav.episodes.load import PipelineError, no_calibration_message
 
 
 def centre_loop_finder(

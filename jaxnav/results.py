@@ -1,4 +1,5 @@
-"""What ``jaxnav run`` writes: ``report.json`` (:func:`report_dict`), one TUM trajectory per
+"""What ``jaxnav run`` and ``jaxnav batch`` report of a method run on an episode (:class:`MethodResult`,
+:func:`summarize`), and what ``jaxnav run`` writes: ``report.json`` (:func:`report_dict`), one TUM trajectory per
 method, and the figures of the paper's Figures 5-7 (:func:`plot_figures`)."""
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import numpy as np
 from jaxnav.reports import write_report
 
 if TYPE_CHECKING:
-    from jaxnav.episode import Episode
+    from jaxnav.episodes.episode import Episode
     from jaxnav.filter import FilterOutput
     from jaxnav.smooth import SmoothedOutput
 
@@ -41,7 +42,7 @@ class MethodResult:
 
 def report_dict(ep: Episode, results: dict[str, MethodResult], extra: dict | None = None) -> dict:
     """The content of ``report.json``: the episode's provenance (dataset, sequence, features
-    and the choices of :func:`jaxnav.pipeline.prepare`), its keyframe span and noise, ``extra``
+    and the choices of :func:`jaxnav.episodes.real.prepare`), its keyframe span and noise, ``extra``
     (e.g. the compilation cache) and one entry per method (:func:`summarize`)."""
     from jaxnav.types import ImuNoise
 

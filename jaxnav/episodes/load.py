@@ -1,7 +1,7 @@
 """Real-data input of ``jaxnav run``: reading a dataset (:func:`load_dataset`), the error
 for unusable input (:class:`PipelineError`), and the IMU between keyframes (cleaning, and
-splitting exactly at the keyframe times: :func:`clean_imu`, :func:`imu_intervals`).
-Re-exported by :mod:`jaxnav.pipeline`."""
+splitting exactly at the keyframe times: :func:`clean_imu`, :func:`imu_intervals`); the first
+room of :func:`jaxnav.episodes.real.prepare`."""
 
 from __future__ import annotations
 

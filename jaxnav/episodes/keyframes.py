@@ -1,13 +1,13 @@
 """Keyframes and per-source defaults of ``jaxnav run``: the camera times, which of them are
 keyframes (:data:`KEYFRAME_SPACING_S` apart from the listed frame times), the motion onset
 a run starts from, fault-injection blackouts, and the default slots and image noise per
-feature source.  Used by :func:`jaxnav.pipeline.prepare`."""
+feature source.  Used by :func:`jaxnav.episodes.real.prepare`."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from jaxnav.run_data import PipelineError
+from jaxnav.episodes.load import PipelineError
 
 KEYFRAME_SPACING_S = 0.2  # default keyframe spacing (the paper's 5 Hz), s
 

@@ -5,13 +5,13 @@ covariance, IMU, camera, schedule of triplets), its :class:`~jaxnav.types.Filter
 truth at the keyframes (interpolated once, where the source has it) and where it came from.
 Two builders make one, each in the wing of its source (this module imports neither):
 
-* :func:`jaxnav.experiments.simulated_episode`: a preset of :mod:`jaxnav.sim`, one seed (the
+* :func:`jaxnav.episodes.simulated.simulated_episode`: a preset of :mod:`jaxnav.sim`, one seed (the
   truth is exact);
-* :func:`jaxnav.pipeline.real_episode`: a real dataset read and prepared by
-  :func:`jaxnav.pipeline.prepare` (real IMU and ground truth; synthetic features along the
+* :func:`jaxnav.episodes.real.real_episode`: a real dataset read and prepared by
+  :func:`jaxnav.episodes.real.prepare` (real IMU and ground truth; synthetic features along the
   real trajectory, real tracks or real images), which returns an :class:`Episode` itself.
 
-``jaxnav run`` filters the episode that :func:`jaxnav.pipeline.prepare` builds (its report,
+``jaxnav run`` filters the episode that :func:`jaxnav.episodes.real.prepare` builds (its report,
 trajectories and figures read nothing else), and ``jaxnav batch`` builds its manifest entries
 through these two builders (simulated ``"preset"`` entries and real ``"dataset"`` entries alike).
 """
@@ -41,7 +41,7 @@ class Episode:
         provenance: what built it and how: ``source`` (``"simulated"`` or ``"real"``),
             ``updates`` (the triplets scheduled: ``"sequential"``, ``"loop"`` or ``"both"``);
             simulated: ``preset``, ``seed``; real: ``dataset``, ``sequence``, ``features`` and
-            the choices :func:`jaxnav.pipeline.prepare` made (keyframe spacing, pixel σ, slots,
+            the choices :func:`jaxnav.episodes.real.prepare` made (keyframe spacing, pixel σ, slots,
             front end, scheduled and skipped triplets); ``jaxnav run`` writes them into its
             report.
         notes: what the reader and the preparation found or chose (dropped IMU rows, gaps,

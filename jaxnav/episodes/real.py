@@ -1,4 +1,5 @@
-"""``jaxnav run``: the vision-aided filter on a real sequence (real IMU, real ground truth).
+"""The :class:`~jaxnav.episodes.episode.Episode` of a real sequence (real IMU, real ground truth):
+``jaxnav run``'s data preparation.
 
 Data sources and features (``--features``):
 
@@ -20,9 +21,10 @@ listed camera frames (default: the count closest to :data:`KEYFRAME_SPACING_S` a
 median interval of the listed frame times, so a folder with every second frame or with
 dropped frames gets the same spacing); the real IMU between keyframes is split exactly at
 the keyframe times and padded with ``dt = 0`` steps to a common length (:func:`imu_intervals`).  Every method runs
-on the same inputs; :func:`run_pipeline` returns the per-method results and
-:func:`write_outputs` writes ``report.json``, one TUM trajectory per method and the figures
-(matched features, update time and position error per update, as the paper's Figures 5-7).
+on the same inputs (:func:`jaxnav.evaluate.run_pipeline`), and
+:func:`jaxnav.results.write_outputs` writes ``report.json``, one TUM trajectory per method and
+the figures (matched features, update time and position error per update, as the paper's
+Figures 5-7).
 
 Choices (documented here because the datasets do not fix them):
 
@@ -42,39 +44,25 @@ Choices (documented here because the datasets do not fix them):
   lost), gyro 0.005 rad/s/√Hz, bias walks 0.02 m/s³/√Hz and 1e-4 rad/s²/√Hz; all times
   ``imu_noise_scale``.
 * **Image noise and slots**: ``pixel_sigma`` is both the synthetic noise and the filter's
-  model (:func:`jaxnav.run_keyframes.default_pixel_sigma`: 1 px synthetic and rendered, 1.5 px
+  model (:func:`jaxnav.episodes.keyframes.default_pixel_sigma`: 1 px synthetic and rendered, 1.5 px
   real tracks and descriptor images, 0.3 px KLT images); ``max_features`` 150 for images, 48
-  otherwise (:func:`jaxnav.run_keyframes.default_max_features`).  Keyframe choice and these
-  defaults live in :mod:`jaxnav.run_keyframes`.
-* **Update time** (:func:`time_updates`): wall-clock time of one compiled triplet update of
-  the filter (``jaxnav.filter.triplet_update``: residuals and autodiff Jacobians over the
-  ``M`` feature slots, χ² gating, the iterated implicit-EKF update, Joseph form, injection),
-  jitted on its own and called once per scheduled keyframe after a warm-up call, with
-  ``block_until_ready``; it excludes the IMU propagation and includes Python dispatch.
-  With static shapes its cost depends on the slot count ``M``, not on how many slots are
-  valid.
+  otherwise (:func:`jaxnav.episodes.keyframes.default_max_features`).  Keyframe choice and these
+  defaults live in :mod:`jaxnav.episodes.keyframes`.
 """
 
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from jaxnav.choices import DATASETS, FEATURES, METHODS
-from jaxnav.episode import Episode
-from jaxnav.run_data import (
-    PipelineError,
-    clean_imu,
-    imu_intervals,
-    no_calibration_message,
-)
-from jaxnav.run_features import centre_loop_finder, image_triplets, rendered_triplets
-from jaxnav.run_keyframes import (
+from jaxnav.choices import DATASETS, FEATURES
+from jaxnav.episodes.episode import Episode
+from jaxnav.episodes.features import centre_loop_finder, image_triplets, rendered_triplets
+from jaxnav.episodes.keyframes import (
     blackout_mask,
     camera_times,
     default_keyframe_every,
@@ -83,7 +71,12 @@ from jaxnav.run_keyframes import (
     motion_onset,
     select_keyframes,
 )
-from jaxnav.run_outputs import MethodResult, summarize
+from jaxnav.episodes.load import (
+    PipelineError,
+    clean_imu,
+    imu_intervals,
+    no_calibration_message,
+)
 from jaxnav.types import filter_camera_from
 
 if TYPE_CHECKING:
@@ -196,7 +189,7 @@ def prepare(
     loop_min_age: float = 10.0, cache_dir: str | Path | None = None, progress=None,  # noqa: ANN001
     noise_model: NoiseModel | None = None,
 ) -> Episode:  # fmt: skip
-    """The :class:`~jaxnav.episode.Episode` of one real sequence: keyframes, features,
+    """The :class:`~jaxnav.episodes.episode.Episode` of one real sequence: keyframes, features,
     schedule, filter inputs and noise, the ground truth at the keyframes (interpolated once,
     :func:`jaxnav.truth.interpolate_truth`; the initial state is its first row) and what
     was chosen (``provenance``, ``notes``); see the module docstring.
@@ -344,9 +337,9 @@ def prepare(
         noise_source = f"file {noise_model.source}" if noise_model.source else "noise model"
     else:
         noise = FilterNoise(sequence_noise(seq, scale=imu_noise_scale), jnp.asarray(float(sigma)))
-        noise_source = "dataset sensor figures" if seq.imu_noise is not None else "jaxnav.pipeline defaults"
+        noise_source = "dataset sensor figures" if seq.imu_noise is not None else "jaxnav.episodes.real defaults"
     if seq.imu_noise is None and noise_model is None:
-        notes.append("IMU noise: no sensor figures in the dataset; jaxnav.pipeline defaults used")
+        notes.append("IMU noise: no sensor figures in the dataset; jaxnav.episodes.real defaults used")
     extra["noise"] = {
         "source": noise_source, "imu_noise_scale": float(imu_noise_scale),
         "pixel_sigma_source": "--pixel-sigma" if pixel_sigma is not None else noise_source,
@@ -368,159 +361,17 @@ def prepare(
 # ---- running ---------------------------------------------------------------------------------
 
 
-def _config(method: str, updates: str = "sequential", **kw: object):  # noqa: ANN202
-    from jaxnav.filter import FilterConfig
-
-    return FilterConfig(method=method, updates=updates, **kw)  # type: ignore[arg-type]
-
-
-_UPDATE_FNS: dict = {}
-
-
-def _update_fn(cfg):  # noqa: ANN001, ANN202
-    import jax
-
-    from jaxnav.filter import triplet_update
-
-    if cfg not in _UPDATE_FNS:
-        _UPDATE_FNS[cfg] = jax.jit(lambda *a: triplet_update(cfg, *a))
-    return _UPDATE_FNS[cfg]
-
-
-def time_updates(ep: Episode, cfg, out, *, max_updates: int | None = None) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
-    """Wall time (ms) of each scheduled sequential update, alone (module docstring).
-
-    The update (:func:`jaxnav.filter.triplet_update`, the filter's own) is evaluated at the
-    filter's prior state at that keyframe (``nav_prior``) with the stored keyframe poses and a
-    joint prior built from the keyframe covariances, so its inputs are realistic; its cost
-    does not depend on the values.  Returns ``(ms (U,), keyframes (U,))``.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    if cfg.method == "ins":
-        return np.zeros(0), np.zeros(0, np.int64)
-    sched = ep.inputs.schedule
-    ks = np.nonzero(np.asarray(sched.do_seq))[0]
-    if max_updates is not None:
-        ks = ks[:max_updates]
-    if len(ks) == 0:
-        return np.zeros(0), np.zeros(0, np.int64)
-    from scipy.linalg import block_diag
-
-    f = _update_fn(cfg)
-    # each update's arguments are gathered in NumPy and moved in one device_put (eager jnp ops
-    # would each load a program: jaxnav.program_cache.on_host)
-    P, p_kf, C_kf = np.asarray(out.P), np.asarray(out.nav.p), np.asarray(out.nav.C)
-    nav_prior = jax.tree.map(np.asarray, out.nav_prior)
-    uv, mask, idx = np.asarray(sched.seq_uv), np.asarray(sched.seq_mask), np.asarray(sched.seq_idx)
-    sigma = jnp.asarray(ep.noise.pixel_sigma)
-    pose = np.ix_([0, 1, 2, 6, 7, 8], [0, 1, 2, 6, 7, 8])
-
-    def args(k: int) -> tuple:
-        i1, i2 = (int(x) for x in idx[k])
-        joint = block_diag(P[k - 1], P[i2][pose], P[i1][pose])
-        nav = jax.tree.map(lambda a: a[k], nav_prior)
-        host = (nav, joint, p_kf[[i1, i2]], C_kf[[i1, i2]], uv[k], mask[k])
-        return (ep.inputs.camera, sigma, *jax.device_put(host))
-
-    jax.block_until_ready(f(*args(int(ks[0]))))  # compile and warm up
-    jax.block_until_ready(f(*args(int(ks[0]))))
-    ms = []
-    for k in ks:
-        a = args(int(k))
-        jax.block_until_ready(a)
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*a))
-        ms.append((time.perf_counter() - t0) * 1e3)
-    return np.asarray(ms), ks
-
-
-def run_method(
-    ep: Episode,
-    method: str,
-    *,
-    timing: bool = True,
-    max_timed: int | None = None,
-    config: dict | None = None,
-    smooth: bool = False,
-    smooth_passes: int | None = None,
-    progress=None,  # noqa: ANN001
-) -> MethodResult:
-    """Run one method on prepared inputs (and time its updates, see :func:`time_updates`);
-    ``config``: further :class:`~jaxnav.types.FilterConfig` fields (e.g. the linearization);
-    ``smooth``: also smooth the keyframe states (:func:`jaxnav.smooth.smooth_iterated`,
-    sequential updates only) in ``smooth_passes`` passes (``None``:
-    :data:`jaxnav.smooth.SMOOTH_PASSES`); ``progress``: called with the smoother's lines."""
-    import jax
-
-    from jaxnav.filter import run_filter
-
-    cfg = _config(method, ep.updates, **{**(config or {}), **({"smoother_tape": True} if smooth else {})})
-    if smooth:
-        from jaxnav.smooth import check_smoothable
-
-        check_smoothable(cfg, None)
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(run_filter(ep.inputs, cfg, ep.noise))
-    run_s = time.perf_counter() - t0
-    smoothed = history = None
-    if smooth:
-        from jaxnav.smooth import SMOOTH_PASSES, smooth_iterated
-
-        passes = SMOOTH_PASSES if smooth_passes is None else smooth_passes
-        smoothed, _, history = smooth_iterated(ep.inputs, cfg, ep.noise, passes, out=out, progress=progress)
-    p = np.asarray(out.nav.p)
-    C = np.asarray(out.nav.C)
-    err = np.linalg.norm(p - ep.truth_p, axis=1)
-    err = np.where(ep.truth_valid, err, np.nan)
-    dof = np.asarray(out.dof)
-    ran = np.asarray((dof > 0).any(axis=1))
-    sched = ep.inputs.schedule
-    handed = np.asarray(sched.seq_mask).sum(1) * np.asarray(sched.do_seq) + np.asarray(sched.loop_mask).sum(
-        1
-    ) * np.asarray(sched.do_loop)
-    feats = np.where(ran, handed, 0) if method != "ins" else np.zeros(len(p), np.int64)
-    used = np.asarray(out.used).sum(axis=1)
-    ms, ks = time_updates(ep, cfg, out, max_updates=max_timed) if timing else (np.zeros(0), np.zeros(0, np.int64))
-    finite = bool(np.all(np.asarray(out.finite))) and bool(np.all(np.isfinite(p)))
-    err_s = None
-    if smoothed is not None:
-        err_s = np.where(ep.truth_valid, np.linalg.norm(np.asarray(smoothed.nav.p) - ep.truth_p, axis=1), np.nan)
-    return MethodResult(method, out, p, C, err, feats, used, ran, ms, ks, run_s, finite, smoothed, err_s, history)
-
-
-def run_pipeline(ep: Episode, methods: tuple[str, ...] = METHODS, *, timing: bool = True,
-                 progress=None, smooth: bool = False, smooth_passes: int | None = None,
-                 ) -> dict[str, MethodResult]:  # noqa: ANN001  # fmt: skip
-    """Every method on the same inputs (``smooth``: and the keyframe smoother after each, in
-    ``smooth_passes`` passes, :func:`run_method`)."""
-    say = progress or (lambda msg: None)
-    res = {}
-    for m in methods:
-        if m not in METHODS:
-            raise PipelineError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
-        t0 = time.perf_counter()
-        res[m] = run_method(ep, m, timing=timing, smooth=smooth, smooth_passes=smooth_passes, progress=progress)
-        e = summarize(ep, res[m])
-        ate_s = "n/a" if e["ate_rmse_m"] is None else f"{e['ate_rmse_m']:.3f} m"
-        sm = e.get("smoothed", {}).get("ate_rmse_m")
-        sm_s = "" if sm is None else f", smoothed {sm:.3f} m"
-        say(f"{m}: ATE {ate_s}{sm_s}, {e['updates']} updates ({time.perf_counter() - t0:.1f} s)")
-    return res
-
-
 def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_kw: Any) -> Episode:
     """Load ``dataset`` (``euroc``, ``tumvi``, ``sfly`` or ``eqvio``) at ``path`` (a folder or
     file, or ``shared``/a shared sequence name) and prepare it with
-    :func:`jaxnav.pipeline.prepare` (``prepare_kw``: ``features``, ``duration``, ``start``,
+    :func:`jaxnav.episodes.real.prepare` (``prepare_kw``: ``features``, ``duration``, ``start``,
     ``updates``, ``imu_noise_scale``, ...), on ``jaxnav run``'s defaults: ``start`` 0.25 s
     before the motion onset (``None``; a number is seconds after the beginning), features
     synthetic (EqVIO: its tracks); ``provenance["path"]`` is ``path``.  Raises
-    :class:`jaxnav.run_data.PipelineError` naming the file or field for unusable input."""
+    :class:`jaxnav.episodes.load.PipelineError` naming the file or field for unusable input."""
     from dataclasses import replace
 
-    from jaxnav.run_data import load_dataset
+    from jaxnav.episodes.load import load_dataset
 
     prepare_kw.setdefault("start", None)
     prepare_kw.setdefault("features", "tracks" if dataset == "eqvio" else "synthetic")
@@ -531,14 +382,12 @@ def real_episode(dataset: str, path: str, *, name: str | None = None, **prepare_
 
 
 __all__ = [
-    "real_episode",
     "filter_inputs_from_sequence",
-    "real_initial_sigmas",
+    "imu_rate_hz",
     "initial_state",
     "nav_state_at",
     "prepare",
-    "run_method",
-    "run_pipeline",
+    "real_episode",
+    "real_initial_sigmas",
     "sequence_noise",
-    "time_updates",
 ]
