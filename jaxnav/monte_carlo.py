@@ -349,7 +349,9 @@ def monte_carlo_filter(
     loads the others' from the shared compilation cache, instead of every worker compiling
     the same programs at the same time (README, issue 15's table: ``jaxnav simulate`` cold).
     With a persistent compilation cache, the programs every worker runs first (simulator,
-    keyframe truth, INS only) are run once here while the workers start.
+    keyframe truth, INS only) are run once here while the workers start.  The chunks' statistics
+    are summed in chunk order, whichever worker finishes first, so a study prints the same
+    digits on every run (before, the last digit of a mean moved with the finishing order).
     """
     seeds = np.asarray(seeds, dtype=np.int64)
     if len(seeds) < 1:
@@ -359,13 +361,19 @@ def monte_carlo_filter(
     total: dict[tuple[str, str], FilterStats] = {(m, meth): FilterStats() for m in modes for meth in methods}
     done = 0
 
-    def fold(res: dict[tuple[str, str], FilterStats], n: int) -> None:
-        nonlocal done
+    def merge(res: dict[tuple[str, str], FilterStats]) -> None:
         for key, st in res.items():
             total[key].merge(st)
+
+    def count(n: int) -> None:
+        nonlocal done
         done += n
         if progress is not None:
             progress(done, len(seeds))
+
+    def fold(res: dict[tuple[str, str], FilterStats], n: int) -> None:
+        merge(res)
+        count(n)
 
     if workers <= 1:
         for c in chunks:
@@ -380,7 +388,7 @@ def monte_carlo_filter(
         # share of the configurations, and it loads the others' from the shared cache later
         n = len(modes) * sum(m != "ins" for m in methods)  # the configurations run_filter_seeds rotates
         futs = {pool.submit(_worker, (cfg, c, methods, modes, independent_noise, batched, i * n // workers, smooth,
-                                      smooth_passes, noise)): len(c)
+                                      smooth_passes, noise)): (i, len(c))
                 for i, c in enumerate(chunks)}  # fmt: skip
         if getattr(jax.config, "jax_compilation_cache_dir", None):  # a persistent cache in this process
             # while the workers start (spawn, imports, the world), this process runs what every
@@ -390,8 +398,13 @@ def monte_carlo_filter(
             warm = ("ins",) if "ins" in methods and not batched else ()
             run_filter_seeds(cfg, seeds[:1], warm, modes[:1], independent_noise=independent_noise, batched=batched,
                              noise=noise)  # fmt: skip
-        for fut in cf.as_completed(futs):
-            fold(fut.result(), futs[fut])
+        done_chunks: dict[int, dict[tuple[str, str], FilterStats]] = {}
+        for fut in cf.as_completed(futs):  # progress as chunks finish ...
+            i, n_runs = futs[fut]
+            done_chunks[i] = fut.result()
+            count(n_runs)
+    for i in sorted(done_chunks):  # ... and the sums in chunk order: the same digits on every run
+        merge(done_chunks[i])
     return total
 
 
