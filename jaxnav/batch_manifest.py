@@ -415,7 +415,7 @@ def _run_manifest(
     where = (
         f"{pool.workers} worker processes" if pool else f"{jax.device_count()} device(s) ({jax.devices()[0].platform})"
     )
-    say(f"[jaxnav] batch: {n_total} sequences, {len(reports)} already done, {len(todo)} to run on "
+    say(f"batch: {n_total} sequences, {len(reports)} already done, {len(todo)} to run on "
         f"{where}, batches of up to {bs}")  # fmt: skip
     t0 = time.perf_counter()
     done = len(reports)
@@ -431,7 +431,7 @@ def _run_manifest(
             write_report(report_path(out, s.name), rep)
             reports[s.name] = (rep, "done")
             done += 1
-            say(f"[jaxnav] [{done}/{n_total}] {s.name}: ATE {_fmt(rep['ate_rmse_m'], 3)} m, "
+            say(f"[{done}/{n_total}] {s.name}: ATE {_fmt(rep['ate_rmse_m'], 3)} m, "
                 f"{rep['keyframes']} keyframes, {dt:.2f} s")  # fmt: skip
 
     # load lazily: a batch runs as soon as `bs` sequences of one kind (config, shapes,
@@ -448,5 +448,5 @@ def _run_manifest(
             flush(group)
     rows = [_summary_row(*reports[e["name"]]) for e in entries]
     write_summary(out, rows)
-    say(f"[jaxnav] wrote {out / 'summary.csv'} and {out / 'summary.md'} ({time.perf_counter() - t0:.1f} s)")
+    say(f"wrote {out / 'summary.csv'} and {out / 'summary.md'} ({time.perf_counter() - t0:.1f} s)")
     return rows

@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from jaxnav.cli.common import add_cache_argument, configure_jax
+from jaxnav.cli.common import add_cache_argument, configure_jax, say
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -53,7 +53,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
         for e in entries:  # fail on unsupported entries before anything runs
             if "dataset" in e and e["dataset"] not in registered_datasets():
                 load_sequence(e)
-        run_manifest(entries, out, batch_size=args.batch_size, workers=workers)
+        run_manifest(entries, out, batch_size=args.batch_size, workers=workers, progress=say)
     except (ValueError, TypeError) as e:
         raise SystemExit(f"jaxnav: {e}") from None
     sys.stdout.flush()

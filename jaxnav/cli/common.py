@@ -1,9 +1,11 @@
 """Helpers shared by the ``jaxnav`` commands: JAX set-up, the output folder rule, presets,
-tables."""
+and what a command prints (its ``[jaxnav]`` lines and tables)."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import sys
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +51,20 @@ def prepare_out(out: Path, force: bool) -> None:
             "to overwrite the files jaxnav writes there"
         )
     out.mkdir(parents=True, exist_ok=True)
+
+
+def say(msg: str, *, warning: bool = False) -> None:
+    """One line of a command's output: ``[jaxnav] msg`` on stdout, flushed at once (progress
+    of long work must show as it happens); ``warning``: ``[jaxnav] warning: msg`` on stderr."""
+    if warning:
+        print(f"[jaxnav] warning: {msg}", file=sys.stderr, flush=True)
+    else:
+        print(f"[jaxnav] {msg}", flush=True)
+
+
+def timed_say(t0: float) -> Callable[[str], None]:
+    """:func:`say` with the seconds since ``t0`` (``time.perf_counter()``) after each line."""
+    return lambda msg: say(f"{msg} ({time.perf_counter() - t0:.1f} s)")
 
 
 def print_table(rows: Sequence[Sequence[str]]) -> None:

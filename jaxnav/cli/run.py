@@ -4,12 +4,19 @@ the report, trajectories and figures)."""
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 from jaxnav.choices import DATASETS, FEATURES, FRONTENDS, METHODS
-from jaxnav.cli.common import add_cache_argument, configure_jax, prepare_out, print_table, smooth_passes_arg
+from jaxnav.cli.common import (
+    add_cache_argument,
+    configure_jax,
+    prepare_out,
+    print_table,
+    say,
+    smooth_passes_arg,
+    timed_say,
+)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -127,9 +134,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if start < 0:
             raise SystemExit("jaxnav: --start must not be negative")
     t0 = time.perf_counter()
-
-    def say(msg: str) -> None:
-        print(f"[jaxnav] {msg} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    progress = timed_say(t0)
 
     noise_model = None
     if args.noise is not None:
@@ -142,24 +147,24 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         seq, tracks = load_dataset(args.dataset, args.path, drop_bad_rows=args.drop_bad_rows,
                                    groundtruth=args.groundtruth)  # fmt: skip
-        say(f"read {args.dataset} {seq.name}: {len(seq)} IMU samples over {seq.duration:.1f} s")
+        progress(f"read {args.dataset} {seq.name}: {len(seq)} IMU samples over {seq.duration:.1f} s")
         out = Path(args.out) if args.out else Path("runs") / f"run-{args.dataset}-{datetime.now():%Y%m%d-%H%M%S}"
         prepare_out(out, args.force)
         ep = prepare(
             args.dataset, seq, features=features, tracks=tracks, start=start, duration=args.duration,
             keyframe_every=args.keyframe_every, max_features=args.max_features, pixel_sigma=args.pixel_sigma,
-            seed=args.seed, updates=args.updates, imu_noise_scale=args.imu_noise_scale, progress=say,
+            seed=args.seed, updates=args.updates, imu_noise_scale=args.imu_noise_scale, progress=progress,
             frontend=args.frontend, loop_min_age=args.loop_min_age, noise_model=noise_model,
         )  # fmt: skip
     except (ValueError, OSError) as e:  # PipelineError, the readers' DataError, a missing file
         raise SystemExit(f"jaxnav: {e}") from None
     for n in ep.notes:
         if n.startswith("IMU:") or "dropped" in n:
-            print(f"[jaxnav] note: {n}", flush=True)
+            say(f"note: {n}")
     sk = ep.provenance.get("skipped_triplets", {})
     if sk:
-        print(f"[jaxnav] triplets not scheduled: {sk}", flush=True)
-    results = run_pipeline(ep, methods, timing=not args.no_timing, progress=say, smooth=args.smooth,
+        say(f"triplets not scheduled: {sk}")
+    results = run_pipeline(ep, methods, timing=not args.no_timing, progress=progress, smooth=args.smooth,
                            smooth_passes=args.smooth_passes)  # fmt: skip
     bad = [m for m, r in results.items() if not r.finite]
     rep = write_outputs(out, ep, results, {"path": str(args.path), "compile_cache_dir": cache})
@@ -167,8 +172,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         resp = entry.get("joint_test_responses", {})
         if any(resp.values()):
             n_inf, n_skip = resp.get("inflated", 0), resp.get("skipped", 0)
-            print(f"[jaxnav] {m}: {n_inf} update(s) failed the joint NIS test and had their image noise inflated, "
-                  f"{n_skip} were skipped (FilterConfig.on_inconsistent)", flush=True)  # fmt: skip
+            say(f"{m}: {n_inf} update(s) failed the joint NIS test and had their image noise inflated, "
+                f"{n_skip} were skipped (FilterConfig.on_inconsistent)")
     rows = [("method", "ATE [m]", "ATE SE3 [m]", "final [m]", "features", "update ms")]
     for m, entry in rep["methods"].items():
         f = lambda x, d=3: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
@@ -180,8 +185,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                          "", ""))  # fmt: skip
     print()
     print_table(rows)
-    print(f"\n[jaxnav] wrote {out}/report.json, trajectory_*.tum and figures ({time.perf_counter() - t0:.1f} s)")
+    print()
+    timed_say(t0)(f"wrote {out}/report.json, trajectory_*.tum and figures")
     if bad:
-        print(f"[jaxnav] warning: non-finite output for {', '.join(bad)} (no trajectory written)", file=sys.stderr)
+        say(f"non-finite output for {', '.join(bad)} (no trajectory written)", warning=True)
         return 1
     return 0

@@ -20,7 +20,9 @@ from jaxnav.cli.common import (
     preset,
     preset_names,
     print_table,
+    say,
     smooth_passes_arg,
+    timed_say,
 )
 from jaxnav.reports import write_report
 
@@ -98,14 +100,14 @@ def _simulate_filter(  # noqa: ANN001
     pool = WorkerPool(args.workers) if args.workers > 1 else None
     world = build_world(cfg)
     sch = world.schedule
-    print(f"[jaxnav] world '{cfg.name}': {cfg.duration:g} s, {len(sch.kf_t)} keyframes, "
-          f"{int(sch.seq_valid.sum())} sequential and {int(sch.loop_valid.sum())} loop triplets; "
-          f"{args.runs} runs of {', '.join(methods)} in {'/'.join(modes)} mode on {args.workers} worker(s) "
-          "(the workers share compiled programs through the cache)", flush=True)  # fmt: skip
+    say(f"world '{cfg.name}': {cfg.duration:g} s, {len(sch.kf_t)} keyframes, "
+        f"{int(sch.seq_valid.sum())} sequential and {int(sch.loop_valid.sum())} loop triplets; "
+        f"{args.runs} runs of {', '.join(methods)} in {'/'.join(modes)} mode on {args.workers} worker(s) "
+        "(the workers share compiled programs through the cache)")
     t1 = time.perf_counter()
 
     def progress(done: int, total: int) -> None:
-        print(f"[jaxnav] runs {done}/{total}  ({time.perf_counter() - t1:.1f} s)", flush=True)
+        say(f"runs {done}/{total}  ({time.perf_counter() - t1:.1f} s)")
 
     seeds = np.arange(args.seed, args.seed + args.runs)
     smooth = bool(getattr(args, "smooth", False))
@@ -186,7 +188,8 @@ def _simulate_filter(  # noqa: ANN001
                              f"{q['attitude_error_final_deg']:.2f}", "-"))  # fmt: skip
     print()
     print_table(rows)
-    print(f"\n[jaxnav] wrote {out}/report.json and {len(files) - 1} more files ({time.perf_counter() - t0:.1f} s)")
+    print()
+    timed_say(t0)(f"wrote {out}/report.json and {len(files) - 1} more files")
     return 0
 
 

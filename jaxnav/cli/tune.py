@@ -9,7 +9,6 @@ import argparse
 import csv
 import dataclasses
 import math
-import sys
 import time
 from datetime import datetime
 from pathlib import Path
@@ -25,6 +24,8 @@ from jaxnav.cli.common import (
     preset,
     preset_names,
     print_table,
+    say,
+    timed_say,
 )
 from jaxnav.reports import write_report
 
@@ -70,8 +71,7 @@ def _progress(tc, fixed: tuple[str, ...], t1: float):  # noqa: ANN001, ANN202
         phys = p.physical()
         show = "  ".join(f"{SHORT[k]} {phys[v]:.3g}" for k, v in PHYSICAL_KEYS.items() if k not in fixed)
         note = " (includes compiling)" if i == 0 else ""
-        print(f"[jaxnav] step {i + 1}/{tc.steps}  loss {loss:.6g}  {time.perf_counter() - t1:.1f} s{note}  {show}",
-              flush=True)  # fmt: skip
+        say(f"step {i + 1}/{tc.steps}  loss {loss:.6g}  {time.perf_counter() - t1:.1f} s{note}  {show}")
 
     return progress
 
@@ -140,10 +140,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     train = list(range(args.seed, args.seed + args.runs))
     held = list(range(args.seed + 10_000, args.seed + 10_000 + holdout))
     start_text = f"from {init.source}" if init is not None else f"every sigma x{args.init_scale:g}"
-    print(
-        f"[jaxnav] tune: preset '{cfg.name}', {cfg.duration:g} s, {len(train)} training and {len(held)} held-out "
-        f"runs, loss {tc.loss}, {tc.steps} Adam steps, {start_text} to start",
-        flush=True,
+    say(
+        f"tune: preset '{cfg.name}', {cfg.duration:g} s, {len(train)} training and {len(held)} held-out "
+        f"runs, loss {tc.loss}, {tc.steps} Adam steps, {start_text} to start"
     )
     build_world(cfg)  # clear message for a bad preset/duration before anything compiles
     _, inputs, truth = simulated_batch(cfg, train)
@@ -162,15 +161,15 @@ def cmd_tune(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     res = tune(start, inputs, fcfg, tc, truth=truth, progress=_progress(tc, fixed, t1))
     if res.skipped:
-        print(f"[jaxnav] warning: {len(res.skipped)} step(s) had a non-finite loss or gradient and were skipped: "
-              f"{res.skipped[:10]}", file=sys.stderr)  # fmt: skip
+        say(f"{len(res.skipped)} step(s) had a non-finite loss or gradient and were skipped: {res.skipped[:10]}",
+            warning=True)
 
     def held_out(p: NoiseParams) -> dict:
         st = run_filter_seeds(cfg, held, (args.method,), ("sequential",), independent_noise=True,
                               noise=p.to_noise())  # fmt: skip
         return st[("sequential", args.method)].summary()
 
-    print("[jaxnav] held-out runs with the initial, tuned and true noise ...", flush=True)
+    say("held-out runs with the initial, tuned and true noise ...")
     metrics = {"initial": held_out(start), "tuned": held_out(res.final), "true": held_out(true)}
     _write_history(out, res, fixed, true.physical(),
                    f"{cfg.name}: {tc.loss} tuning, {len(train)} runs of {cfg.duration:g} s")  # fmt: skip
@@ -224,7 +223,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
                      f"{r['nees_mean']:.1f}", "-" if nis is None else f"{nis:.2f}"))  # fmt: skip
     print()
     print_table(rows)
-    print(f"\n[jaxnav] wrote {out}/noise.json, report.json, loss.csv, loss.png ({time.perf_counter() - t0:.1f} s)")
+    print()
+    timed_say(t0)(f"wrote {out}/noise.json, report.json, loss.csv, loss.png")
     return 0
 
 
@@ -268,30 +268,28 @@ def cmd_tune_real(args: argparse.Namespace) -> int:
     tc = _tune_config(args, None if (args.train or args.fixed) else default_trainable(features))
     fixed = tuple(k for k, on in tc.trainable._asdict().items() if not on)
     if tc.loss == "nll" and "log_pixel_sigma" in fixed and features != "synthetic":
-        print("[jaxnav] note: the pixel sigma is held fixed; the nll loss then attributes all innovation to the IMU",
-              flush=True)  # fmt: skip
+        say("note: the pixel sigma is held fixed; the nll loss then attributes all innovation to the IMU")
     label = "-".join(Path(p).name for p in args.paths)[:40]
     out = Path(args.out) if args.out else Path("runs") / f"tune-{args.target}-{label}-{datetime.now():%Y%m%d-%H%M%S}"
     prepare_out(out, args.force)
     t0 = time.perf_counter()
 
-    def say(msg: str) -> None:
-        print(f"[jaxnav] {msg} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    progress = timed_say(t0)
 
     kw = dict(features=features, max_features=args.max_features, frontend=args.frontend,
               noise_model=init, pixel_sigma=args.pixel_sigma)  # fmt: skip
     try:
         train = [s for p in args.paths for s in real_segments(args.target, p, segment_s=args.segment,
-                 count=args.segments, start=start, seed=args.seed, progress=say, **kw)]  # fmt: skip
+                 count=args.segments, start=start, seed=args.seed, progress=progress, **kw)]  # fmt: skip
         held = [s for p in (args.holdout or []) for s in real_segments(args.target, p, segment_s=args.segment,
-                count=args.segments, start=start, seed=args.seed + 100, progress=say, **kw)]  # fmt: skip
+                count=args.segments, start=start, seed=args.seed + 100, progress=progress, **kw)]  # fmt: skip
         L = -(-max(intervals(s) for s in train) // 4) * 4  # rounded up: fewer distinct programs across runs
         train, held = pad_segments(train, L), pad_segments(held, L)  # one compiled filter for the before/after
         inputs, truth = stack_segments(train)
     except (ValueError, OSError) as e:  # PipelineError, NoiseFileError, a reader's DataError
         raise SystemExit(f"jaxnav: {e}") from None
     K = int(inputs.schedule.do_seq.shape[1])
-    say(
+    progress(
         f"tune: {len(train)} training and {len(held)} held-out segments of {K} keyframes, {features} features, "
         f"loss {tc.loss}, {tc.steps} Adam steps from {init.source if init else 'the dataset sensor figures'}"
     )
@@ -303,9 +301,9 @@ def cmd_tune_real(args: argparse.Namespace) -> int:
     except PipelineError as e:
         raise SystemExit(f"jaxnav: {e}") from None
     if res.skipped:
-        print(f"[jaxnav] warning: {len(res.skipped)} step(s) had a non-finite loss or gradient and were skipped: "
-              f"{res.skipped[:10]}", file=sys.stderr)  # fmt: skip
-    say("filtering every segment with the initial and the tuned noise ...")
+        say(f"{len(res.skipped)} step(s) had a non-finite loss or gradient and were skipped: {res.skipped[:10]}",
+            warning=True)
+    progress("filtering every segment with the initial and the tuned noise ...")
     rows: dict[str, dict] = {}
     for role, segs in (("training", train), ("held-out", held)):
         for seg in segs:
@@ -356,12 +354,10 @@ def cmd_tune_real(args: argparse.Namespace) -> int:
                       f(r["initial"]["nis_per_dof"]), f(r["tuned"]["nis_per_dof"])))  # fmt: skip
     print()
     print_table(table)
-    print(
-        f"\n[jaxnav] ATE tuned / initial (geometric mean): training {f(ratio['training'])}, "
-        f"held-out {f(ratio['held-out'])}"
-    )
-    print(f"[jaxnav] wrote {out}/noise.json (use: jaxnav run ... --noise {out}/noise.json), report.json, loss.csv, "
-          f"loss.png ({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    print()
+    say(f"ATE tuned / initial (geometric mean): training {f(ratio['training'])}, held-out {f(ratio['held-out'])}")
+    timed_say(t0)(f"wrote {out}/noise.json (use: jaxnav run ... --noise {out}/noise.json), report.json, loss.csv, "
+                  "loss.png")
     return 0
 
 
