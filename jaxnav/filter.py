@@ -339,6 +339,7 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
     def at_keyframe(c: Carry, k: Array, first: bool = False) -> tuple[Carry, tuple]:
         nav_prior = c.nav
         P_prior = augmented_covariance(c) if cfg.smoother_tape else None
+        prior_anchors = (c.P_xa, c.P_aa)  # the joint prior's anchor blocks (the tape's, with anchors)
         M = sched.seq_mask.shape[1]
         none = _no_update(M, dtype)
         infos = {"seq": none, "loop": none}
@@ -384,9 +385,14 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
             R = c.buf_p.shape[0]
             slots = jnp.stack([(k - 1) % R, (k - 2) % R])
             born = jnp.stack([k >= 1, k >= 2])
+            anc: dict = {}
+            if slot_of is not None and cfg.loop_prior == "full":  # exact anchors: part of the smoothed chain
+                made = jnp.where(k >= 2, slot_of[jnp.maximum(k - 2, 0)], -1)
+                anc = {"P_prior_xa": prior_anchors[0], "P_prior_aa": prior_anchors[1], "P_post_xa": c.P_xa,
+                       "P_post_aa": c.P_aa, "anc_p": c.anc_p, "anc_C": c.anc_C, "anchor_made": made}  # fmt: skip
             tape = SmootherTape(P_prior, augmented_covariance(c), c.Phi,
                                 jnp.where(born[:, None], c.buf_p[slots], 0.0),
-                                jnp.where(born[:, None, None], c.buf_C[slots], 0.0))  # fmt: skip
+                                jnp.where(born[:, None, None], c.buf_C[slots], 0.0), **anc)  # fmt: skip
         c = end_keyframe(cfg, c, k, slot_of, first)
         fin = jnp.all(jnp.isfinite(c.P_ll)) & jnp.all(jnp.isfinite(c.nav.p))
         return c, (nav_prior, c.nav, c.P_ll, info, fin, tape)

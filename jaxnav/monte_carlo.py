@@ -234,9 +234,9 @@ def run_filter_seeds(
     are the same.  ``start``: begin with configuration ``start`` of the ``(mode, method)`` list
     (methods outer, INS only left out: it runs first, once) and wrap around; workers that start
     at different configurations compile different programs first and later load each other's
-    from the shared cache.  ``smooth``: also smooth every sequential run that has updates
-    (:func:`jaxnav.smooth.smooth_iterated`, ``smooth_passes`` passes, ``None``:
-    :data:`jaxnav.smooth.SMOOTH_PASSES`) into ``FilterStats.smoothed``.
+    from the shared cache.  ``smooth``: also smooth every run that has updates, loop mode
+    included (:func:`jaxnav.smooth.smooth_iterated`, ``smooth_passes`` passes, ``None``:
+    :data:`jaxnav.smooth.SMOOTH_PASSES`; loop mode on exact anchors) into ``FilterStats.smoothed``.
     """
     check_methods(tuple(methods))
     filter_kw = filter_kw or {}
@@ -260,7 +260,7 @@ def run_filter_seeds(
                         "sigma_p": np.sqrt(np.asarray(out.P_diag)[:, :3])}  # fmt: skip
         if mode != "sequential" and meth != "ins":
             st.loop += _loop_rows(np.asarray(_NAV_ERROR(truth, out.nav_prior)), err, out, kf_t)
-        if out.tape is not None and mode == "sequential":
+        if out.tape is not None:
             from jaxnav.smooth import SMOOTH_PASSES, smooth_iterated
 
             passes = SMOOTH_PASSES if smooth_passes is None else smooth_passes
@@ -283,7 +283,7 @@ def run_filter_seeds(
                       for run, key in zip(runs, keys, strict=True)]  # fmt: skip
             mode_inputs[mode] = (inputs, stack_inputs(inputs) if batched else None)
         inputs, stacked = mode_inputs[mode]
-        kw = {**filter_kw, **({"smoother_tape": True} if smooth and mode == "sequential" and meth != "ins" else {})}
+        kw = {**filter_kw, **({"smoother_tape": True} if smooth and meth != "ins" else {})}
         if stacked is not None:
             host = to_host(run_many(stacked, filter_config(meth, mode, **kw), noise))
             outs = [jax.tree.map(lambda x, b=b: x[b], host) for b in range(len(seeds))]

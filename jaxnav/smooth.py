@@ -33,14 +33,22 @@ and on each clone pose.  One pass is exact for a linear-Gaussian chain (tests:
 
 :func:`smooth_iterated` re-linearizes: later passes run the filter again with the triplet
 factors linearized at the previous pass's smoothed poses, then this RTS pass (Gauss-Newton
-steps, MATH.md §16's first route in recursive form).  What neither does: loop triplets,
-whose Schmidt anchors (§9.9) are never corrected by the filter, so its posterior is not the
-conditional Gaussian an RTS pass needs: :func:`smooth` refuses loop updates.
+steps, MATH.md §16's first route in recursive form).
+
+Loop triplets (issue 33): the filter's default Schmidt anchors (§9.9) are never corrected,
+so that posterior is not the conditional Gaussian an RTS pass needs.  With exact anchors
+(``loop_prior="full"``) it is, over the state augmented by the anchors: the filter then tapes
+the anchor blocks too and :func:`rts_pass_anchored` runs the same recursion over
+``27 + 6A`` (tests: the dense batch solution of a linear chain with anchors).
+:func:`smooth_iterated` runs its filter passes so (:func:`smoother_config`); :func:`smooth`
+refuses a loop run taped without them.  The later passes relinearize the sequential
+triplets only; loop triplets stay linearized at the filter's anchors.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -81,19 +89,32 @@ class SmoothingError(ValueError):
     """A filter run the smoother cannot use (the message says which field and why)."""
 
 
+def smoother_config(cfg: FilterConfig) -> FilterConfig:
+    """The configuration of the smoother's own filter runs: ``cfg`` with the tape, and with loop
+    updates on exact anchors (``loop_prior="full"``, MATH.md §9.9): a Schmidt anchor is never
+    corrected, so that filter's posterior is not the conditional Gaussian an RTS pass runs back
+    over, while with ``"full"`` the anchors are states of the chain (:func:`rts_pass_anchored`)."""
+    cfg = cfg.replace(smoother_tape=True)
+    return cfg.replace(loop_prior="full") if cfg.updates != "sequential" and cfg.loop_prior != "full" else cfg
+
+
 def check_smoothable(cfg: FilterConfig, out: FilterOutput | None) -> None:
     """Refuse a run the RTS pass is not exact for (module docstring), naming the field;
-    ``out=None``: check the configuration only (before a filter run)."""
+    ``out=None``: check the configuration only (before a filter run; any loop prior: the
+    smoother runs its own filter with :func:`smoother_config`)."""
     if cfg.mode != "clone":
         raise SmoothingError(f"smoothing needs FilterConfig.mode='clone' (the augmented state), got {cfg.mode!r}")
-    if cfg.updates != "sequential":
-        raise SmoothingError(
-            f"smoothing needs FilterConfig.updates='sequential', got {cfg.updates!r}: a loop update's Schmidt "
-            "anchors are never corrected, so the filter's posterior is not one an RTS pass can run back over "
-            "(jaxnav.smooth module docstring)"
-        )
-    if out is not None and out.tape is None:
+    if out is None:
+        return
+    if out.tape is None:
         raise SmoothingError("the filter run has no smoother tape: run it with FilterConfig(smoother_tape=True)")
+    if cfg.updates != "sequential" and (cfg.loop_prior != "full" or out.tape.anc_p is None):
+        raise SmoothingError(
+            f"smoothing loop updates (FilterConfig.updates={cfg.updates!r}) needs a filter run with "
+            f"loop_prior='full', got {cfg.loop_prior!r}: a Schmidt anchor is never corrected, so that filter's "
+            "posterior is not one an RTS pass can run back over (smooth_iterated runs the filter with "
+            "smoother_config)"
+        )
 
 
 def _pose_error(p: Array, C: Array, p0: Array, C0: Array) -> Array:
@@ -113,7 +134,10 @@ def transition_augmented(Phi: Array) -> Array:
 def rts_pass(nav: NavState, nav_prior: NavState, tape: SmootherTape) -> SmoothedOutput:
     """The RTS recursion of the module docstring over one run's filter outputs (``K ≥ 2``
     keyframes; ``nav``/``nav_prior`` as in :class:`~jaxnav.types.FilterOutput`).  Pure JAX:
-    ``jax.vmap`` it over runs, differentiate it with ``jax.grad``."""
+    ``jax.vmap`` it over runs, differentiate it with ``jax.grad``.  A tape with anchors (loop
+    updates on exact anchors) runs :func:`rts_pass_anchored`."""
+    if tape.anc_p is not None:
+        return rts_pass_anchored(nav, nav_prior, tape)
     nav, nav_prior, tape = jax.tree.map(jnp.asarray, (nav, nav_prior, tape))
     K = tape.P_post.shape[0]
     dtype = tape.P_post.dtype
@@ -161,6 +185,99 @@ def rts_pass(nav: NavState, nav_prior: NavState, tape: SmootherTape) -> Smoothed
     nav_s = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), navs, last)
     P_s = jnp.concatenate([Ps, tape.P_post[-1][None, :15, :15]], axis=0)
     # fixed lag 2: keyframe k as clone B after the updates at k + 2
+    fixed = jnp.concatenate([tape.clone_p[2:, 1], tape.clone_p[-1:, 0], nav.p[-1:]], axis=0) if K >= 3 else nav.p
+    return SmoothedOutput(nav_s, P_s, jnp.diagonal(P_s, axis1=-2, axis2=-1), fixed)
+
+
+def transition_anchored(Phi: Array, made: Array) -> Array:
+    """``F (N, N)``, ``N = 27 + 6A``, of the augmented state with ``A`` anchors from after
+    keyframe ``k``'s updates to the prior at ``k + 1``: :func:`transition_augmented` on
+    ``[x, clone A, clone B]``; the anchors are constant, except that ``made (A,)`` (one-hot or
+    zero) marks the slot that clone B (keyframe ``k − 2``, leaving the window) becomes, its old
+    contents dropped (``jaxnav.filter.make_anchor``, MATH.md §9.9)."""
+    A = made.shape[0]
+    dtype = Phi.dtype
+    m = made.astype(dtype)
+    F = jnp.zeros((27 + 6 * A, 27 + 6 * A), dtype)
+    F = F.at[:27, :27].set(transition_augmented(Phi))
+    F = F.at[27:, 27:].set(jnp.diag(jnp.repeat(1.0 - m, 6)))
+    return F.at[27:, 21:27].set(jnp.kron(m[:, None], jnp.eye(6, dtype=dtype)))
+
+
+def rts_pass_anchored(nav: NavState, nav_prior: NavState, tape: SmootherTape) -> SmoothedOutput:
+    """:func:`rts_pass` over the state augmented by the anchors of loop updates
+    (``FilterConfig.loop_prior="full"``: the filter corrects the anchors, so its posterior over
+    ``z_k = [x_k, clone A, clone B, a_0 … a_{A−1}]`` is the conditional Gaussian of the data so
+    far, and ``z_k`` is a Markov chain with the transition :func:`transition_anchored`).  The
+    same recursion as the module docstring's, over ``N = 27 + 6A``: an anchor is the pose of a
+    first-pass keyframe copied when it leaves the clone window, so the smoothed correction of
+    the anchor a later loop update moved runs back through that copy into the keyframe's own
+    state, and from it to its neighbours.  Anchor slots not filled yet get unit variance in
+    ``P⁻`` and zero correction, like the clones not born yet.  ``tape`` needs its anchor fields
+    (:class:`~jaxnav.types.SmootherTape`)."""
+    nav, nav_prior, tape = jax.tree.map(jnp.asarray, (nav, nav_prior, tape))
+    assert tape.anc_p is not None and tape.anc_C is not None and tape.anchor_made is not None
+    assert tape.P_prior_xa is not None and tape.P_prior_aa is not None
+    assert tape.P_post_xa is not None and tape.P_post_aa is not None
+    K, A = tape.anc_p.shape[:2]
+    dtype = tape.P_post.dtype
+    eye3 = jnp.eye(3, dtype=dtype)
+    ks = jnp.arange(K)
+    valid = jnp.stack([ks >= 1, ks >= 2], axis=1)
+    clone_C = jnp.where(valid[:, :, None, None], tape.clone_C, eye3)
+    made = (tape.anchor_made[:, None] == jnp.arange(A)[None]) & (tape.anchor_made[:, None] >= 0)  # (K, A)
+    filled = (jnp.cumsum(made, axis=0) - made) > 0  # (K, A): slot holds an anchor at keyframe k
+    anc_C = jnp.where(filled[:, :, None, None], tape.anc_C, eye3)
+
+    def full(Pxx: Array, Pxa: Array, Paa: Array) -> Array:
+        return jnp.block([[Pxx, Pxa], [Pxa.T, Paa]])
+
+    def block_mask(v: Array, a: Array) -> Array:  # (N,) 1 on the rows of existing blocks
+        return jnp.concatenate([jnp.ones(15, dtype), jnp.repeat(v.astype(dtype), 6), jnp.repeat(a.astype(dtype), 6)])
+
+    last = jax.tree.map(lambda x: x[-1], nav)
+    z_last = (last, tape.clone_p[-1], clone_C[-1], tape.anc_p[-1], anc_C[-1])
+    P_last = full(tape.P_post[-1], tape.P_post_xa[-1], tape.P_post_aa[-1])
+    pose_errors = jax.vmap(_pose_error)
+    retract = jax.vmap(partial(retract_pose, invariant=False))
+
+    def back(carry: tuple, k: Array) -> tuple[tuple, tuple]:
+        (live_s, cp_s, cC_s, ap_s, aC_s), P_s = carry  # smoothed z_{k+1}
+        nav_k = jax.tree.map(lambda a: a[k], nav)
+        prior_next = jax.tree.map(lambda a: a[k + 1], nav_prior)
+        cp_next = jnp.stack([nav_k.p, tape.clone_p[k, 0]])
+        cC_next = jnp.stack([nav_k.C, clone_C[k, 0]])
+        # the anchors' nominal at k + 1 before its updates: after the updates at k, with the
+        # slot made at the end of k holding clone B
+        ap_next = jnp.where(made[k][:, None], tape.clone_p[k, 1][None], tape.anc_p[k])
+        aC_next = jnp.where(made[k][:, None, None], clone_C[k, 1][None], anc_C[k])
+        m_next = block_mask(valid[k + 1], filled[k + 1])
+        e = jnp.concatenate([
+            nav_error(live_s, prior_next),
+            _pose_error(cp_s[0], cC_s[0], cp_next[0], cC_next[0]),
+            _pose_error(cp_s[1], cC_s[1], cp_next[1], cC_next[1]),
+            pose_errors(ap_s, aC_s, ap_next, aC_next).reshape(-1),
+        ]) * m_next  # fmt: skip
+        P_prior_next = full(tape.P_prior[k + 1], tape.P_prior_xa[k + 1], tape.P_prior_aa[k + 1])
+        Pm = P_prior_next + jnp.diag(1.0 - m_next)  # unit variance on blocks not born yet
+        P_post_k = full(tape.P_post[k], tape.P_post_xa[k], tape.P_post_aa[k])
+        Ck = P_post_k @ transition_anchored(tape.Phi[k + 1], made[k]).T
+        cf = jax.scipy.linalg.cho_factor(0.5 * (Pm + Pm.T), lower=True)
+        G = jax.scipy.linalg.cho_solve(cf, Ck.T).T
+        dz = G @ e
+        live = inject(nav_k, dz[:15])
+        ca = retract_pose(tape.clone_p[k, 0], clone_C[k, 0], dz[15:18], dz[18:21], invariant=False)
+        cb = retract_pose(tape.clone_p[k, 1], clone_C[k, 1], dz[21:24], dz[24:27], invariant=False)
+        da = dz[27:].reshape(A, 6)
+        ap, aC = retract(tape.anc_p[k], anc_C[k], da[:, :3], da[:, 3:])
+        Pk = P_post_k + G @ (P_s - P_prior_next) @ G.T
+        Pk = 0.5 * (Pk + Pk.T)
+        z = (live, jnp.stack([ca[0], cb[0]]), jnp.stack([ca[1], cb[1]]), ap, aC)
+        return (z, Pk), (live, Pk[:15, :15])
+
+    _, (navs, Ps) = jax.lax.scan(back, (z_last, P_last), jnp.arange(K - 1), reverse=True)
+    nav_s = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), navs, last)
+    P_s = jnp.concatenate([Ps, tape.P_post[-1][None, :15, :15]], axis=0)
     fixed = jnp.concatenate([tape.clone_p[2:, 1], tape.clone_p[-1:, 0], nav.p[-1:]], axis=0) if K >= 3 else nav.p
     return SmoothedOutput(nav_s, P_s, jnp.diagonal(P_s, axis1=-2, axis2=-1), fixed)
 
@@ -215,8 +332,10 @@ def smooth_iterated(
     ``FilterConfig.iterations`` of the later passes (default 1: the factor is linearized at
     the smoothed point only; ``None`` keeps ``cfg.iterations``, whose later steps move the
     point back towards the filter's iterate).  ``out``: pass 1's filter run, when it has
-    been run already (with ``smoother_tape=True``).  ``progress``: called with one line per
-    pass (pass, NIS/dof of its updates, the largest position step, seconds).
+    been run already (with ``smoother_tape=True``; a loop-mode run not on exact anchors is run
+    again with :func:`smoother_config`).  Loop updates: every pass runs with exact anchors.
+    ``progress``: called with one line per pass (pass, NIS/dof of its updates, the largest
+    position step, seconds).
 
     Returns the last pass's smoothed states, its filter run, and one dict per pass
     (``pass``, ``nis_per_dof``, ``step_m`` (``None`` for the first), ``seconds``, and
@@ -229,11 +348,12 @@ def smooth_iterated(
 
     if passes < 1:
         raise SmoothingError(f"passes must be >= 1, got {passes!r}")
-    cfg = cfg.replace(smoother_tape=True)
     check_smoothable(cfg, None)
+    given = cfg
+    cfg = smoother_config(cfg)
     t0 = time.perf_counter()
-    if out is None:
-        out = run_filter(inputs, cfg, noise)
+    if out is None or out.tape is None or cfg != given.replace(smoother_tape=True):
+        out = run_filter(inputs, cfg, noise)  # the run given is not one the RTS pass can use
     sm = jax.block_until_ready(smooth(cfg, out))
     history: list[dict] = []
 

@@ -529,13 +529,28 @@ class SmootherTape(NamedTuple):
     initial covariance); ``P_post (K, 27, 27)`` after its updates, before the clone shift;
     ``Phi (K, 15, 15)`` the transition over the interval ending at ``k`` (``Phi[0] = I``);
     ``clone_p (K, 2, 3)``, ``clone_C (K, 2, 3, 3)`` the clones' estimates after the updates
-    (zeros where a clone does not exist yet: keyframes 0 and 1)."""
+    (zeros where a clone does not exist yet: keyframes 0 and 1).
+
+    With loop updates on exact anchors (``FilterConfig.loop_prior="full"``, MATH.md §9.9) the
+    augmented state also holds the ``A`` anchor poses ``a_s`` (``(δp, φ)`` each) and the tape
+    their blocks of the joint covariance: ``P_prior_xa``/``P_post_xa (K, 27, 6A)`` and
+    ``P_prior_aa``/``P_post_aa (K, 6A, 6A)`` (at the same moments as ``P_prior``/``P_post``),
+    the anchors' estimates after the updates ``anc_p (K, A, 3)``, ``anc_C (K, A, 3, 3)``, and
+    ``anchor_made (K,)`` the slot that clone B (keyframe ``k − 2``) becomes at the end of
+    keyframe ``k`` (``−1``: none).  ``None`` without anchors."""
 
     P_prior: Array
     P_post: Array
     Phi: Array
     clone_p: Array
     clone_C: Array
+    P_prior_xa: Array | None = None
+    P_prior_aa: Array | None = None
+    P_post_xa: Array | None = None
+    P_post_aa: Array | None = None
+    anc_p: Array | None = None
+    anc_C: Array | None = None
+    anchor_made: Array | None = None
 
 
 class FilterOutput(NamedTuple):

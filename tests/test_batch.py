@@ -409,8 +409,8 @@ def test_manifest_real_data_entries(tmp_path: Path) -> None:
     assert [q["pass"] for q in sm["passes"]] == [1] and sm["passes"][0]["ate_rmse_m"] == pytest.approx(sm["ate_rmse_m"])
     from jaxnav.batch_manifest import load_sequence
 
-    with pytest.raises(ValueError, match="entry 'lp': smooth: .*updates='sequential'"):
-        load_sequence({"name": "lp", "preset": "paper-loop", "updates": "both", "smooth": True})
+    with pytest.raises(ValueError, match="entry 'lp': smooth: .*mode='clone'"):
+        load_sequence({"name": "lp", "preset": "paper-loop", "filter": {"mode": "paper"}, "smooth": True})
     for bad in (0, True, "3"):
         with pytest.raises(ValueError, match="entry 'sp': smooth_passes must be an integer >= 1"):
             load_sequence({"name": "sp", "preset": "paper-loop", "smooth": True, "smooth_passes": bad})

@@ -114,9 +114,6 @@ def test_run_smooth_on_real_mh05_images(tmp_path):
     assert "smoother pass 3" in r.stdout
     assert (out / "trajectory_trifocal_smoothed.tum").exists()
     assert "trifocal smoothed" in r.stdout
-    cmd = [sys.executable, "-m", "jaxnav.cli", "run", "euroc", str(root), "--smooth", "--updates", "both"]
-    r2 = subprocess.run([*cmd, "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=300)
-    assert r2.returncode != 0 and "--smooth needs --updates sequential" in r2.stderr
 
 
 def test_run_euroc_and_tumvi_synthetic_features(tmp_path):

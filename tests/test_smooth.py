@@ -138,6 +138,120 @@ def test_rts_equals_the_dense_batch_solution_on_a_linear_chain():
     assert np.max(np.abs(np.asarray(tape["P_post"])[:-1, :15, :15] - blocks[:-1])) > 1e-3
 
 
+def _anchored_chain(K: int, A: int, made: dict[int, int], loops: dict[int, int], seed: int = 1):  # noqa: ANN202
+    """:func:`_linear_chain` with ``A`` anchor slots: at the end of keyframe ``k`` in ``made``
+    clone B (keyframe ``k − 2``) becomes anchor ``made[k]`` (:func:`jaxnav.smooth.transition_anchored`),
+    and at keyframe ``k`` in ``loops`` a measurement of ``[x_k, clone A, clone B, anchor
+    loops[k]]`` (a loop triplet's two first-pass poses in one slot, for brevity).  Returns the
+    Kalman filter's tape (with the anchor blocks) over ``N = 27 + 6A`` and the dense batch
+    solution over the keyframe states."""
+    from jaxnav.smooth import transition_anchored
+
+    rng = np.random.default_rng(seed)
+    n, N = 15, 27 + 6 * A
+    Phis = [np.eye(n) + 0.05 * rng.standard_normal((n, n)) for _ in range(K)]
+    Qs = [(lambda B: B @ B.T + 1e-3 * np.eye(n))(0.1 * rng.standard_normal((n, n))) for _ in range(K)]
+    P0 = np.diag(rng.uniform(0.5, 2.0, n))
+    x = [rng.multivariate_normal(np.zeros(n), P0)]
+    for k in range(1, K):
+        x.append(Phis[k] @ x[-1] + rng.multivariate_normal(np.zeros(n), Qs[k]))
+    S = np.eye(n)[POSE]
+    holder = {}  # slot -> keyframe whose pose it holds, as time goes on
+    meas = {}  # k -> (H over the augmented state, R, y, {block: keyframe})
+    onehot = np.zeros((K, A), bool)
+    for k in range(K):
+        blocks = {0: k, 1: k - 1, 2: k - 2}
+        if k >= 2:
+            H = 0.5 * rng.standard_normal((8, N))
+            H[:, 27:] = 0.0
+            if k in loops:
+                s = loops[k]
+                assert s in holder, (k, s)
+                H[:, 27 + 6 * s : 33 + 6 * s] = 0.5 * rng.standard_normal((8, 6))
+                blocks[3 + s] = holder[s]
+            R = np.diag(rng.uniform(0.05, 0.2, 8))
+            z = np.concatenate([x[k], S @ x[k - 1], S @ x[k - 2]] + [S @ x[holder[s]] if s in holder else np.zeros(6)
+                                                                     for s in range(A)])  # fmt: skip
+            meas[k] = (H, R, H @ z + rng.multivariate_normal(np.zeros(8), R), blocks)
+        if k in made:
+            holder[made[k]] = k - 2
+            onehot[k, made[k]] = True
+    z, P = np.zeros(N), np.zeros((N, N))
+    P[:15, :15] = P0
+    tape = {"P_prior": [], "P_post": [], "Phi": [], "clone": [], "anc": []}
+    prior, post = [], []
+    for k in range(K):
+        if k > 0:
+            F = np.asarray(transition_anchored(jnp.asarray(Phis[k]), jnp.asarray(onehot[k - 1])))
+            z, P = F @ z, F @ P @ F.T
+            P[:15, :15] += Qs[k]
+        tape["P_prior"].append(P.copy())
+        prior.append(z[:15].copy())
+        if k in meas:
+            H, R, y, _ = meas[k]
+            G = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+            z = z + G @ (y - H @ z)
+            IKH = np.eye(N) - G @ H
+            P = IKH @ P @ IKH.T + G @ R @ G.T
+        tape["P_post"].append(P.copy())
+        tape["Phi"].append(Phis[k] if k > 0 else np.eye(n))
+        tape["clone"].append(z[15:27].reshape(2, 6).copy())
+        tape["anc"].append(z[27:].reshape(A, 6).copy())
+        post.append(z[:15].copy())
+    NX = n * K
+    Lam, eta = np.zeros((NX, NX)), np.zeros(NX)
+    Lam[:n, :n] += np.linalg.inv(P0)
+    for k in range(1, K):
+        J = np.zeros((n, NX))
+        J[:, n * k : n * k + n] = np.eye(n)
+        J[:, n * (k - 1) : n * k] = -Phis[k]
+        Lam += J.T @ np.linalg.inv(Qs[k]) @ J
+    for H, R, y, blocks in meas.values():
+        J = np.zeros((8, NX))
+        for b, j in blocks.items():
+            cols = H[:, :15] if b == 0 else H[:, 15 + 6 * (b - 1) : 21 + 6 * (b - 1)] @ S
+            J[:, n * j : n * j + n] += cols
+        W = np.linalg.inv(R)
+        Lam += J.T @ W @ J
+        eta += J.T @ W @ y
+    cov = np.linalg.inv(Lam)
+    return tape, np.asarray(prior), np.asarray(post), (cov @ eta).reshape(K, n), cov, onehot
+
+
+def test_anchored_rts_equals_the_dense_batch_solution_on_a_linear_chain():
+    """MATH.md §16 with loop updates (issue 33): on a linear-Gaussian chain where first-pass
+    poses become anchors when they leave the clone window (one slot reused) and later
+    measurements tie the present to them, one RTS pass over the state augmented by the anchors
+    gives the dense batch means and marginals over every keyframe, to rounding: the
+    corrections a loop measurement makes reach the first-pass keyframes through the copies."""
+    K, A = 12, 2
+    made = {3: 0, 4: 1, 8: 0}  # keyframes 1, 2 become slots 0, 1; keyframe 6 overwrites slot 0
+    loops = {6: 0, 7: 1, 9: 1, 10: 0, 11: 0}
+    tape, prior, post, mean, cov, onehot = _anchored_chain(K, A, made, loops)
+    base = _tape(tape, SCALE)
+    anc = np.asarray(tape["anc"]) * SCALE
+    P_prior, P_post = (np.asarray(tape[k]) for k in ("P_prior", "P_post"))
+    made_slot = np.where(onehot.any(axis=1), onehot.argmax(axis=1), -1).astype(np.int32)
+    tp = base._replace(P_prior=jnp.asarray(P_prior[:, :27, :27]), P_post=jnp.asarray(P_post[:, :27, :27]),
+                       P_prior_xa=jnp.asarray(P_prior[:, :27, 27:]), P_prior_aa=jnp.asarray(P_prior[:, 27:, 27:]),
+                       P_post_xa=jnp.asarray(P_post[:, :27, 27:]), P_post_aa=jnp.asarray(P_post[:, 27:, 27:]),
+                       anc_p=jnp.asarray(anc[..., :3]), anc_C=so3_exp(jnp.asarray(anc[..., 3:])),
+                       anchor_made=jnp.asarray(made_slot))  # fmt: skip
+    out = jax.jit(rts_pass)(_nav(post * SCALE), _nav(prior * SCALE), tp)
+    from jaxnav.rotations import so3_log
+
+    got = np.concatenate([np.asarray(out.nav.p), np.asarray(out.nav.v), np.asarray(so3_log(out.nav.C)),
+                          np.asarray(out.nav.ba), np.asarray(out.nav.bg)], axis=1) / SCALE  # fmt: skip
+    m = float(np.max(np.abs(mean)))
+    assert np.max(np.abs(got - mean)) < SCALE * m**2 + 1e-9 * m, np.max(np.abs(got - mean))
+    blocks = np.stack([cov[15 * k : 15 * k + 15, 15 * k : 15 * k + 15] for k in range(K)])
+    np.testing.assert_allclose(np.asarray(out.P), blocks, rtol=0, atol=1e-10 * np.max(np.abs(blocks)))
+    # the loop measurements reached the first pass: keyframe 1 (slot 0's first pose) moved
+    # against the smoother without anchors (rts_pass on the same tape's 27-state part)
+    plain = jax.jit(rts_pass)(_nav(post * SCALE), _nav(prior * SCALE), SmootherTape(*tp[:5]))
+    assert np.max(np.abs(np.asarray(plain.P)[1] - blocks[1])) > 1e-3 * np.max(np.abs(blocks[1]))
+
+
 def test_rts_gradient_matches_finite_differences():
     """``jax.grad`` through the backward pass (reverse and forward mode) against finite
     differences, with respect to the filter's estimates and posterior covariances."""
@@ -296,12 +410,52 @@ def test_imu_rate_trajectory_passes_through_the_smoothed_keyframes(smoothed_runs
     assert np.max(steps) <= 2.0 * vmax * float(np.max(np.asarray(inputs.dts))) + 1e-6
 
 
+#: loop mode, 140 s of ``paper-loop``: the second pass from 107.5 s revisits the first pass
+LOOP_WORLD = get_preset("paper-loop").replace(duration=140.0)
+
+
+def test_loop_mode_smoother_on_exact_anchors_beats_the_filter_and_stays_consistent():
+    """Issue 33's loop triplets: 6 runs of 140 s of ``paper-loop`` in loop mode, trifocal on
+    exact anchors (``loop_prior="full"``, the configuration :func:`jaxnav.smooth.smoother_config`
+    gives the smoother), one RTS pass over the state augmented by the anchors.  The smoothed
+    position RMSE is below the filter's in the run mean and in every run (the loop
+    corrections reach the first pass through the anchors, MATH.md §16), and the smoothed
+    15-state NEES, averaged over runs and keyframes and at the last keyframe, lies in the
+    99 % band of ``χ²_{15·6}/6``."""
+    from jaxnav.smooth import smoother_config
+
+    cfg = LOOP_WORLD
+    world, arrays = cached_world(cfg)
+    fc = smoother_config(FilterConfig(method="trifocal", updates="loop"))
+    assert fc.loop_prior == "full" and fc.smoother_tape
+    noise = filter_noise(cfg)
+    rm_f, rm_s, nees = [], [], []
+    for seed in range(6):
+        run = simulate_once(arrays, seed, cfg)
+        truth = keyframe_truth(world, arrays, run)
+        out = run_filter(filter_inputs(world, arrays, run, "loop", fresh_noise_key=fresh_noise_key(seed, True)), fc,
+                         noise)  # fmt: skip
+        assert out.tape is not None and out.tape.anc_p is not None  # the anchors are taped
+        assert int((np.asarray(out.dof)[:, 1] > 0).sum()) > 0  # and loop updates ran
+        sm = smooth(fc, out)
+        ef, es = np.asarray(nav_error(truth, out.nav)), np.asarray(nav_error(truth, sm.nav))
+        rm_f.append(np.sqrt(np.mean(np.sum(ef[:, :3] ** 2, axis=1))))
+        rm_s.append(np.sqrt(np.mean(np.sum(es[:, :3] ** 2, axis=1))))
+        nees.append(np.einsum("ki,kij,kj->k", es, np.linalg.inv(np.asarray(sm.P)), es))
+    lo, hi = nees_band(15, len(nees), confidence=0.99)
+    t_avg = np.mean(nees, axis=0)
+    print(f"loop mode 140 s: RMSE filter {np.round(rm_f, 3)}, smoothed {np.round(rm_s, 3)}; smoothed NEES mean "
+          f"{np.mean(t_avg[1:]):.2f}, last {t_avg[-1]:.2f} in [{lo:.2f}, {hi:.2f}]")  # fmt: skip
+    assert np.mean(rm_s) < np.mean(rm_f) and all(s < f for s, f in zip(rm_s, rm_f, strict=True))
+    assert lo <= float(np.mean(t_avg[1:])) <= hi and lo <= float(t_avg[-1]) <= hi
+
+
 def test_smooth_refuses_what_it_cannot_smooth(smoothed_runs):
     """Loop updates, paper mode and a run without the tape get a clear error naming the field."""
     fc, runs = smoothed_runs
     out = runs[0][1]
-    with pytest.raises(SmoothingError, match="updates='sequential'"):
-        smooth(fc.replace(updates="loop"), out)
+    with pytest.raises(SmoothingError, match="needs a filter run with loop_prior='full'"):
+        smooth(fc.replace(updates="loop"), out)  # a loop-mode run taped without its anchors
     with pytest.raises(SmoothingError, match="smoother_tape=True"):
         smooth(fc, out._replace(tape=None))
     with pytest.raises(ValueError, match="smoother_tape needs mode='clone'"):

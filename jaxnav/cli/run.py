@@ -81,7 +81,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "--smooth", action="store_true",
         help="also smooth the keyframe states over the whole flight (the iterated smoother: an RTS pass over the "
         "cloned state, then passes with the triplet factors relinearized at the smoothed poses, MATH.md §16; "
-        "--updates sequential): report.json methods.<m>.smoothed, trajectory_<m>_smoothed.tum",
+        "with --updates both its filter runs on exact anchors, loop_prior='full'): report.json "
+        "methods.<m>.smoothed, trajectory_<m>_smoothed.tum",
     )  # fmt: skip
     r.add_argument(
         "--smooth-passes",
@@ -118,11 +119,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise SystemExit("jaxnav: --keyframe-every must be at least 1")
     if args.max_features is not None and args.max_features < 1:
         raise SystemExit("jaxnav: --max-features must be at least 1")
-    if args.smooth and args.updates != "sequential":
-        raise SystemExit(
-            f"jaxnav: --smooth needs --updates sequential (got {args.updates!r}): loop updates' Schmidt "
-            "anchors are never corrected, so their filter posterior cannot be smoothed (jaxnav.smooth)"
-        )
     features = args.features or ("tracks" if args.dataset == "eqvio" else "synthetic")
     if str(args.start) == "auto":
         start = None
