@@ -1,7 +1,9 @@
 """Loop updates on the shared real-IMU flights (issue 35): ATE (no alignment, m) of INS only,
 trifocal with sequential updates only, and trifocal with loop updates too (``--updates both``)
 by its loop prior: the old independent pair (``loop_prior="independent"``) and the Schmidt
-anchors (MATH.md §9.9, the default).
+anchors (MATH.md §9.9, the default), and the exact anchors (``"full"``: the anchors corrected
+too); ``--smooth``: the iterated smoother over the flight with its loop triplets
+(:func:`jaxnav.smooth.smooth_iterated`, its filter on exact anchors).
 
 Sequences: 1LoopDown (sfly: real IMU and Vicon, synthetic downward camera), the shared EuRoC
 sequences and TUM-VI rooms (real IMU and truth, synthetic cam0 along the truth), whole, each
@@ -14,7 +16,7 @@ The issue's check: with loops, ATE ≤ sequential-only and never above INS only.
 tuned on is marked ``(trained)``.
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/loop_flights.py [--only NAME,...] [--noise FILE]
-[--priors schmidt] [--config JSON] [--out DIR]`` (every flight and configuration compiles
+[--priors schmidt,full] [--smooth] [--config JSON] [--out DIR]`` (every flight and configuration compiles
 once: minutes per flight); prints a Markdown table and writes ``DIR/loop_flights.json``.
 Nothing is asserted.
 """
@@ -28,6 +30,9 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+#: the loop priors the table can hold (FilterConfig.loop_prior)
+PRIORS = ("independent", "schmidt", "full")
 from jaxnav.jax_setup import set_cpu_flags
 
 set_cpu_flags()  # jaxnav's XLA:CPU flags, before JAX starts its backend
@@ -62,7 +67,10 @@ def main() -> None:
         help="JSON of FilterConfig fields for every trifocal run (e.g. '{\"regate_below\": 0.5}')",
     )
     ap.add_argument("--noise", type=Path, default=None, help="noise file for every flight (default: datasheets)")
-    ap.add_argument("--priors", default="independent,schmidt", help="comma list of loop priors to run")
+    ap.add_argument("--priors", default="independent,schmidt",
+                    help="comma list of loop priors to run (independent, schmidt, full)")
+    ap.add_argument("--smooth", action="store_true",
+                    help="also the iterated smoother with loop triplets (its filter on exact anchors, jaxnav.smooth)")
     a = ap.parse_args()
     priors = tuple(x.strip() for x in a.priors.split(",") if x.strip())
     model = read_noise_file(a.noise) if a.noise is not None else None
@@ -89,12 +97,16 @@ def main() -> None:
         row["ins"] = summarize(seq_prep, run_method(seq_prep, "ins", timing=False))["ate_rmse_m"]
         seq_r = run_method(seq_prep, "trifocal", timing=False, config=json.loads(a.config))
         row["sequential"] = summarize(seq_prep, seq_r)["ate_rmse_m"]
-        for prior in ("independent", "schmidt"):
+        for prior in PRIORS:
             if loops and prior in priors:
                 r = run_method(both, "trifocal", timing=False, config={**json.loads(a.config), "loop_prior": prior})
                 row[prior] = summarize(both, r)["ate_rmse_m"]
             else:
                 row[prior] = None
+        row["smoothed"] = None
+        if a.smooth and loops:
+            r = run_method(both, "trifocal", timing=False, config=json.loads(a.config), smooth=True)
+            row["smoothed"] = summarize(both, r)["smoothed"]["ate_rmse_m"]
         rows[name] = row
         print(f"{name}: {time.perf_counter() - t0:.0f} s wall: {row}", flush=True)
         if a.out is not None:
@@ -102,10 +114,11 @@ def main() -> None:
             (a.out / "loop_flights.json").write_text(json.dumps(rows, indent=2))
     fmt = lambda x: "-" if x is None else f"{x:.3f}"  # noqa: E731
     print("\n| flight | s | loop triplets | INS only | trifocal sequential | with loops, independent pair | "
-          "with loops, Schmidt anchors |\n|---|---|---|---|---|---|---|")  # fmt: skip
+          "with loops, Schmidt anchors | with loops, exact anchors | with loops, smoothed |\n"
+          "|---|---|---|---|---|---|---|---|---|")  # fmt: skip
     for name, r in rows.items():
         cells = [fmt(r[k]) if r["loop_triplets"] or k in ("ins", "sequential") else "no loops"
-                 for k in ("ins", "sequential", "independent", "schmidt")]  # fmt: skip
+                 for k in ("ins", "sequential", *PRIORS, "smoothed")]  # fmt: skip
         mark = " (trained)" if r.get("trained") else ""
         print(f"| {name}{mark} | {r['seconds']:.0f} | {r['loop_triplets']} | " + " | ".join(cells) + " |")
 

@@ -133,60 +133,18 @@ def transition_augmented(Phi: Array) -> Array:
 
 def rts_pass(nav: NavState, nav_prior: NavState, tape: SmootherTape) -> SmoothedOutput:
     """The RTS recursion of the module docstring over one run's filter outputs (``K ≥ 2``
-    keyframes; ``nav``/``nav_prior`` as in :class:`~jaxnav.types.FilterOutput`).  Pure JAX:
-    ``jax.vmap`` it over runs, differentiate it with ``jax.grad``.  A tape with anchors (loop
-    updates on exact anchors) runs :func:`rts_pass_anchored`."""
-    if tape.anc_p is not None:
-        return rts_pass_anchored(nav, nav_prior, tape)
-    nav, nav_prior, tape = jax.tree.map(jnp.asarray, (nav, nav_prior, tape))
-    K = tape.P_post.shape[0]
-    dtype = tape.P_post.dtype
-    eye3 = jnp.eye(3, dtype=dtype)
-    # which clones exist: at keyframe k (posterior) clone A is k−1, clone B is k−2
-    ks = jnp.arange(K)
-    valid = jnp.stack([ks >= 1, ks >= 2], axis=1)  # (K, 2) posterior clones at k
-    # invalid clones hold zeros: an identity attitude keeps Log finite (and its gradient)
-    clone_C = jnp.where(valid[:, :, None, None], tape.clone_C, eye3)
-
-    def block_mask(v: Array) -> Array:  # (27,) 1 on the rows of existing blocks
-        return jnp.concatenate([jnp.ones(15, dtype), jnp.repeat(v.astype(dtype), 6)])
-
-    last = jax.tree.map(lambda a: a[-1], nav)
-    z_last = (last, tape.clone_p[-1], clone_C[-1])
-
-    def back(carry: tuple, k: Array) -> tuple[tuple, tuple]:
-        (live_s, cp_s, cC_s), P_s = carry  # smoothed z_{k+1}
-        nav_k = jax.tree.map(lambda a: a[k], nav)
-        prior_next = jax.tree.map(lambda a: a[k + 1], nav_prior)
-        # the filter's nominal of z_{k+1} before its updates: live prior, clone A = pose of
-        # x_k after its updates, clone B = keyframe k's own clone A after its updates
-        cp_next = jnp.stack([nav_k.p, tape.clone_p[k, 0]])
-        cC_next = jnp.stack([nav_k.C, clone_C[k, 0]])
-        m_next = block_mask(valid[k + 1])
-        e = jnp.concatenate([
-            nav_error(live_s, prior_next),
-            _pose_error(cp_s[0], cC_s[0], cp_next[0], cC_next[0]),
-            _pose_error(cp_s[1], cC_s[1], cp_next[1], cC_next[1]),
-        ]) * m_next  # fmt: skip
-        Pm = tape.P_prior[k + 1] + jnp.diag(1.0 - m_next)  # unit variance on clones not yet born
-        Ck = tape.P_post[k] @ transition_augmented(tape.Phi[k + 1]).T
-        cf = jax.scipy.linalg.cho_factor(0.5 * (Pm + Pm.T), lower=True)
-        G = jax.scipy.linalg.cho_solve(cf, Ck.T).T  # C_k P⁻⁻¹ (27, 27)
-        dz = G @ e
-        live = inject(nav_k, dz[:15])
-        ca = retract_pose(tape.clone_p[k, 0], clone_C[k, 0], dz[15:18], dz[18:21], invariant=False)
-        cb = retract_pose(tape.clone_p[k, 1], clone_C[k, 1], dz[21:24], dz[24:27], invariant=False)
-        Pk = tape.P_post[k] + G @ (P_s - tape.P_prior[k + 1]) @ G.T
-        Pk = 0.5 * (Pk + Pk.T)
-        z = (live, jnp.stack([ca[0], cb[0]]), jnp.stack([ca[1], cb[1]]))
-        return (z, Pk), (live, Pk[:15, :15])
-
-    _, (navs, Ps) = jax.lax.scan(back, (z_last, tape.P_post[-1]), jnp.arange(K - 1), reverse=True)
-    nav_s = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), navs, last)
-    P_s = jnp.concatenate([Ps, tape.P_post[-1][None, :15, :15]], axis=0)
-    # fixed lag 2: keyframe k as clone B after the updates at k + 2
-    fixed = jnp.concatenate([tape.clone_p[2:, 1], tape.clone_p[-1:, 0], nav.p[-1:]], axis=0) if K >= 3 else nav.p
-    return SmoothedOutput(nav_s, P_s, jnp.diagonal(P_s, axis1=-2, axis2=-1), fixed)
+    keyframes; ``nav``/``nav_prior`` as in :class:`~jaxnav.types.FilterOutput`), over the
+    cloned state and, when the tape has them, the anchors of loop updates
+    (:func:`rts_pass_anchored`, one recursion for both: a tape without anchors has ``A = 0``).
+    Pure JAX: ``jax.vmap`` it over runs, differentiate it with ``jax.grad``."""
+    if tape.anc_p is None:
+        K = tape.P_post.shape[0]
+        z = jnp.zeros((K, 0), tape.P_post.dtype)
+        tape = tape._replace(P_prior_xa=jnp.zeros((K, 27, 0), z.dtype), P_prior_aa=jnp.zeros((K, 0, 0), z.dtype),
+                             P_post_xa=jnp.zeros((K, 27, 0), z.dtype), P_post_aa=jnp.zeros((K, 0, 0), z.dtype),
+                             anc_p=jnp.zeros((K, 0, 3), z.dtype), anc_C=jnp.zeros((K, 0, 3, 3), z.dtype),
+                             anchor_made=jnp.full((K,), -1, jnp.int32))  # fmt: skip
+    return rts_pass_anchored(nav, nav_prior, tape)
 
 
 def transition_anchored(Phi: Array, made: Array) -> Array:
@@ -202,6 +160,15 @@ def transition_anchored(Phi: Array, made: Array) -> Array:
     F = F.at[:27, :27].set(transition_augmented(Phi))
     F = F.at[27:, 27:].set(jnp.diag(jnp.repeat(1.0 - m, 6)))
     return F.at[27:, 21:27].set(jnp.kron(m[:, None], jnp.eye(6, dtype=dtype)))
+
+
+def _times_transition_t(P: Array, Phi: Array, made: Array) -> Array:
+    """``P @ transition_anchored(Phi, made).T`` by blocks: ``N²·15`` multiply-adds instead of
+    ``N³`` (:func:`transition_anchored`'s rows: ``Φ`` on the live state, copies elsewhere)."""
+    m = jnp.repeat(made.astype(P.dtype), 6)  # (6A,)
+    live = P[:, :15] @ Phi.T
+    anchors = P[:, 27:] * (1.0 - m)[None, :] + jnp.tile(P[:, 21:27], (1, made.shape[0])) * m[None, :]
+    return jnp.concatenate([live, P[:, jnp.asarray(POSE)], P[:, 15:21], anchors], axis=1)
 
 
 def rts_pass_anchored(nav: NavState, nav_prior: NavState, tape: SmootherTape) -> SmoothedOutput:
@@ -261,7 +228,7 @@ def rts_pass_anchored(nav: NavState, nav_prior: NavState, tape: SmootherTape) ->
         P_prior_next = full(tape.P_prior[k + 1], tape.P_prior_xa[k + 1], tape.P_prior_aa[k + 1])
         Pm = P_prior_next + jnp.diag(1.0 - m_next)  # unit variance on blocks not born yet
         P_post_k = full(tape.P_post[k], tape.P_post_xa[k], tape.P_post_aa[k])
-        Ck = P_post_k @ transition_anchored(tape.Phi[k + 1], made[k]).T
+        Ck = _times_transition_t(P_post_k, tape.Phi[k + 1], made[k])  # P⁺_k Fᵀ by blocks (F is sparse)
         cf = jax.scipy.linalg.cho_factor(0.5 * (Pm + Pm.T), lower=True)
         G = jax.scipy.linalg.cho_solve(cf, Ck.T).T
         dz = G @ e
