@@ -105,8 +105,12 @@ def main() -> None:
                 row[prior] = None
         row["smoothed"] = None
         if a.smooth and loops:
-            r = run_method(both, "trifocal", timing=False, config=json.loads(a.config), smooth=True)
-            row["smoothed"] = summarize(both, r)["smoothed"]["ate_rmse_m"]
+            try:
+                r = run_method(both, "trifocal", timing=False, config=json.loads(a.config), smooth=True)
+                row["smoothed"] = summarize(both, r)["smoothed"]["ate_rmse_m"]
+            except ValueError as e:  # e.g. the smoother's tape over its memory limit
+                row["smoothed_refused"] = str(e)
+                print(f"{name}: smoother refused: {e}", flush=True)
         rows[name] = row
         print(f"{name}: {time.perf_counter() - t0:.0f} s wall: {row}", flush=True)
         if a.out is not None:

@@ -18,8 +18,8 @@ keyframes.  Nothing is asserted.
 second); rows: the default filter (Schmidt anchors), the filter on exact anchors
 (``loop_prior="full"``, :func:`jaxnav.smooth.smoother_config`), one RTS pass over the state
 augmented by the anchors (:func:`jaxnav.smooth.rts_pass_anchored`) and, with ``--passes`` > 1,
-the iterated smoother (its later passes relinearize the sequential triplets only; no
-truth-linearized row).
+the iterated smoother (its later passes relinearize the loop triplets too, at the smoothed
+first-pass poses; no truth-linearized row).
 """
 
 from __future__ import annotations

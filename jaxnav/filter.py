@@ -206,9 +206,32 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
         if is_concrete(lin.p, lin.C) and not (np.all(np.isfinite(lin.p)) and np.all(np.isfinite(lin.C))):
             raise ValueError("FilterInputs.linearize_at holds a non-finite pose")
     _check_noise(noise)
-    return config.replace(ring_slots=ring_slots(sched, config, batched=batched),
-                          anchor_slots=anchor_slots(sched, config, batched=batched),
+    A = anchor_slots(sched, config, batched=batched)
+    if config.smoother_tape and A:
+        _check_tape_size(K, A, int(sched.do_loop.shape[0]) if batched else 1)
+    return config.replace(ring_slots=ring_slots(sched, config, batched=batched), anchor_slots=A,
                           discretization=resolve_method(noise.imu, config.discretization))  # fmt: skip
+
+
+#: the largest smoother tape with anchors :func:`validate` lets a run keep, GiB (environment
+#: variable ``JAXNAV_SMOOTHER_TAPE_GIB`` overrides it)
+SMOOTHER_TAPE_GIB = 4.0
+
+
+def _check_tape_size(K: int, A: int, runs: int) -> None:
+    """Refuse, before anything is traced, a smoother tape with ``A`` anchors that would not fit:
+    ``2 K (27 + 6A)²`` floats per run (the prior and posterior joint covariances of every
+    keyframe, :class:`jaxnav.types.SmootherTape`), over :data:`SMOOTHER_TAPE_GIB`."""
+    import os
+
+    limit = float(os.environ.get("JAXNAV_SMOOTHER_TAPE_GIB", SMOOTHER_TAPE_GIB))
+    gib = runs * 2 * K * (27 + 6 * A) ** 2 * 8 / 2**30
+    if gib > limit:
+        raise ValueError(
+            f"the smoother's tape with loop updates would hold {gib:.1f} GiB ({runs} run(s) x {K} keyframes x the "
+            f"joint covariance of 27 + 6 x {A} anchors, twice), over the limit of {limit:g} GiB "
+            "(JAXNAV_SMOOTHER_TAPE_GIB): smooth a shorter stretch, or sequential updates only (--updates sequential)"
+        )
 
 
 def ring_slots(sched: FilterSchedule, config: FilterConfig, *, batched: bool = False) -> int | None:
@@ -360,7 +383,7 @@ def _filter_program(inputs: FilterInputs, cfg: FilterConfig, noise: FilterNoise)
                     views = jnp.stack([idx[k, 0], idx[k, 1], k])
                     if ref is not None and ref_uv is not None:
                         truth = TruthPoints(ref.p[views], ref.C[views], ref_uv[k])
-                    if lin_at is not None and not loop:  # the iterated smoother's later passes
+                    if lin_at is not None:  # the iterated smoother's later passes (loop triplets too)
                         lin = (lin_at.p[views], lin_at.C[views])
                     sig = noise.pixel_sigma
                     anchors = None if slot_of is None or not loop else slot_of[idx[k, ::-1]]  # (t2, t1)

@@ -29,7 +29,7 @@ rows and columns of ``C_k`` are zero, so their gain is zero).
 and on each clone pose.  One pass is exact for a linear-Gaussian chain (tests:
 ``test_smooth.py``); on the navigation problem it keeps the filter's linearization points
 (the extended RTS smoother of dynamax's ``extended_kalman_smoother``), and the whole pass is a
-``lax.scan`` of 27 × 27 algebra, differentiable with ``jax.grad``.
+``lax.scan`` of 27 × 27 algebra (``27 + 6A`` with ``A`` anchors), differentiable with ``jax.grad``.
 
 :func:`smooth_iterated` re-linearizes: later passes run the filter again with the triplet
 factors linearized at the previous pass's smoothed poses, then this RTS pass (Gauss-Newton
@@ -41,8 +41,9 @@ so that posterior is not the conditional Gaussian an RTS pass needs.  With exact
 the anchor blocks too and :func:`rts_pass_anchored` runs the same recursion over
 ``27 + 6A`` (tests: the dense batch solution of a linear chain with anchors).
 :func:`smooth_iterated` runs its filter passes so (:func:`smoother_config`); :func:`smooth`
-refuses a loop run taped without them.  The later passes relinearize the sequential
-triplets only; loop triplets stay linearized at the filter's anchors.
+refuses a loop run taped without them.  The later passes relinearize the loop triplets too,
+at the smoothed poses of their first-pass keyframes (left at the filter's anchors, 3 passes
+over 24 runs of 215 s ended at 0.572 m ATE and NEES 21.9; relinearized, 0.380 m and 15.3).
 """
 
 from __future__ import annotations
@@ -282,8 +283,8 @@ def smooth_iterated(
 ) -> tuple[SmoothedOutput, FilterOutput, list[dict]]:
     """The iterated smoother (MATH.md §16's first route, in its recursive form: the iterated
     extended Kalman smoother of Bell 1994).  Pass 1 is the filter and :func:`smooth`; every
-    later pass runs the filter again with each sequential triplet factor linearized (and
-    gated) at the previous pass's smoothed poses of its three keyframes
+    later pass runs the filter again with each triplet factor (sequential and loop)
+    linearized (and gated) at the previous pass's smoothed poses of its three keyframes
     (:class:`~jaxnav.types.LinearizationPoses`, ``z = −r(x̄) + H(x̄)(x̄ ⊖ x̂⁻)``), then the RTS
     pass.  A filter-and-RTS pass solves the linearized batch problem exactly (the chain of
     :func:`rts_pass`), so each pass is one Gauss-Newton step on the triplet factors; the INS

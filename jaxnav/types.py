@@ -505,8 +505,8 @@ class FilterInputs(NamedTuple):
         camera: :class:`Camera`.
         schedule: :class:`FilterSchedule`.
         reference: :class:`FilterReference` (simulation only; needed by ``jacobians_at="truth"``).
-        linearize_at: :class:`LinearizationPoses`: linearize sequential triplet updates at
-            these poses, not at the prior (the iterated smoother's later passes).
+        linearize_at: :class:`LinearizationPoses`: linearize every triplet update (sequential
+            and loop) at these poses, not at the prior (the iterated smoother's later passes).
     """
 
     nav0: NavState

@@ -414,7 +414,7 @@ def test_imu_rate_trajectory_passes_through_the_smoothed_keyframes(smoothed_runs
 LOOP_WORLD = get_preset("paper-loop").replace(duration=140.0)
 
 
-def test_loop_mode_smoother_on_exact_anchors_beats_the_filter_and_stays_consistent():
+def test_loop_mode_smoother_on_exact_anchors_beats_the_filter_and_stays_consistent(monkeypatch):
     """Issue 33's loop triplets: 6 runs of 140 s of ``paper-loop`` in loop mode, trifocal on
     exact anchors (``loop_prior="full"``, the configuration :func:`jaxnav.smooth.smoother_config`
     gives the smoother), one RTS pass over the state augmented by the anchors.  The smoothed
@@ -448,6 +448,11 @@ def test_loop_mode_smoother_on_exact_anchors_beats_the_filter_and_stays_consiste
           f"{np.mean(t_avg[1:]):.2f}, last {t_avg[-1]:.2f} in [{lo:.2f}, {hi:.2f}]")  # fmt: skip
     assert np.mean(rm_s) < np.mean(rm_f) and all(s < f for s, f in zip(rm_s, rm_f, strict=True))
     assert lo <= float(np.mean(t_avg[1:])) <= hi and lo <= float(t_avg[-1]) <= hi
+    # a tape over its memory limit is refused before anything is traced, with its size named
+    monkeypatch.setenv("JAXNAV_SMOOTHER_TAPE_GIB", "0.01")
+    inputs = filter_inputs(world, arrays, simulate_once(arrays, 0, cfg), "loop")
+    with pytest.raises(ValueError, match=r"would hold \d+\.\d GiB .*JAXNAV_SMOOTHER_TAPE_GIB"):
+        run_filter(inputs, fc, noise)
 
 
 def test_smooth_refuses_what_it_cannot_smooth(smoothed_runs):

@@ -160,8 +160,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     sk = ep.provenance.get("skipped_triplets", {})
     if sk:
         say(f"triplets not scheduled: {sk}")
-    results = run_pipeline(ep, methods, timing=not args.no_timing, progress=progress, smooth=args.smooth,
-                           smooth_passes=args.smooth_passes)  # fmt: skip
+    try:
+        results = run_pipeline(ep, methods, timing=not args.no_timing, progress=progress, smooth=args.smooth,
+                               smooth_passes=args.smooth_passes)  # fmt: skip
+    except ValueError as e:  # a run the filter or the smoother refuses (named field, e.g. the smoother's tape size)
+        raise SystemExit(f"jaxnav: {e}") from None
     bad = [m for m, r in results.items() if not r.finite]
     rep = write_outputs(out, ep, results, {"path": str(args.path), "compile_cache_dir": cache})
     for m, entry in rep["methods"].items():

@@ -217,9 +217,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                    help="the filter's noise from a noise file (jaxnav.noise_file; pixel sigma 'synthetic') instead "
                    "of the simulation's true noise")  # fmt: skip
     s.add_argument("--smooth", action="store_true",
-                   help="also smooth the sequential-mode runs (the iterated smoother: RTS over the cloned state, "
-                   "then passes relinearized at the smoothed poses, MATH.md §16): modes.sequential.<m>.smoothed in "
-                   "report.json, '<m> smoothed' curves in the figures")  # fmt: skip
+                   help="also smooth every run (the iterated smoother: RTS over the cloned state, then passes "
+                   "relinearized at the smoothed poses, MATH.md §16; loop mode on exact anchors, about 5 s per pass "
+                   "of 215 s): modes.<mode>.<m>.smoothed in report.json, '<m> smoothed' curves in the figures")
     s.add_argument(
         "--smooth-passes",
         type=smooth_passes_arg,
