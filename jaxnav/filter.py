@@ -207,7 +207,7 @@ def validate(inputs: FilterInputs, config: FilterConfig, noise: FilterNoise, *, 
             raise ValueError("FilterInputs.linearize_at holds a non-finite pose")
     _check_noise(noise)
     A = anchor_slots(sched, config, batched=batched)
-    if config.smoother_tape and A:
+    if config.smoother_tape and A and config.loop_prior == "full":  # only exact anchors are taped
         _check_tape_size(K, A, int(sched.do_loop.shape[0]) if batched else 1)
     return config.replace(ring_slots=ring_slots(sched, config, batched=batched), anchor_slots=A,
                           discretization=resolve_method(noise.imu, config.discretization))  # fmt: skip
