@@ -4,13 +4,12 @@ side of ``jaxnav run``, ``batch`` and the Monte Carlos): a method name's
 ``"<method>-ideal"``), one method on an episode with its smoother and update timing
 (:func:`run_method`), every method (:func:`run_pipeline`).
 
-**Update time** (:func:`time_updates`): wall-clock time of one compiled triplet update of
-  the filter (``jaxnav.filter.triplet_update``: residuals and autodiff Jacobians over the
-  ``M`` feature slots, χ² gating, the iterated implicit-EKF update, Joseph form, injection),
-  jitted on its own and called once per scheduled keyframe after a warm-up call, with
-  ``block_until_ready``; it excludes the IMU propagation and includes Python dispatch.
-  With static shapes its cost depends on the slot count ``M``, not on how many slots are
-  valid.
+**Update time** (:func:`time_updates`): wall-clock time of one compiled triplet update of the
+filter (``jaxnav.filter.triplet_update``: residuals and autodiff Jacobians over the ``M``
+feature slots, χ² gating, the iterated implicit-EKF update, Joseph form, injection), jitted on
+its own and called once per scheduled keyframe after a warm-up call, with
+``block_until_ready``; it excludes the IMU propagation and includes Python dispatch.  With
+static shapes its cost depends on the slot count ``M``, not on how many slots are valid.
 """
 
 from __future__ import annotations
