@@ -139,11 +139,10 @@ def rts_pass(nav: NavState, nav_prior: NavState, tape: SmootherTape) -> Smoothed
     (:func:`rts_pass_anchored`, one recursion for both: a tape without anchors has ``A = 0``).
     Pure JAX: ``jax.vmap`` it over runs, differentiate it with ``jax.grad``."""
     if tape.anc_p is None:
-        K = tape.P_post.shape[0]
-        z = jnp.zeros((K, 0), tape.P_post.dtype)
-        tape = tape._replace(P_prior_xa=jnp.zeros((K, 27, 0), z.dtype), P_prior_aa=jnp.zeros((K, 0, 0), z.dtype),
-                             P_post_xa=jnp.zeros((K, 27, 0), z.dtype), P_post_aa=jnp.zeros((K, 0, 0), z.dtype),
-                             anc_p=jnp.zeros((K, 0, 3), z.dtype), anc_C=jnp.zeros((K, 0, 3, 3), z.dtype),
+        K, dt = tape.P_post.shape[0], tape.P_post.dtype
+        tape = tape._replace(P_prior_xa=jnp.zeros((K, 27, 0), dt), P_prior_aa=jnp.zeros((K, 0, 0), dt),
+                             P_post_xa=jnp.zeros((K, 27, 0), dt), P_post_aa=jnp.zeros((K, 0, 0), dt),
+                             anc_p=jnp.zeros((K, 0, 3), dt), anc_C=jnp.zeros((K, 0, 3, 3), dt),
                              anchor_made=jnp.full((K,), -1, jnp.int32))  # fmt: skip
     return rts_pass_anchored(nav, nav_prior, tape)
 
@@ -190,8 +189,11 @@ def rts_pass_anchored(nav: NavState, nav_prior: NavState, tape: SmootherTape) ->
     K, A = tape.anc_p.shape[:2]
     dtype = tape.P_post.dtype
     eye3 = jnp.eye(3, dtype=dtype)
+    # which clones exist: at keyframe k (posterior) clone A is k−1, clone B is k−2
     ks = jnp.arange(K)
-    valid = jnp.stack([ks >= 1, ks >= 2], axis=1)
+    valid = jnp.stack([ks >= 1, ks >= 2], axis=1)  # (K, 2) posterior clones at k
+    # invalid clones and empty anchor slots hold zeros: an identity attitude keeps Log finite
+    # (and its gradient)
     clone_C = jnp.where(valid[:, :, None, None], tape.clone_C, eye3)
     made = (tape.anchor_made[:, None] == jnp.arange(A)[None]) & (tape.anchor_made[:, None] >= 0)  # (K, A)
     filled = (jnp.cumsum(made, axis=0) - made) > 0  # (K, A): slot holds an anchor at keyframe k
@@ -213,6 +215,8 @@ def rts_pass_anchored(nav: NavState, nav_prior: NavState, tape: SmootherTape) ->
         (live_s, cp_s, cC_s, ap_s, aC_s), P_s = carry  # smoothed z_{k+1}
         nav_k = jax.tree.map(lambda a: a[k], nav)
         prior_next = jax.tree.map(lambda a: a[k + 1], nav_prior)
+        # the filter's nominal of z_{k+1} before its updates: live prior, clone A = pose of
+        # x_k after its updates, clone B = keyframe k's own clone A after its updates
         cp_next = jnp.stack([nav_k.p, tape.clone_p[k, 0]])
         cC_next = jnp.stack([nav_k.C, clone_C[k, 0]])
         # the anchors' nominal at k + 1 before its updates: after the updates at k, with the
@@ -231,7 +235,7 @@ def rts_pass_anchored(nav: NavState, nav_prior: NavState, tape: SmootherTape) ->
         P_post_k = full(tape.P_post[k], tape.P_post_xa[k], tape.P_post_aa[k])
         Ck = _times_transition_t(P_post_k, tape.Phi[k + 1], made[k])  # P⁺_k Fᵀ by blocks (F is sparse)
         cf = jax.scipy.linalg.cho_factor(0.5 * (Pm + Pm.T), lower=True)
-        G = jax.scipy.linalg.cho_solve(cf, Ck.T).T
+        G = jax.scipy.linalg.cho_solve(cf, Ck.T).T  # C_k P⁻⁻¹ (N, N)
         dz = G @ e
         live = inject(nav_k, dz[:15])
         ca = retract_pose(tape.clone_p[k, 0], clone_C[k, 0], dz[15:18], dz[18:21], invariant=False)
@@ -246,6 +250,7 @@ def rts_pass_anchored(nav: NavState, nav_prior: NavState, tape: SmootherTape) ->
     _, (navs, Ps) = jax.lax.scan(back, (z_last, P_last), jnp.arange(K - 1), reverse=True)
     nav_s = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]], axis=0), navs, last)
     P_s = jnp.concatenate([Ps, tape.P_post[-1][None, :15, :15]], axis=0)
+    # fixed lag 2: keyframe k as clone B after the updates at k + 2
     fixed = jnp.concatenate([tape.clone_p[2:, 1], tape.clone_p[-1:, 0], nav.p[-1:]], axis=0) if K >= 3 else nav.p
     return SmoothedOutput(nav_s, P_s, jnp.diagonal(P_s, axis1=-2, axis2=-1), fixed)
 
@@ -300,10 +305,10 @@ def smooth_iterated(
     ``FilterConfig.iterations`` of the later passes (default 1: the factor is linearized at
     the smoothed point only; ``None`` keeps ``cfg.iterations``, whose later steps move the
     point back towards the filter's iterate).  ``out``: pass 1's filter run, when it has
-    been run already (with ``smoother_tape=True``; a loop-mode run not on exact anchors is run
-    again with :func:`smoother_config`).  Loop updates: every pass runs with exact anchors.
-    ``progress``: called with one line per pass (pass, NIS/dof of its updates, the largest
-    position step, seconds).
+    been run already (with ``smoother_tape=True``; a run without the tape, or a loop-mode
+    run not on exact anchors, is run again with :func:`smoother_config`).  Loop updates:
+    every pass runs with exact anchors.  ``progress``: called with one line per pass (pass,
+    NIS/dof of its updates, the largest position step, seconds).
 
     Returns the last pass's smoothed states, its filter run, and one dict per pass
     (``pass``, ``nis_per_dof``, ``step_m`` (``None`` for the first), ``seconds``, and
